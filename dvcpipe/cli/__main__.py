@@ -1,0 +1,5 @@
+import sys
+
+from dvcpipe.cli import main
+
+sys.exit(main())

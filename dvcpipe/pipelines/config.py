@@ -1,0 +1,173 @@
+"""TOML pipeline files → validated, typed dataclasses.
+
+A pipeline schema is a (nested) dataclass. `from_mapping` builds one from parsed TOML and
+rejects unknown keys and wrong types with a message that names the dotted key, so a misspelt
+option never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import os
+import tomllib
+import types
+import typing
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+
+from dvcpipe.errors import InputError
+
+__all__ = ["from_mapping", "read_toml", "to_plain"]
+
+T = TypeVar("T")
+
+
+def read_toml(path: str | os.PathLike) -> dict[str, Any]:
+    """Parse a TOML file, turning read and syntax errors into `InputError`."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise InputError(f"pipeline file not found: {path}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from None
+
+
+def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
+    """Build dataclass `cls` from a mapping, checking keys and types.
+
+    Parameters
+    ----------
+    cls : dataclass type
+        The schema. Fields without defaults are required.
+    data : mapping
+        Parsed TOML (or any mapping of plain values).
+    where : str
+        Dotted prefix of `data` in the file, used in error messages.
+
+    Raises
+    ------
+    InputError
+        Unknown key (with a suggestion), missing required key, or a value of the wrong type.
+    """
+    if not isinstance(data, Mapping):
+        raise InputError(f"'{where or '<top>'}' must be a table, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    for key in data:
+        if key not in fields:
+            guess = difflib.get_close_matches(key, list(fields), n=1)
+            hint = f" (did you mean '{_join(where, guess[0])}'?)" if guess else ""
+            raise InputError(
+                f"unknown key '{_join(where, key)}'{hint}; allowed: {', '.join(fields)}"
+            )
+    kwargs = {}
+    for name, f in fields.items():
+        dotted = _join(where, name)
+        if name in data:
+            kwargs[name] = _coerce(hints[name], data[name], dotted)
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise InputError(f"missing required key '{dotted}'")
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        if isinstance(exc, InputError):
+            raise
+        raise InputError(f"'{where or '<top>'}': {exc}") from None
+
+
+def to_plain(obj: Any) -> Any:
+    """Dataclasses → dicts, tuples → lists, non-finite floats → strings (JSON-safe)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, Mapping):
+        return {str(k): to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    return obj
+
+
+def _join(where: str, key: str) -> str:
+    return f"{where}.{key}" if where else key
+
+
+def _type_name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _coerce(tp: Any, value: Any, dotted: str) -> Any:
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if origin in (Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(arg, value, dotted)
+            except InputError as exc:
+                errors.append(str(exc))
+        raise InputError(errors[0] if len(errors) == 1 else
+                         f"'{dotted}' has the wrong type: {value!r} fits none of "
+                         f"{' | '.join(_type_name(a) for a in args)}")
+    if origin is Literal:
+        choices = get_args(tp)
+        if value not in choices:
+            raise InputError(
+                f"'{dotted}' must be one of {', '.join(map(repr, choices))}; got {value!r}"
+            )
+        return value
+    if origin in (list, tuple):
+        if not isinstance(value, list | tuple):
+            raise InputError(f"'{dotted}' must be an array, got {type(value).__name__}")
+        args = get_args(tp)
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise InputError(f"'{dotted}' must have {len(args)} items, got {len(value)}")
+            return tuple(_coerce(a, v, f"{dotted}[{i}]")
+                         for i, (a, v) in enumerate(zip(args, value, strict=True)))
+        item = args[0] if args else Any
+        out = [_coerce(item, v, f"{dotted}[{i}]") for i, v in enumerate(value)]
+        return tuple(out) if origin is tuple else out
+    if origin is dict:
+        if not isinstance(value, Mapping):
+            raise InputError(f"'{dotted}' must be a table, got {type(value).__name__}")
+        _, vt = get_args(tp) or (str, Any)
+        return {k: _coerce(vt, v, f"{dotted}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        return from_mapping(tp, value, dotted)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise InputError(f"'{dotted}' must be true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise InputError(f"'{dotted}' must be an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise InputError(f"'{dotted}' must be a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise InputError(f"'{dotted}' must be a string, got {value!r}")
+        return value
+    if tp is Path:
+        if not isinstance(value, str):
+            raise InputError(f"'{dotted}' must be a path string, got {value!r}")
+        return Path(value)
+    raise TypeError(f"schema type {tp!r} of '{dotted}' is not supported")
