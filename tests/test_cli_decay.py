@@ -1,0 +1,104 @@
+"""`dvcpipe decay` end to end: outputs, terminal table, and bad input (exit 2, nothing written)."""
+
+import json
+import subprocess
+import sys
+
+import pandas as pd
+import pytest
+
+from dvcpipe import __version__
+from dvcpipe.cli import main
+
+FAST = ["--bootstrap", "20"]
+
+
+def test_decay_writes_outputs(bundled_table_path, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["decay", str(bundled_table_path), "--out", str(out), *FAST]) == 0
+    printed = capsys.readouterr().out
+    assert "mean ± SD over 6 cells" in printed
+    fits = pd.read_csv(out / "fits.csv")
+    for col in ("cell", "n", "n_stderr", "n_ci_low", "n_ci_high", "A", "rms_power",
+                "rms_reference", "rms_ratio"):
+        assert col in fits.columns
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ("n_mean", "n_sd", "ratio_mean", "ratio_sd", "method", "n_cells"):
+        assert key in summary
+    assert summary["method"] == "log" and summary["n_cells"] == 6
+    assert round(summary["n_mean"], 2) == 0.52
+    png = (out / "decay.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+
+
+def test_existing_output_needs_overwrite(bundled_table_path, tmp_path, capsys):
+    out = tmp_path / "out"
+    args = ["decay", str(bundled_table_path), "--out", str(out), *FAST]
+    assert main(args) == 0
+    before = (out / "fits.csv").stat().st_mtime_ns
+    assert main(args) == 2
+    assert "--overwrite" in capsys.readouterr().err
+    assert (out / "fits.csv").stat().st_mtime_ns == before
+    assert main([*args, "--overwrite", "--method", "weighted"]) == 0
+    assert json.loads((out / "summary.json").read_text())["method"] == "weighted"
+
+
+BAD_TABLES = {
+    "missing column": ("cell,r,u_um\n1,10,1\n", "missing column"),
+    "non-numeric": ("cell,r_um,u_um\n1,10,1\n1,abc,0.5\n1,30,0.3\n",
+                    "non-numeric r_um at line(s) 3"),
+    "nan": ("cell,r_um,u_um\n1,10,1\n1,20,nan\n1,30,0.3\n", "NaN or infinite u_um at line(s) 3"),
+    "empty value": ("cell,r_um,u_um\n1,10,1\n1,20,\n1,30,0.3\n", "line(s) 3"),
+    "r not positive": ("cell,r_um,u_um\n1,0,1\n1,20,0.5\n1,30,0.3\n", "r_um must be > 0"),
+    "u not positive": ("cell,r_um,u_um\n1,10,1\n1,20,0\n1,30,0.3\n1,40,0.2\n",
+                       "u <= 0 at row(s) 3"),
+    "too few points": ("cell,r_um,u_um\n1,10,1\n1,20,0.5\n2,10,1\n2,20,0.5\n2,30,.3\n",
+                       "cell 1: 2 point(s)"),
+    "empty": ("cell,r_um,u_um\n", "no rows"),
+    "not csv": ("\x00\x01\x02garbage", "missing column"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_TABLES))
+def test_bad_table_exit_2_nothing_written(case, tmp_path, capsys):
+    text, message = BAD_TABLES[case]
+    path = tmp_path / "in.csv"
+    path.write_text(text)
+    out = tmp_path / "out"
+    assert main(["decay", str(path), "--out", str(out), *FAST]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("dvcpipe decay: error: ") and err.count("\n") == 1
+    assert message in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--r-min", "70"], "in the r range"),
+        (["--r-min", "60", "--r-max", "20"], "must be below"),
+        (["--r-min", "-1"], "must be > 0"),
+        (["--noise-sd", "0"], "noise SD"),
+    ],
+)
+def test_bad_options_exit_2(bundled_table_path, tmp_path, capsys, extra, message):
+    out = tmp_path / "out"
+    assert main(["decay", str(bundled_table_path), "--out", str(out), *FAST, *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_missing_input_file(tmp_path, capsys):
+    assert main(["decay", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_help_and_version():
+    run = [sys.executable, "-m", "dvcpipe.cli"]
+    top = subprocess.run([*run, "--help"], capture_output=True, text=True, check=True)
+    assert "decay" in top.stdout
+    sub = subprocess.run([*run, "decay", "--help"], capture_output=True, text=True, check=True)
+    assert "--reference-power" in sub.stdout and "--r-min" in sub.stdout
+    ver = subprocess.run([*run, "--version"], capture_output=True, text=True, check=True)
+    assert ver.stdout.strip() == f"dvcpipe {__version__}"
