@@ -18,6 +18,10 @@ _PUBLIC = {
     "fit_cells": "dvcpipe.fit",
     "DisplacementField": "dvcpipe.dvc",
     "InputError": "dvcpipe.errors",
+    "radial_profile": "dvcpipe.paths",
+    "centre_from_channel": "dvcpipe.paths",
+    "centre_from_mask": "dvcpipe.paths",
+    "centre_from_coordinates": "dvcpipe.paths",
 }
 
 __all__ = ["__version__", *_PUBLIC]

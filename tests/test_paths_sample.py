@@ -1,0 +1,268 @@
+"""Radial paths, interpolation over valid grid points, u(r) averaging and noise estimates."""
+
+import numpy as np
+import pytest
+
+from dvcpipe.dvc import DisplacementField
+from dvcpipe.errors import InputError
+from dvcpipe.paths import (
+    CellBody,
+    choose_directions,
+    estimate_noise,
+    fibonacci_directions,
+    interpolate_field,
+    interpolate_field_reference,
+    make_paths,
+    profile_noise,
+    radial_profile,
+    sample_paths,
+)
+
+H = 4.0                      # grid spacing, µm
+SHAPE = (41, 51, 51)
+CENTRE = np.array([80.0, 100.0, 100.0])
+A, U0, N = 10.0, 1.0, 0.5    # u = -U0 (A / r)^N r_hat
+
+
+def _grid(shape=SHAPE, h=H):
+    return [np.arange(n) * h for n in shape]
+
+
+def contracting_field(u0=U0, n=N, a=A, centre=CENTRE, noise=0.0, seed=0, shape=SHAPE, h=H):
+    """The analytic field on a grid, invalid inside the cell (r < a), optional white noise."""
+    g = _grid(shape, h)
+    z, y, x = np.meshgrid(*g, indexing="ij")
+    d = np.stack([z - centre[0], y - centre[1], x - centre[2]])
+    r = np.sqrt((d ** 2).sum(0))
+    valid = r >= a
+    rs = np.where(valid, r, 1.0)
+    u = -u0 * (a / rs) ** n * d / rs
+    if noise:
+        u = u + np.random.default_rng(seed).normal(0.0, noise, u.shape)
+    u = np.where(valid, u, np.nan)
+    q = np.where(valid, 0.9, np.nan)
+    return DisplacementField(grid=g, u=u, quality=q, valid=valid)
+
+
+def truth(r, u0=U0, n=N, a=A):
+    return u0 * (a / r) ** n
+
+
+def test_kernel_matches_numpy_reference():
+    rng = np.random.default_rng(0)
+    u = rng.normal(size=(3, 5, 6, 7)).astype(np.float32)
+    valid = rng.random((5, 6, 7)) > 0.3
+    spacing = np.array([2.0, 1.0, 1.5])
+    # Points inside, on the edges and just outside the grid.
+    pts = rng.uniform(-0.7, np.array([4.7, 5.7, 6.7])) * spacing
+    pts = np.vstack([rng.uniform(-0.7, [4.7, 5.7, 6.7], (2000, 3)) * spacing,
+                     np.array([[0, 0, 0], [4, 5, 6]]) * spacing, pts])
+    a = interpolate_field(u, valid, (0.0, 0.0, 0.0), spacing, pts)
+    b = interpolate_field_reference(u, valid, (0.0, 0.0, 0.0), spacing, pts)
+    np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+    np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+    assert np.isnan(a).any() and np.isfinite(a).any()
+
+
+def test_interpolation_exact_for_affine_field():
+    # Trilinear interpolation reproduces an affine field exactly when all corners are valid.
+    g = _grid((4, 5, 6), 2.0)
+    z, y, x = np.meshgrid(*g, indexing="ij")
+    u = np.stack([0.1 * z + 0.2 * x, -0.3 * y + 1.0, 0.05 * (x + y + z)]).astype(np.float32)
+    pts = np.random.default_rng(1).uniform(0, [6, 8, 10], (500, 3))
+    out = interpolate_field(u, np.ones((4, 5, 6), bool), (0, 0, 0), (2, 2, 2), pts)
+    zz, yy, xx = pts.T
+    expect = np.stack([0.1 * zz + 0.2 * xx, -0.3 * yy + 1.0, 0.05 * (xx + yy + zz)], axis=1)
+    np.testing.assert_allclose(out, expect, atol=1e-5)  # float32 grid values
+
+
+def test_invalid_points_never_contribute():
+    rng = np.random.default_rng(2)
+    u = rng.normal(size=(3, 6, 6, 6)).astype(np.float32)
+    valid = rng.random((6, 6, 6)) > 0.4
+    pts = rng.uniform(0, 5, (3000, 3))
+    u_huge = u.copy()
+    u_huge[:, ~valid] = 1e6
+    u_zero = u.copy()
+    u_zero[:, ~valid] = 0.0
+    a = interpolate_field(u_huge, valid, (0, 0, 0), (1, 1, 1), pts)
+    b = interpolate_field(u_zero, valid, (0, 0, 0), (1, 1, 1), pts)
+    np.testing.assert_array_equal(a, b)
+    # With a single valid corner the value is that corner's.
+    v1 = np.zeros((6, 6, 6), bool)
+    v1[2, 3, 4] = True
+    out = interpolate_field(u, v1, (0, 0, 0), (1, 1, 1), [[2.3, 2.6, 3.9], [0.5, 0.5, 0.5]])
+    np.testing.assert_allclose(out[0], u[:, 2, 3, 4], rtol=1e-6)
+    assert np.all(np.isnan(out[1]))  # no valid corner near
+
+
+def test_outside_grid_is_nan():
+    u = np.ones((3, 3, 3, 3), np.float32)
+    out = interpolate_field(u, np.ones((3, 3, 3), bool), (0, 0, 0), (1, 1, 1),
+                            [[2.0, 2.0, 2.0], [2.01, 1.0, 1.0], [-0.01, 1.0, 1.0]])
+    assert np.all(out[0] == 1.0) and np.all(np.isnan(out[1:]))
+
+
+def test_profile_recovers_analytic_field():
+    f = contracting_field()
+    prof = radial_profile(f, CENTRE, length_um=70.0)
+    t = prof.table
+    assert list(t.columns) == ["cell", "r_um", "u_um", "u_sd", "n_samples"]
+    assert len(prof.paths.directions) == 3
+    np.testing.assert_allclose(np.linalg.norm(prof.paths.directions, axis=1), 1.0)
+    far = t[t.r_um >= 20.0]
+    # Trilinear interpolation errs by at most (h^2 / 8) |d2u/ds2| per axis; for the
+    # components u_i = -U0 A^N x_i r^-(N+1) the second derivatives are bounded by
+    # (N + 1)(N + 2) U0 A^N r^-(N+2), so the relative error is below
+    # 3 (h^2 / 8) (N + 1)(N + 2) / r^2 (three axes).
+    bound = 3 * H ** 2 / 8 * (N + 1) * (N + 2) / far.r_um ** 2
+    rel = np.abs(far.u_um / truth(far.r_um) - 1)
+    assert np.all(rel <= bound), (rel / bound).max()
+    slope = np.polyfit(np.log(far.r_um), np.log(far.u_um), 1)[0]
+    assert slope == pytest.approx(-N, abs=0.01)  # the per-point bound above, integrated
+
+
+def test_step_and_radii():
+    f = contracting_field()
+    paths = make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=60, step_um=2.5,
+                       r_min_um=10)
+    np.testing.assert_allclose(paths.r_um, 10 + 2.5 * np.arange(21))
+    # Default step: the grid spacing; default start: one step, or the body's radius.
+    assert make_paths(f, CENTRE, directions=[[0, 1, 0]], length_um=40).r_um[0] == H
+    body = CellBody(centre_um=CENTRE, radius_um=12.0, mask=None, method="mask")
+    assert make_paths(f, body, directions=[[0, 1, 0]], length_um=40).r_um[0] == 12.0
+
+
+def test_averaging_lowers_scatter():
+    sd = 0.03
+    fields = [contracting_field(noise=sd, seed=s) for s in range(4)]
+    prof = radial_profile(fields, CENTRE, n_paths=3, length_um=70.0, r_min_um=20.0)
+    true = truth(prof.paths.r_um)
+    single = prof.samples[0, 0] - true
+    averaged = prof.table.u_um.to_numpy() - true
+    rms_single = np.sqrt(np.mean(single ** 2))
+    rms_avg = np.sqrt(np.mean(averaged ** 2))
+    # 12 samples per radius whose noise is independent across fields and nearly so across
+    # paths: the RMS should drop by ~sqrt(12) = 3.5; demand at least 2 to allow for the
+    # spread of an RMS over ~13 radii.
+    assert rms_avg < rms_single / 2, (rms_single, rms_avg)
+    assert (prof.table.n_samples == 12).all()
+    # u_sd is the sample scatter. Trilinear interpolation of white noise at a random
+    # position has variance sd^2 * E[t^2 + (1 - t)^2]^3 = sd^2 (2/3)^3 (t uniform per axis).
+    assert np.median(prof.table.u_sd) == pytest.approx(sd * (2 / 3) ** 1.5, rel=0.25)
+
+
+def test_times_select_and_validate():
+    fields = [contracting_field(u0=k) for k in (1.0, 2.0, 3.0)]
+    prof = radial_profile(fields, CENTRE, directions=[[0, 0, 1]], length_um=60,
+                          times=[2], r_min_um=40)
+    np.testing.assert_allclose(prof.table.u_um, truth(prof.table.r_um, u0=3.0), rtol=2e-3)
+    both = radial_profile(fields, CENTRE, directions=[[0, 0, 1]], length_um=60,
+                          times=[0, 2], r_min_um=40)
+    np.testing.assert_allclose(both.table.u_um, truth(both.table.r_um, u0=2.0), rtol=2e-3)
+    with pytest.raises(InputError, match="out of range"):
+        radial_profile(fields, CENTRE, times=[3])
+    with pytest.raises(InputError, match="out of range"):
+        radial_profile(fields, CENTRE, times=[-1])
+    with pytest.raises(InputError, match="repeat"):
+        radial_profile(fields, CENTRE, times=[1, 1])
+
+
+def test_paths_leaving_grid_error_or_truncate():
+    f = contracting_field()  # x spans 0..200 µm, centre at x = 100
+    with pytest.raises(InputError, match=r"leaves the displacement grid at r = 100\.0"):
+        make_paths(f, CENTRE, directions=[[0, 0, 1]], length_um=120)
+    p = make_paths(f, CENTRE, directions=[[0, 0, 1], [0, 1, 0]], length_um=120,
+                   truncate=True)
+    np.testing.assert_allclose(p.lengths_um, [100.0, 100.0])
+    prof = radial_profile(f, CENTRE, paths=p)
+    assert prof.table.r_um.max() == pytest.approx(100.0)
+    assert np.all(np.isnan(prof.samples[0, 0, p.r_um > 100.0]))
+
+
+def test_centre_outside_grid():
+    f = contracting_field()
+    with pytest.raises(InputError, match="outside the displacement grid"):
+        make_paths(f, (80.0, 100.0, 201.0), directions=[[1, 0, 0]], length_um=10)
+
+
+def test_bad_directions_and_lengths():
+    f = contracting_field()
+    with pytest.raises(InputError, match="zero vector"):
+        make_paths(f, CENTRE, directions=[[0, 0, 0]])
+    with pytest.raises(InputError, match="triples"):
+        make_paths(f, CENTRE, directions=[[1, 0]])
+    with pytest.raises(InputError, match="length"):
+        make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=-5)
+    with pytest.raises(InputError, match="step"):
+        make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=20, step_um=0)
+
+
+def test_auto_directions_avoid_bad_matrix():
+    f = contracting_field()
+    # Only the half-space y < centre is valid, and z > centre correlates poorly there.
+    z, y, _ = np.meshgrid(*f.grid, indexing="ij")
+    f.valid &= y < CENTRE[1]
+    f.quality = np.where(z > CENTRE[0], 0.3, 0.95).astype(np.float32)
+    d = choose_directions(f, CENTRE, n_paths=3, length_um=60)
+    assert np.all(d[:, 1] < -0.2), d      # all point into the valid half
+    assert np.all(d[:, 0] < 0.2), d       # and away from the poor-quality half
+    cos = d @ d.T
+    assert np.all(cos[np.triu_indices(3, 1)] <= np.cos(np.deg2rad(60)) + 1e-9)
+
+
+def test_auto_directions_avoid_cell_mask():
+    f = contracting_field()
+    vs = (1.0, 1.0, 1.0)
+    mask = np.zeros((161, 201, 201), bool)
+    # A long protrusion of the cell along +x: paths through it would sample the cell.
+    mask[70:91, 90:111, 100:180] = True
+    body = CellBody(centre_um=CENTRE, radius_um=A, mask=mask, method="mask")
+    d = choose_directions(f, CENTRE, n_paths=3, length_um=60, body=body, voxel_size=vs)
+    assert np.all(d[:, 2] < 0.9), d
+
+
+def test_auto_directions_need_room():
+    f = contracting_field()
+    with pytest.raises(InputError, match="fit a 170 µm path"):
+        choose_directions(f, CENTRE, length_um=170)
+
+
+def test_fibonacci_directions_cover_sphere():
+    d = fibonacci_directions(500)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0)
+    # Uniform on the sphere: mean vector ~0, and <d_i^2> = 1/3 per axis.
+    np.testing.assert_allclose(d.mean(axis=0), 0.0, atol=0.01)
+    np.testing.assert_allclose((d ** 2).mean(axis=0), 1 / 3, atol=0.01)
+
+
+def test_sample_paths_uses_vector_magnitude():
+    f = contracting_field()
+    p = make_paths(f, CENTRE, directions=[[0, 0.6, 0.8]], length_um=40, r_min_um=40)
+    # At r = 40 along (0, 0.6, 0.8) the point (80, 124, 132) is a grid point: exact value.
+    assert sample_paths(f, p)[0, 0] == pytest.approx(truth(40.0), rel=1e-6)
+
+
+def test_noise_estimates():
+    sd = 0.02
+    noisy = contracting_field(noise=sd, seed=5)
+    z, y, x = np.meshgrid(*noisy.grid, indexing="ij")
+    near = (z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 < 30.0 ** 2
+    # White noise on a smooth field: the second differences see sd; ~1e5 values give a MAD
+    # estimate good to ~1%, the field's curvature adds a little on top of it far out.
+    est = estimate_noise(noisy, exclude=near)
+    assert est == pytest.approx(sd, rel=0.05)
+    # A repeat scan: pure noise about a rigid drift.
+    rng = np.random.default_rng(9)
+    g = _grid((10, 12, 12))
+    u = rng.normal(0.0, sd, (3, 10, 12, 12)) + np.array([0.5, -0.2, 0.1])[:, None, None, None]
+    rep = DisplacementField(grid=g, u=u, quality=np.ones((10, 12, 12)),
+                            valid=np.ones((10, 12, 12), bool))
+    assert estimate_noise(rep, method="repeat") == pytest.approx(sd, rel=0.05)
+    with pytest.raises(InputError, match="method"):
+        estimate_noise(rep, method="guess")
+
+
+def test_profile_noise():
+    prof = radial_profile([contracting_field()] * 4, CENTRE, length_um=40)
+    assert profile_noise(0.06, prof.table) == pytest.approx(0.06 / np.sqrt(12))
