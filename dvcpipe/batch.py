@@ -144,7 +144,7 @@ def _run_dask(todo: Sequence[Task], scheduler: str, finish) -> None:
         raise RuntimeError(
             "--scheduler needs dask.distributed: pip install 'dvcpipe[distributed]'"
         ) from exc
-    with Client(scheduler, set_as_default=False) as client:
+    with Client(scheduler) as client:
         futures = {
             client.submit(t.fn, *t.args, key=f"dvcpipe-{t.key}", pure=False, **t.kwargs): t.key
             for t in todo
