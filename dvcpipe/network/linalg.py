@@ -1,0 +1,257 @@
+"""Sparse symmetric linear solves for the network solver, with runtime backend selection.
+
+The Newton tangent of a truss network is symmetric; it is positive definite at stable states
+and may be indefinite where compressed elements contribute negative geometric stiffness.
+Backends (installed ones only):
+
+``"pardiso"``
+    Intel MKL PARDISO through `pypardiso` (extra ``fast``), sparse Cholesky (matrix type 2)
+    on the upper triangle; the symbolic analysis is done once per sparsity pattern.
+``"cholmod"``
+    CHOLMOD supernodal Cholesky through `scikit-sparse` (extra ``cholmod``); symbolic
+    analysis once per pattern.
+``"superlu"``
+    scipy's SuperLU with a symmetric minimum-degree ordering and diagonal pivoting
+    (``SymmetricMode``), retried with the default column ordering and partial pivoting if
+    that meets a zero pivot. Always available: the fallback.
+``"amg"``
+    Conjugate gradients preconditioned by pyamg smoothed aggregation, relative residual
+    ``1e-10``. Only for well-conditioned positive-definite systems (it is slow where weak
+    elements make the matrix nearly singular); never chosen by ``"auto"``.
+
+The Cholesky-type backends (pardiso, cholmod, amg) raise `NotPositiveDefiniteError` when
+the matrix is not positive definite, so the caller can switch to a descent-safe tangent or to
+SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — the order the
+benchmark ``benchmarks/network_solver.py`` measured as fastest on 2D lattices.
+
+Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSolver`,
+`LinearSolverError`, `NotPositiveDefiniteError`.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from numpy.typing import NDArray
+
+from dvcpipe.errors import InputError
+
+__all__ = [
+    "LinearSolverError",
+    "NotPositiveDefiniteError",
+    "SparseSolver",
+    "available_solvers",
+    "make_solver",
+    "resolve_solver",
+]
+
+_AUTO_ORDER = ("pardiso", "cholmod", "superlu")
+_ALL = ("pardiso", "cholmod", "superlu", "amg")
+_MODULE = {"pardiso": "pypardiso", "cholmod": "sksparse", "superlu": "scipy", "amg": "pyamg"}
+
+
+class LinearSolverError(RuntimeError):
+    """The linear system could not be solved (singular matrix or backend failure)."""
+
+
+class NotPositiveDefiniteError(LinearSolverError):
+    """A Cholesky-type backend found the matrix not positive definite."""
+
+
+class SparseSolver(Protocol):
+    """A backend bound to one sparsity pattern: ``solve(K, b)`` for a full symmetric CSR K."""
+
+    name: str
+    requires_spd: bool
+
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+
+def _installed(name: str) -> bool:
+    module = _MODULE[name]
+    if importlib.util.find_spec(module) is None:
+        return False
+    if name == "cholmod":
+        return importlib.util.find_spec("sksparse.cholmod") is not None
+    return True
+
+
+def available_solvers() -> tuple[str, ...]:
+    """Names of the installed backends, in order of preference (``"amg"`` last).
+
+    Returns
+    -------
+    tuple of str
+        Subset of ``("pardiso", "cholmod", "superlu", "amg")``.
+    """
+    return tuple(name for name in _ALL if _installed(name))
+
+
+def resolve_solver(name: str) -> str:
+    """Map ``"auto"`` to the best installed backend and check an explicit name.
+
+    Raises
+    ------
+    InputError
+        If the name is unknown or the backend's package is not installed.
+    """
+    if name == "auto":
+        return next(n for n in _AUTO_ORDER if _installed(n))
+    if name not in _ALL:
+        raise InputError(f"linear_solver must be 'auto' or one of {_ALL}, got {name!r}")
+    if not _installed(name):
+        raise InputError(
+            f"linear_solver {name!r} needs the package {_MODULE[name]!r}, which is not installed"
+        )
+    return name
+
+
+class _SuperLU:
+    name = "superlu"
+    requires_spd = False
+
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        A = sp.csc_matrix(K)
+        try:
+            # For a symmetric matrix a symmetric ordering with diagonal pivots fills in far
+            # less than COLAMD with partial pivoting (about 3x faster on 2D lattices).
+            lu = spla.splu(
+                A,
+                permc_spec="MMD_AT_PLUS_A",
+                diag_pivot_thresh=0.0,
+                options={"SymmetricMode": True},
+            )
+        except RuntimeError:
+            try:
+                lu = spla.splu(A)
+            except RuntimeError as exc:
+                raise LinearSolverError(f"SuperLU: {exc}") from exc
+        x = lu.solve(b)
+        if not np.all(np.isfinite(x)):
+            raise LinearSolverError("SuperLU returned non-finite values (singular matrix)")
+        return x
+
+
+class _Cholmod:
+    name = "cholmod"
+    requires_spd = True
+
+    def __init__(self) -> None:
+        from sksparse import cholmod
+
+        self._cholmod = cholmod
+        self._factor = None
+
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        A = sp.csc_matrix(K)
+        try:
+            if self._factor is None:
+                self._factor = self._cholmod.analyze(A, mode="supernodal")
+            self._factor.cholesky_inplace(A)
+        except self._cholmod.CholmodNotPositiveDefiniteError as exc:
+            raise NotPositiveDefiniteError(f"CHOLMOD: {exc}") from exc
+        except self._cholmod.CholmodError as exc:
+            raise LinearSolverError(f"CHOLMOD: {exc}") from exc
+        x = self._factor(b)
+        if not np.all(np.isfinite(x)):
+            raise LinearSolverError("CHOLMOD returned non-finite values")
+        return x
+
+
+class _Pardiso:
+    name = "pardiso"
+    requires_spd = True
+
+    def __init__(self) -> None:
+        from pypardiso.pardiso_wrapper import PyPardisoError, PyPardisoSolver
+
+        self._error = PyPardisoError
+        self._solver = PyPardisoSolver(mtype=2)
+        self._analysed = False
+
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        A = sp.triu(K, format="csr")
+        A.sort_indices()
+        rhs = np.asfortranarray(b, dtype=np.float64)
+        solver = self._solver
+        try:
+            # Phase 11 (ordering, symbolic factorisation) depends on the pattern only: once.
+            if not self._analysed:
+                solver.set_phase(11)
+                solver._call_pardiso(A, rhs)
+                self._analysed = True
+            solver.set_phase(22)
+            solver._call_pardiso(A, rhs)
+            solver.set_phase(33)
+            x = solver._call_pardiso(A, rhs)
+        except self._error as exc:
+            # MKL error -4: zero or negative pivot in the Cholesky factorisation.
+            if "-4" in str(exc):
+                raise NotPositiveDefiniteError(f"PARDISO: {exc}") from exc
+            raise LinearSolverError(f"PARDISO: {exc}") from exc
+        x = np.ascontiguousarray(x).reshape(b.shape)
+        if not np.all(np.isfinite(x)):
+            raise LinearSolverError("PARDISO returned non-finite values")
+        return x
+
+    def __del__(self) -> None:
+        try:
+            self._solver.free_memory(everything=True)
+        except Exception:  # interpreter shutdown may have unloaded MKL already
+            pass
+
+
+class _AMG:
+    name = "amg"
+    requires_spd = True
+    rtol = 1e-10
+    max_iterations = 2000
+
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        import pyamg
+
+        A = sp.csr_matrix(K)
+        if np.any(A.diagonal() <= 0.0):
+            raise NotPositiveDefiniteError("AMG-CG: non-positive diagonal entry")
+        ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric")
+        residuals: list[float] = []
+        x = ml.solve(
+            b, tol=self.rtol, accel="cg", maxiter=self.max_iterations, residuals=residuals
+        )
+        bnorm = float(np.linalg.norm(b))
+        if not np.all(np.isfinite(x)):
+            raise NotPositiveDefiniteError("AMG-CG diverged (matrix not positive definite?)")
+        rel = float(np.linalg.norm(b - A @ x)) / bnorm if bnorm > 0 else 0.0
+        if rel > 1e3 * self.rtol:
+            raise NotPositiveDefiniteError(
+                f"AMG-CG stopped at relative residual {rel:.1e} after {len(residuals)} iterations"
+            )
+        return x
+
+
+def make_solver(name: str) -> SparseSolver:
+    """A fresh backend instance (it caches the symbolic analysis of the first matrix's pattern).
+
+    Parameters
+    ----------
+    name : str
+        ``"auto"`` or a backend name (see module docstring).
+
+    Returns
+    -------
+    SparseSolver
+        Object with ``name``, ``requires_spd`` and ``solve(K, b)``; use one instance per
+        sparsity pattern.
+    """
+    resolved = resolve_solver(name)
+    if resolved == "pardiso":
+        return _Pardiso()
+    if resolved == "cholmod":
+        return _Cholmod()
+    if resolved == "amg":
+        return _AMG()
+    return _SuperLU()

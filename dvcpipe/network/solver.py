@@ -1,0 +1,692 @@
+"""Geometrically exact quasi-static solver for pin-jointed networks of axial (truss) elements.
+
+Public surface: `solve` and its result `NetworkSolution`.
+
+Model
+-----
+Element m joins nodes i and j. With reference positions X and current positions x = X + u,
+L = |X_j - X_i|, l = |x_j - x_i|, the log strain is ε = ln(l/L) and the axial force
+N = k σ̂(ε) (k: axial rigidity E·A in force units; σ̂: a `~dvcpipe.network.laws.Law`). The
+element pulls node j with -N e and node i with +N e, e = (x_j - x_i)/l; the internal force
+vector f(u) collects N e on j and -N e on i (external loads are zero: the network is driven by
+prescribed displacements), and equilibrium is f = 0 at every free degree of freedom. f is the
+gradient of the stored energy Σ_m ∫_L^l N dl, and its Jacobian, the tangent, is assembled from
+per-element d×d blocks
+
+    K_e = (dN/dl) e eᵀ + (N/l) (I - e eᵀ),   dN/dl = k σ̂'(ε) / l,
+
+(material + geometric stiffness) placed as [[K_e, -K_e], [-K_e, K_e]] on (i, j).
+With ``geometric=False`` the kinematics are linearised instead (small strain and rotation):
+ε = e₀·(u_j - u_i)/L with the reference direction e₀, N = k σ̂(ε), K_e = k σ̂'(ε)/L e₀e₀ᵀ.
+
+Algorithm
+---------
+Load stepping: the prescribed displacements are applied as λ·ū with λ going 0 → 1 in
+``load_steps`` equal steps to start with; a step whose Newton iteration fails is halved (at
+most ``max_step_cuts`` times in a row), and the step doubles again after a step that
+converged in few iterations. Each step begins with a tangent predictor (the free DOFs follow
+the prescribed increment through the tangent at the last equilibrium), then Newton
+corrections, each followed by a line search on the stored energy along the Newton direction:
+the directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by
+safeguarded regula falsi (Illinois), with halving of α while the trial state is outside the
+law's domain (an inverted element, a worm-like chain past its contour length). The energy
+line search is what makes the kink of the bilinear law at ε = 0 harmless: where Newton would
+cycle between the two tangents of an element near zero strain, the step is shortened to the
+energy minimum along the line instead of overshooting, and the law is solved exactly (no
+smoothing).
+
+The tangent is positive definite at stable states but may be indefinite where compressed
+elements' geometric stiffness N/l < 0 outweighs the rest. Then (a Cholesky-type backend
+reports it, or the Newton direction is not a descent direction of the energy) that
+iteration uses the tangent with the geometric term of compressed elements dropped,
+(N⁺/l)(I - e eᵀ), which is positive semi-definite element by element, so the direction
+descends and the line search converges; iterations at positive-definite states stay exact
+Newton.
+
+Convergence: ``‖f_free‖∞ ≤ tol · ‖f_prescribed‖∞ + atol`` — the largest out-of-balance force
+component at a free DOF against the largest reaction component. ``atol`` defaults to the
+round-off level of the force sums, ``16·ε_mach·k_max·max|x|/L_min`` (so that unloaded and
+rigidly moved networks, whose reactions are round-off themselves, converge). A solve that
+does not converge is returned with ``converged=False`` and a `RuntimeWarning`, or raises
+`RuntimeError` when ``strict=True``.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse.csgraph import connected_components
+
+from dvcpipe.errors import InputError
+from dvcpipe.network.laws import Law
+from dvcpipe.network.linalg import (
+    LinearSolverError,
+    NotPositiveDefiniteError,
+    SparseSolver,
+    make_solver,
+)
+
+__all__ = ["NetworkSolution", "solve"]
+
+_LINE_SEARCH_ETA = 0.5
+_LINE_SEARCH_MAX = 12
+_MIN_STRETCH = 1e-6
+
+
+@dataclass(frozen=True)
+class NetworkSolution:
+    """Equilibrium state of a network under prescribed displacements.
+
+    Attributes
+    ----------
+    u : ndarray, shape (N, d)
+        Nodal displacements (current minus reference position), same units as ``nodes``.
+    strain : ndarray, shape (M,)
+        Element log strains ε = ln(l/L) (linearised strain if ``geometric=False``).
+    force : ndarray, shape (M,)
+        Element axial forces N = k σ̂(ε), positive in tension, units of ``stiffness``.
+    converged : bool
+        True if the full load was reached and the convergence test passed.
+    iterations : int
+        Newton iterations (tangent solves, predictors included) over all load steps,
+        failed attempts included.
+    residual : float
+        Final ‖f_free‖∞ / ‖f_prescribed‖∞ (relative out-of-balance force; ``inf`` when the
+        reactions vanish but the residual does not).
+    info : dict
+        ``load_steps`` (accepted), ``step_cuts``, ``load_factor`` (λ reached),
+        ``linear_solver``, ``fallbacks`` (iterations that used the descent-safe tangent or
+        SuperLU), ``residual_abs``, ``reference_force``, ``atol``, ``tol``, ``n_dof``,
+        ``n_free``, ``history`` (absolute residual after each iteration), ``timings``
+        (seconds: ``assembly``, ``linear``, ``total``), ``message``.
+    reaction : ndarray, shape (N, d)
+        Force the supports exert on the network at prescribed components (the internal force
+        there); zero at free components.
+    """
+
+    u: NDArray[np.float64]
+    strain: NDArray[np.float64]
+    force: NDArray[np.float64]
+    converged: bool
+    iterations: int
+    residual: float
+    info: dict[str, Any] = field(default_factory=dict)
+    reaction: NDArray[np.float64] | None = None
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def _as_nodes(nodes: ArrayLike) -> NDArray[np.float64]:
+    X = np.asarray(nodes, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] not in (1, 2, 3) or X.shape[0] < 2:
+        raise InputError(f"nodes must have shape (N, d) with N >= 2 and d in 1..3, got {X.shape}")
+    if not np.all(np.isfinite(X)):
+        raise InputError("nodes contain non-finite coordinates")
+    return X
+
+
+def _as_elements(elements: ArrayLike, n_nodes: int) -> NDArray[np.int64]:
+    E = np.asarray(elements)
+    if E.ndim != 2 or E.shape[1] != 2 or E.shape[0] < 1:
+        raise InputError(f"elements must have shape (M, 2) with M >= 1, got {E.shape}")
+    if not np.issubdtype(E.dtype, np.integer):
+        if not (np.issubdtype(E.dtype, np.floating) and np.all(E == np.round(E))):
+            raise InputError(f"elements must hold integer node indices, got dtype {E.dtype}")
+    E = E.astype(np.int64)
+    bad = np.flatnonzero((E < 0).any(axis=1) | (E >= n_nodes).any(axis=1))
+    if bad.size:
+        m = int(bad[0])
+        raise InputError(
+            f"{bad.size} element(s) reference missing nodes (valid 0..{n_nodes - 1}); "
+            f"first: element {m} = {E[m].tolist()}"
+        )
+    return E
+
+
+def _as_stiffness(stiffness: ArrayLike, n_elements: int) -> NDArray[np.float64]:
+    k = np.asarray(stiffness, dtype=np.float64)
+    if k.ndim == 0:
+        k = np.full(n_elements, float(k))
+    if k.shape != (n_elements,):
+        raise InputError(f"stiffness must be a scalar or shape ({n_elements},), got {k.shape}")
+    if not np.all(np.isfinite(k)) or np.any(k <= 0.0):
+        m = int(np.flatnonzero(~(np.isfinite(k) & (k > 0.0)))[0])
+        raise InputError(f"stiffness must be positive and finite; element {m} has {k[m]!r}")
+    return k
+
+
+def _as_prescribed(prescribed: ArrayLike, shape: tuple[int, int]) -> NDArray[np.float64]:
+    P = np.asarray(prescribed, dtype=np.float64)
+    if P.shape != shape:
+        raise InputError(f"prescribed must have shape {shape} (NaN = free), got {P.shape}")
+    if np.any(np.isinf(P)):
+        raise InputError("prescribed contains infinite displacements (use NaN for free)")
+    if np.all(np.isnan(P)):
+        raise InputError(
+            "no prescribed displacement: the network would be free to move as a rigid body"
+        )
+    return P
+
+
+def _check_law(law: Any) -> Law:
+    if not (callable(getattr(law, "stress", None)) and callable(getattr(law, "tangent", None))):
+        raise InputError(f"law must provide stress(eps) and tangent(eps), got {law!r}")
+    return law
+
+
+def _check_supported(E: NDArray[np.int64], fixed: NDArray[np.bool_], n_nodes: int) -> None:
+    """Every connected part of the network needs at least one prescribed component."""
+    graph = sp.coo_matrix(
+        (np.ones(E.shape[0]), (E[:, 0], E[:, 1])), shape=(n_nodes, n_nodes)
+    ).tocsr()
+    n_parts, labels = connected_components(graph, directed=False)
+    supported = np.zeros(n_parts, dtype=bool)
+    supported[labels[fixed.any(axis=1)]] = True
+    if not supported.all():
+        loose = np.flatnonzero(~supported[labels])
+        raise InputError(
+            f"{loose.size} node(s) in {int((~supported).sum())} part(s) of the network have no "
+            f"element path to a prescribed node (a rigid body or unconnected node); "
+            f"first: node {int(loose[0])}"
+        )
+
+
+# --------------------------------------------------------------------------- the problem
+
+
+class _Truss:
+    """Geometry, free/prescribed bookkeeping and the fixed tangent sparsity pattern."""
+
+    def __init__(
+        self,
+        X: NDArray[np.float64],
+        E: NDArray[np.int64],
+        k: NDArray[np.float64],
+        law: Law,
+        free: NDArray[np.bool_],
+        geometric: bool,
+    ) -> None:
+        self.X, self.E, self.k, self.law, self.geometric = X, E, k, law, geometric
+        n, d = X.shape
+        self.n, self.d = n, d
+        self.i, self.j = E[:, 0], E[:, 1]
+        dX = X[self.j] - X[self.i]
+        self.L = np.sqrt(np.einsum("md,md->m", dX, dX))
+        zero = np.flatnonzero(self.L <= 1e-12 * max(float(np.abs(X).max()), 1.0))
+        if zero.size:
+            m = int(zero[0])
+            raise InputError(
+                f"{zero.size} element(s) have zero length; first: element {m} joins nodes "
+                f"{int(self.i[m])} and {int(self.j[m])}"
+            )
+        self.e0 = dX / self.L[:, None]
+        self.free = free.reshape(-1)
+        self.free_dofs = np.flatnonzero(self.free)
+        self.fixed_dofs = np.flatnonzero(~self.free)
+        self._build_pattern()
+
+    def _build_pattern(self) -> None:
+        d = self.d
+        n_free = self.free_dofs.size
+        index = np.full(self.n * d, -1, dtype=np.int64)
+        index[self.free_dofs] = np.arange(n_free)
+        # DOFs of the element in the order (i_0..i_{d-1}, j_0..j_{d-1})
+        dofs = np.concatenate(
+            [self.i[:, None] * d + np.arange(d), self.j[:, None] * d + np.arange(d)], axis=1
+        )
+        local = index[dofs]  # (M, 2d), -1 where prescribed
+        rows = np.repeat(local[:, :, None], 2 * d, axis=2)
+        cols = np.repeat(local[:, None, :], 2 * d, axis=1)
+        keep = ((rows >= 0) & (cols >= 0)).reshape(-1)
+        self._keep = np.flatnonzero(keep)
+        key = rows.reshape(-1)[self._keep] * n_free + cols.reshape(-1)[self._keep]
+        unique, self._position = np.unique(key, return_inverse=True)
+        self._indices = (unique % n_free).astype(np.int32)
+        counts = np.bincount(unique // n_free, minlength=n_free)
+        self._indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+        self._nnz = unique.size
+        self.n_free = n_free
+
+    # ------------------------------------------------------------------ kinematics
+
+    def state(self, u: NDArray[np.float64]) -> dict[str, NDArray[np.float64]] | None:
+        """Element strains, forces and directions at displacement u (flat, N·d).
+
+        Returns None if the state is outside the law's domain (non-finite force) or an
+        element has collapsed.
+        """
+        U = u.reshape(self.n, self.d)
+        du = U[self.j] - U[self.i]
+        if self.geometric:
+            dx = self.X[self.j] - self.X[self.i] + du
+            length = np.sqrt(np.einsum("md,md->m", dx, dx))
+            stretch = length / self.L
+            if not np.all(stretch > _MIN_STRETCH):
+                return None
+            eps = np.log(stretch)
+            e = dx / length[:, None]
+        else:
+            eps = np.einsum("md,md->m", self.e0, du) / self.L
+            length = self.L
+            e = self.e0
+        with np.errstate(invalid="ignore", over="ignore"):
+            N = self.k * self.law.stress(eps)
+        if not np.all(np.isfinite(N)):
+            return None
+        return {"eps": eps, "N": N, "e": e, "l": length}
+
+    def internal_force(self, st: dict[str, NDArray[np.float64]]) -> NDArray[np.float64]:
+        """Global internal force vector (flat, N·d)."""
+        return self._scatter(st["N"][:, None] * st["e"])
+
+    def _scatter(self, fe: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Flat nodal vector with +fe on each element's node j and -fe on its node i."""
+        out = np.zeros((self.n, self.d))
+        for c in range(self.d):
+            col = fe[:, c]
+            out[:, c] = np.bincount(self.j, col, self.n) - np.bincount(self.i, col, self.n)
+        return out.reshape(-1)
+
+    def _blocks(
+        self, st: dict[str, NDArray[np.float64]], clip_geometric: bool
+    ) -> NDArray[np.float64]:
+        """Per-element d×d tangent blocks K_e, shape (M, d, d)."""
+        e = st["e"]
+        with np.errstate(invalid="ignore", over="ignore"):
+            a = self.k * self.law.tangent(st["eps"]) / st["l"]
+        eet = e[:, :, None] * e[:, None, :]
+        if not self.geometric:
+            return a[:, None, None] * eet
+        b = st["N"] / st["l"]
+        if clip_geometric:
+            b = np.maximum(b, 0.0)
+        eye = np.eye(self.d)
+        return (a - b)[:, None, None] * eet + b[:, None, None] * eye
+
+    def tangent(self, st: dict[str, NDArray[np.float64]], clip_geometric: bool) -> sp.csr_matrix:
+        """Free-free block of the tangent, CSR on the precomputed pattern."""
+        Ke = self._blocks(st, clip_geometric)
+        full = np.block([[Ke, -Ke], [-Ke, Ke]])  # (M, 2d, 2d)
+        data = np.bincount(self._position, full.reshape(-1)[self._keep], self._nnz)
+        return sp.csr_matrix(
+            (data, self._indices, self._indptr), shape=(self.n_free, self.n_free)
+        )
+
+    def tangent_apply(
+        self, st: dict[str, NDArray[np.float64]], v: NDArray[np.float64]
+    ) -> NDArray[np.float64]:
+        """Full tangent times a full displacement vector v (flat), without assembling."""
+        V = v.reshape(self.n, self.d)
+        dv = V[self.j] - V[self.i]
+        return self._scatter(np.einsum("mab,mb->ma", self._blocks(st, clip_geometric=False), dv))
+
+
+# --------------------------------------------------------------------------- Newton
+
+
+@dataclass
+class _Counters:
+    iterations: int = 0
+    fallbacks: int = 0
+    assembly: float = 0.0
+    linear: float = 0.0
+    history: list[float] = field(default_factory=list)
+
+
+class _Newton:
+    def __init__(
+        self,
+        truss: _Truss,
+        solver: SparseSolver,
+        tol: float,
+        atol: float,
+        max_iterations: int,
+    ) -> None:
+        self.truss, self.solver = truss, solver
+        self.tol, self.atol, self.max_iterations = tol, atol, max_iterations
+        self.count = _Counters()
+        self._fallback_solver: SparseSolver | None = None
+
+    def norms(self, f: NDArray[np.float64]) -> tuple[float, float]:
+        t = self.truss
+        res = float(np.abs(f[t.free_dofs]).max()) if t.free_dofs.size else 0.0
+        ref = float(np.abs(f[t.fixed_dofs]).max())
+        return res, ref
+
+    def is_converged(self, f: NDArray[np.float64]) -> bool:
+        res, ref = self.norms(f)
+        return res <= self.tol * ref + self.atol
+
+    def direction(
+        self, st: dict[str, NDArray[np.float64]], rhs: NDArray[np.float64], descent: bool
+    ) -> NDArray[np.float64]:
+        """Solve K_ff du = rhs; with ``descent`` require du·rhs > 0 (the energy decreases)."""
+        t = self.truss
+        for clip in (False, True):
+            t0 = time.perf_counter()
+            K = t.tangent(st, clip_geometric=clip)
+            t1 = time.perf_counter()
+            self.count.assembly += t1 - t0
+            try:
+                du = self._linear(K, rhs)
+            except NotPositiveDefiniteError:
+                self.count.fallbacks += 1
+                continue
+            finally:
+                self.count.linear += time.perf_counter() - t1
+            if clip or not descent or not t.geometric or float(du @ rhs) > 0.0:
+                return du
+            self.count.fallbacks += 1
+        # The clipped tangent is positive semi-definite; if a Cholesky backend still rejects
+        # it (round-off on a nearly floppy network), LU solves it.
+        K = t.tangent(st, clip_geometric=True)
+        return self._linear(K, rhs, force_lu=True)
+
+    def _linear(
+        self, K: sp.csr_matrix, rhs: NDArray[np.float64], force_lu: bool = False
+    ) -> NDArray[np.float64]:
+        if force_lu and self.solver.requires_spd:
+            if self._fallback_solver is None:
+                self._fallback_solver = make_solver("superlu")
+            return self._fallback_solver.solve(K, rhs)
+        return self.solver.solve(K, rhs)
+
+    def line_search(
+        self,
+        u: NDArray[np.float64],
+        du_full: NDArray[np.float64],
+        g0: float,
+    ) -> tuple[NDArray[np.float64], dict[str, NDArray[np.float64]], NDArray[np.float64]] | None:
+        """Energy line search along du_full from u; g0 = f(u)·du_full < 0."""
+        t = self.truss
+
+        def trial(alpha: float):
+            v = u + alpha * du_full
+            st = t.state(v)
+            if st is None:
+                return None
+            f = t.internal_force(st)
+            return v, st, f, float(f @ du_full)
+
+        alpha = 1.0
+        hit = trial(alpha)
+        halvings = 0
+        while hit is None:
+            halvings += 1
+            if halvings > 30:
+                return None
+            alpha *= 0.5
+            hit = trial(alpha)
+        v, st, f, g = hit
+        if g <= 0.0 or abs(g) <= _LINE_SEARCH_ETA * abs(g0) or self.is_converged(f):
+            return v, st, f
+        # Minimum of the energy is bracketed by (0, g0 < 0) and (alpha, g > 0): Illinois.
+        lo, g_lo, hi, g_hi = 0.0, g0, alpha, g
+        side = 0
+        best = (v, st, f)
+        for _ in range(_LINE_SEARCH_MAX):
+            a = hi - g_hi * (hi - lo) / (g_hi - g_lo)
+            hit = trial(a)
+            if hit is None:
+                return best
+            v, st, f, g = hit
+            best = (v, st, f)
+            if abs(g) <= _LINE_SEARCH_ETA * abs(g0):
+                break
+            if g > 0.0:
+                hi, g_hi = a, g
+                if side == 1:
+                    g_lo *= 0.5
+                side = 1
+            else:
+                lo, g_lo = a, g
+                if side == -1:
+                    g_hi *= 0.5
+                side = -1
+        return best
+
+    def step(
+        self, u: NDArray[np.float64], dp: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], dict, NDArray[np.float64], bool]:
+        """One load step: prescribed increment dp (full vector, zero at free DOFs)."""
+        t = self.truss
+        st = t.state(u)
+        assert st is not None
+        f = t.internal_force(st)
+        # Predictor: free DOFs follow the prescribed increment through the current tangent.
+        rhs = -(f + t.tangent_apply(st, dp))[t.free_dofs]
+        self.count.iterations += 1
+        try:
+            duf = self.direction(st, rhs, descent=False)
+        except LinearSolverError:
+            return u, st, f, False
+        trial_u = u + dp
+        trial_u[t.free_dofs] += duf
+        alpha = 1.0
+        st_new = t.state(trial_u)
+        while st_new is None and alpha > 1e-3:
+            alpha *= 0.5
+            trial_u = u + dp
+            trial_u[t.free_dofs] += alpha * duf
+            st_new = t.state(trial_u)
+        if st_new is None:
+            return u, st, f, False
+        u, st = trial_u, st_new
+        f = t.internal_force(st)
+        self.count.history.append(self.norms(f)[0])
+        for _ in range(self.max_iterations):
+            if self.is_converged(f):
+                return u, st, f, True
+            rhs = -f[t.free_dofs]
+            self.count.iterations += 1
+            try:
+                duf = self.direction(st, rhs, descent=True)
+            except LinearSolverError:
+                return u, st, f, False
+            du_full = np.zeros_like(u)
+            du_full[t.free_dofs] = duf
+            g0 = -float(rhs @ duf)
+            if not g0 < 0.0:
+                return u, st, f, False
+            found = self.line_search(u, du_full, g0)
+            if found is None:
+                return u, st, f, False
+            u, st, f = found
+            self.count.history.append(self.norms(f)[0])
+        return u, st, f, self.is_converged(f)
+
+
+def solve(
+    nodes: ArrayLike,
+    elements: ArrayLike,
+    *,
+    stiffness: ArrayLike,
+    law: Law,
+    prescribed: ArrayLike,
+    tol: float = 1e-8,
+    atol: float | None = None,
+    max_iterations: int = 50,
+    load_steps: int = 1,
+    max_step_cuts: int = 8,
+    geometric: bool = True,
+    linear_solver: str = "auto",
+    strict: bool = False,
+) -> NetworkSolution:
+    """Equilibrium of a truss network under prescribed nodal displacements.
+
+    Parameters
+    ----------
+    nodes : array_like, shape (N, d)
+        Reference node positions (any length unit), d = 1, 2 or 3.
+    elements : array_like of int, shape (M, 2)
+        Node indices (i, j) of each element.
+    stiffness : float or array_like, shape (M,)
+        Axial rigidity k = E·A of each element (force units), > 0. Weak elements are simply
+        elements with a small k.
+    law : Law
+        Normalised stress-strain law (`Bilinear`, `WormLikeChain`, or any object with
+        vectorised ``stress(eps)`` and ``tangent(eps)``).
+    prescribed : array_like, shape (N, d)
+        Prescribed displacement components; NaN marks a free component.
+    tol : float, optional
+        Relative convergence tolerance on the out-of-balance force (see module docstring).
+    atol : float, optional
+        Absolute force tolerance added to ``tol`` × reaction; default: the round-off level.
+    max_iterations : int, optional
+        Newton iterations allowed per load step before the step is cut.
+    load_steps : int, optional
+        Initial number of equal load steps (adaptively cut and regrown).
+    max_step_cuts : int, optional
+        Consecutive halvings of a failing load step before giving up.
+    geometric : bool, optional
+        True: exact kinematics (large rotations, log strain). False: linearised kinematics.
+    linear_solver : str, optional
+        ``"auto"``, ``"pardiso"``, ``"cholmod"``, ``"superlu"`` or ``"amg"``
+        (see `dvcpipe.network.linalg`).
+    strict : bool, optional
+        Raise `RuntimeError` instead of warning when the solve does not converge.
+
+    Returns
+    -------
+    NetworkSolution
+        Displacements, element strains and forces, reactions, and convergence report.
+
+    Raises
+    ------
+    InputError
+        Malformed input: wrong shapes, elements referencing missing nodes, zero-length
+        elements, non-positive stiffness, no prescribed component, a part of the network
+        with no path to a prescribed node, bad options.
+    RuntimeError
+        With ``strict=True``, if the solve does not converge.
+
+    Warns
+    -----
+    RuntimeWarning
+        If the solve does not converge (``strict=False``).
+
+    Examples
+    --------
+    One bar along x, node 0 fixed, node 1 pulled by 10 %: ε = ln 1.1, N = k ε.
+
+    >>> from dvcpipe.network import Bilinear, solve
+    >>> sol = solve([[0.0, 0.0], [1.0, 0.0]], [[0, 1]], stiffness=2.0, law=Bilinear(0.1),
+    ...             prescribed=[[0.0, 0.0], [0.1, 0.0]])
+    >>> bool(sol.converged), round(float(sol.force[0]), 6)
+    (True, 0.19062)
+    """
+    t_start = time.perf_counter()
+    X = _as_nodes(nodes)
+    E = _as_elements(elements, X.shape[0])
+    k = _as_stiffness(stiffness, E.shape[0])
+    law = _check_law(law)
+    P = _as_prescribed(prescribed, X.shape)
+    if not (np.isfinite(tol) and tol > 0.0):
+        raise InputError(f"tol must be a positive number, got {tol!r}")
+    if atol is not None and not (np.isfinite(atol) and atol >= 0.0):
+        raise InputError(f"atol must be a non-negative number, got {atol!r}")
+    if int(max_iterations) < 1 or int(load_steps) < 1 or int(max_step_cuts) < 0:
+        raise InputError("max_iterations and load_steps must be >= 1, max_step_cuts >= 0")
+    fixed = ~np.isnan(P)
+    _check_supported(E, fixed, X.shape[0])
+    truss = _Truss(X, E, k, law, ~fixed, bool(geometric))
+    solver = make_solver(linear_solver)
+
+    ubar = np.where(fixed, P, 0.0).reshape(-1)
+    if atol is None:
+        scale = float(np.abs(X).max() + np.abs(ubar).max())
+        atol = 16.0 * np.finfo(np.float64).eps * float(k.max()) * scale / float(truss.L.min())
+    newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations))
+
+    u = np.zeros(truss.n * truss.d)
+    lam, dlam = 0.0, 1.0 / int(load_steps)
+    cuts = accepted = total_cuts = 0
+    message = "converged"
+    converged = False
+    st = truss.state(u)
+    assert st is not None
+    f = truss.internal_force(st)
+    if truss.n_free == 0:
+        converged, lam = True, 1.0
+        u = ubar.copy()
+        st = truss.state(u)
+        if st is None:
+            raise InputError("the prescribed displacements collapse or overstretch an element")
+        f = truss.internal_force(st)
+    while not converged:
+        target = min(1.0, lam + dlam)
+        before = newton.count.iterations
+        u_new, st_new, f_new, ok = newton.step(u, (target - lam) * ubar)
+        if ok:
+            u, st, f, lam = u_new, st_new, f_new, target
+            accepted += 1
+            cuts = 0
+            if lam >= 1.0:
+                converged = True
+                break
+            if newton.count.iterations - before <= max(3, int(max_iterations) // 4):
+                dlam = min(2.0 * dlam, 1.0 - lam)
+            else:
+                dlam = min(dlam, 1.0 - lam)
+        else:
+            cuts += 1
+            total_cuts += 1
+            if cuts > int(max_step_cuts):
+                u, st, f = u_new, st_new, f_new
+                message = (
+                    f"no convergence: load step {dlam:.3g} failed after {cuts - 1} cuts at "
+                    f"load factor {lam:.4g}"
+                )
+                break
+            dlam *= 0.5
+
+    res, ref = newton.norms(f)
+    relative = res / ref if ref > 0 else (0.0 if res == 0 else float("inf"))
+    if converged:
+        message = "converged"
+    reaction = np.zeros(truss.n * truss.d)
+    reaction[truss.fixed_dofs] = f[truss.fixed_dofs]
+    U = u.reshape(truss.n, truss.d)
+    info = {
+        "message": message,
+        "load_steps": accepted,
+        "step_cuts": total_cuts,
+        "load_factor": lam,
+        "linear_solver": solver.name,
+        "fallbacks": newton.count.fallbacks,
+        "residual_abs": res,
+        "reference_force": ref,
+        "atol": float(atol),
+        "tol": float(tol),
+        "n_dof": truss.n * truss.d,
+        "n_free": truss.n_free,
+        "history": list(newton.count.history),
+        "timings": {
+            "assembly": newton.count.assembly,
+            "linear": newton.count.linear,
+            "total": time.perf_counter() - t_start,
+        },
+    }
+    sol = NetworkSolution(
+        u=U.copy(),
+        strain=st["eps"].copy(),
+        force=st["N"].copy(),
+        converged=converged,
+        iterations=newton.count.iterations,
+        residual=relative,
+        info=info,
+        reaction=reaction.reshape(truss.n, truss.d),
+    )
+    if not converged:
+        text = f"network solve did not converge ({message}; relative residual {relative:.2e})"
+        if strict:
+            raise RuntimeError(text)
+        warnings.warn(text, RuntimeWarning, stacklevel=2)
+    return sol
