@@ -4,17 +4,41 @@ Public surface
 --------------
 read_decay_table(path) → DataFrame
     A tidy ``cell, r_um, u_um`` decay table, validated, indexed by line number.
+read_stack(path, *, channel=None, voxel_size=None, axes=None) → Stack
+    One TIFF (ZYX, CZYX, TZYX, TCZYX; OME, ImageJ or plain) as a lazy (T, Z, Y, X) series
+    with its voxel size (dz, dy, dx) in µm.
+read_stacks(paths, ...) → Stack
+    One file per time point, concatenated along T.
+read_mask(path, shape) → bool ndarray
+    A ZYX mask TIFF, nonzero = excluded from correlation.
+DisplacementStore(path, n_times, *, attrs, overwrite)
+    Incremental, resumable writing of a displacement series (``.zarr`` v3 or ``.npz``).
+write_displacements(path, fields, *, attrs, overwrite), read_displacements(path)
+    A whole displacement series to / from disk as `DisplacementField` objects.
+write_vtk(directory, fields, ...)
+    One VTK ``.vti`` per time point plus a ``.pvd`` collection for ParaView.
 atomic_path(path), atomic_dir(path), check_outputs_free(paths, overwrite)
     Atomic-write helpers used by every stage.
 """
 
 from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
+from dvcpipe.io.results import DisplacementStore, read_displacements, write_displacements
+from dvcpipe.io.stacks import Stack, read_mask, read_stack, read_stacks
 from dvcpipe.io.tables import DECAY_COLUMNS, read_decay_table
+from dvcpipe.io.vtk import write_vtk
 
 __all__ = [
     "DECAY_COLUMNS",
+    "DisplacementStore",
+    "Stack",
     "atomic_dir",
     "atomic_path",
     "check_outputs_free",
     "read_decay_table",
+    "read_displacements",
+    "read_mask",
+    "read_stack",
+    "read_stacks",
+    "write_displacements",
+    "write_vtk",
 ]

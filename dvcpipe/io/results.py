@@ -1,0 +1,470 @@
+"""Displacement-series results on disk: zarr v3 directory stores and ``.npz`` files.
+
+Public surface
+--------------
+DisplacementStore(path, n_times, *, attrs=None, overwrite=False)
+    Incremental, resumable writing: ``store.write(k, field)`` as each time point finishes;
+    ``store.done`` / ``store.finished()`` on a rerun say what is already there.
+write_displacements(path, fields, *, attrs=None, overwrite=False) -> Path
+    Write a whole series at once, atomically.
+read_displacements(path, *, partial=False) -> list[DisplacementField]
+    Read a series back; each field's ``info`` carries the store's attributes.
+
+Layout (both formats; T = number of input stacks - 1, entry k is stack k+1 against stack 0):
+
+=============  ======================  ==============================================
+name           shape, dtype            meaning
+=============  ======================  ==============================================
+u              (T, 3, Z, Y, X) f4      (uz, uy, ux) in µm; NaN where invalid/not done
+grid_z/y/x     (Z,) (Y,) (X,) f8       grid-point positions in µm (reference)
+valid          (T, Z, Y, X) bool       measured points
+quality        (T, Z, Y, X) f4         correlation peak height
+=============  ======================  ==============================================
+
+Attributes (zarr: the root group's attributes; npz: the JSON string ``attrs_json``) hold the
+caller's `attrs` (voxel size, settings, input files, ...) plus ``dvcpipe`` (format and
+package version), ``n_times``, ``stack_index`` (k -> k + 1), ``done`` (finished k),
+``converged`` and ``iterations`` per time point (None until done), and ``time_info`` (each
+field's own ``info``, made JSON-safe: non-finite floats become null).
+
+A time point counts as finished only once ``done`` lists it, which is written after its data:
+the zarr attributes file and the npz file are each replaced atomically, so an interrupted
+run leaves a store that resumes exactly where it stopped. A store whose attributes differ from
+the new run's is never extended (InputError unless ``overwrite``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.errors import InputError
+from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
+
+__all__ = [
+    "DisplacementStore",
+    "read_displacements",
+    "to_json_safe",
+    "write_displacements",
+]
+
+_FORMAT = "dvcpipe.displacements/1"
+_RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iterations",
+             "time_info")
+_GRID = ("grid_z", "grid_y", "grid_x")
+
+
+def to_json_safe(obj: Any) -> Any:
+    """A JSON-serialisable copy of `obj`: numpy values to Python, tuples to lists,
+    dataclasses to dicts, paths to strings, non-finite floats to None, other objects to repr.
+    """
+    if isinstance(obj, Mapping):
+        return {str(k): to_json_safe(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: to_json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        return [to_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return to_json_safe(obj.item())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, (bool, int, str)):
+        return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return repr(obj)
+
+
+def _normalise(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    # The JSON round trip makes a fresh run's attributes compare equal to stored ones.
+    return json.loads(json.dumps(to_json_safe(attrs)))
+
+
+def _store_format(path: Path) -> str:
+    suffix = path.suffix.lower()
+    if suffix == ".zarr":
+        try:
+            import zarr  # noqa: F401
+        except ImportError:
+            raise InputError(f"{path}: writing .zarr needs zarr >= 3: pip install "
+                             "'dvcpipe[zarr]', or use an .npz output") from None
+        return "zarr"
+    if suffix == ".npz":
+        return "npz"
+    raise InputError(f"{path}: results must be a .zarr directory or an .npz file")
+
+
+class DisplacementStore:
+    """A displacement series on disk, written one time point at a time.
+
+    Parameters
+    ----------
+    path : path-like
+        ``*.zarr`` (zarr v3 directory store) or ``*.npz``.
+    n_times : int
+        Number of time points T (input stacks - 1).
+    attrs : mapping, optional
+        JSON-able description of the run (voxel size, settings, input files, ...). An
+        existing store is resumed only if its attributes and `n_times` equal these.
+    overwrite : bool
+        Replace an existing store. The old one stays in place until the first new time
+        point is written.
+
+    Raises
+    ------
+    InputError
+        Unsupported suffix; an existing store (or other file) at `path` that belongs to a
+        different run, unless `overwrite`.
+    """
+
+    def __init__(self, path: str | os.PathLike, n_times: int, *,
+                 attrs: Mapping[str, Any] | None = None, overwrite: bool = False):
+        self.path = Path(path)
+        self.format = _store_format(self.path)
+        self.n_times = int(n_times)
+        if self.n_times < 1:
+            raise InputError(f"{self.path}: a displacement series needs at least one time "
+                             "point (two stacks)")
+        self.attrs = _normalise(attrs or {})
+        clash = sorted(set(self.attrs) & set(_RESERVED))
+        if clash:
+            raise ValueError(f"attribute names reserved by the store: {clash}")
+        self._meta: dict[str, Any] | None = None
+        self._arrays: dict[str, np.ndarray] | None = None  # npz: the whole file in memory
+        if self.path.exists() and not overwrite:
+            meta = _read_meta(self.path, self.format)
+            self._check_same_run(meta)
+            self._meta = meta
+            if self.format == "npz":
+                self._arrays = _load_npz_arrays(self.path)
+
+    def _check_same_run(self, meta: dict[str, Any]) -> None:
+        from dvcpipe import __version__
+
+        old = {k: v for k, v in meta.items() if k not in _RESERVED}
+        differ = sorted(k for k in set(old) | set(self.attrs) if old.get(k) != self.attrs.get(k))
+        if meta["n_times"] != self.n_times:
+            differ.insert(0, f"n_times ({meta['n_times']} vs {self.n_times})")
+        if meta["dvcpipe"].get("version") != __version__:
+            differ.insert(0, f"dvcpipe version ({meta['dvcpipe'].get('version')})")
+        if differ:
+            raise InputError(f"{self.path} holds results of a different run (differs in: "
+                             f"{', '.join(differ)}); pass --overwrite to replace it")
+
+    @property
+    def done(self) -> tuple[int, ...]:
+        """Indices k of the time points already stored, ascending."""
+        return tuple(sorted(self._meta["done"])) if self._meta else ()
+
+    @property
+    def complete(self) -> bool:
+        """Whether every time point is stored."""
+        return len(self.done) == self.n_times
+
+    def is_done(self, k: int) -> bool:
+        return k in self.done
+
+    def read(self, k: int) -> DisplacementField:
+        """The stored field of time point `k` (which must be done)."""
+        if k not in self.done:
+            raise KeyError(f"time point {k} is not in {self.path}")
+        return _read_fields(self.path, self.format, [k], self._meta, self._arrays)[0]
+
+    def finished(self) -> dict[int, DisplacementField]:
+        """``{k: field}`` for every stored time point."""
+        if not self.done:
+            return {}
+        fields = _read_fields(self.path, self.format, list(self.done), self._meta,
+                              self._arrays)
+        return dict(zip(self.done, fields, strict=True))
+
+    def write(self, k: int, field: DisplacementField) -> None:
+        """Store time point `k` and mark it done (data first, then the mark)."""
+        k = int(k)
+        if not 0 <= k < self.n_times:
+            raise IndexError(f"time point {k} out of range 0..{self.n_times - 1}")
+        if self._meta is None:
+            self._create(field)
+        else:
+            self._check_grid(field)
+        meta = _with_time(self._meta, k, field)
+        if self.format == "zarr":
+            _zarr_write_time(self.path, k, field, meta)
+        else:
+            arrays = _npz_put(self._arrays, k, field)
+            _npz_save(self.path, arrays, meta)
+            self._arrays = arrays
+        self._meta = meta
+
+    def _create(self, field: DisplacementField) -> None:
+        meta = _new_meta(self.attrs, self.n_times)
+        if self.format == "zarr":
+            with atomic_dir(self.path) as tmp:
+                _zarr_create(tmp, self.n_times, field.grid, meta)
+        else:
+            self._arrays = _npz_empty(self.n_times, field.grid)
+            _npz_save(self.path, self._arrays, meta)
+        self._meta = meta
+
+    def _check_grid(self, field: DisplacementField) -> None:
+        grid = _read_grid(self.path, self.format, self._arrays)
+        same = all(g.shape == f.shape and np.allclose(g, f, rtol=1e-9, atol=1e-9)
+                   for g, f in zip(grid, field.grid, strict=True))
+        if not same:
+            raise ValueError(f"{self.path}: the field's grid {field.shape} differs from the "
+                             f"store's {tuple(len(g) for g in grid)}")
+
+
+def write_displacements(path: str | os.PathLike, fields: Sequence[DisplacementField], *,
+                        attrs: Mapping[str, Any] | None = None,
+                        overwrite: bool = False) -> Path:
+    """Write a displacement series in one go; the file or directory appears only when complete.
+
+    Parameters
+    ----------
+    path : path-like
+        ``*.zarr`` or ``*.npz``.
+    fields : sequence of DisplacementField
+        Entry k: stack k+1 against stack 0; all on one grid.
+    attrs : mapping, optional
+        JSON-able run description stored as attributes.
+    overwrite : bool
+        Replace an existing output.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    fmt = _store_format(path)
+    fields = list(fields)
+    check_outputs_free([path], overwrite)
+    if not fields:
+        raise InputError(f"{path}: no displacement fields to write")
+    attrs = _normalise(attrs or {})
+    clash = sorted(set(attrs) & set(_RESERVED))
+    if clash:
+        raise ValueError(f"attribute names reserved by the store: {clash}")
+    meta = _new_meta(attrs, len(fields))
+    for k, f in enumerate(fields):
+        if f.shape != fields[0].shape or not all(
+                np.allclose(a, b) for a, b in zip(f.grid, fields[0].grid, strict=True)):
+            raise ValueError(f"field {k} is on a different grid than field 0")
+        meta = _with_time(meta, k, f)
+    if fmt == "zarr":
+        with atomic_dir(path) as tmp:
+            _zarr_create(tmp, len(fields), fields[0].grid, meta)
+            for k, f in enumerate(fields):
+                _zarr_write_time(tmp, k, f)
+    else:
+        arrays = _npz_empty(len(fields), fields[0].grid)
+        for k, f in enumerate(fields):
+            arrays = _npz_put(arrays, k, f)
+        _npz_save(path, arrays, meta)
+    return path
+
+
+def read_displacements(path: str | os.PathLike, *,
+                       partial: bool = False) -> list[DisplacementField]:
+    """Read a displacement series written by `DisplacementStore` / `write_displacements`.
+
+    Parameters
+    ----------
+    path : path-like
+        ``*.zarr`` directory or ``*.npz`` file.
+    partial : bool
+        Return the finished time points of an incomplete (interrupted) store instead of
+        raising.
+
+    Returns
+    -------
+    list of DisplacementField
+        In time order. ``info`` holds the field's own info (JSON-safe), plus ``time_index``
+        (k), ``stack_index`` (k + 1), ``converged``, ``iterations`` and ``attrs`` (the
+        store's attributes, including the reserved ones).
+
+    Raises
+    ------
+    InputError
+        Missing path, not a dvcpipe store, or incomplete without `partial`.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    fmt = "zarr" if path.is_dir() else _store_format(path)
+    meta = _read_meta(path, fmt)
+    done = sorted(meta["done"])
+    if len(done) < meta["n_times"] and not partial:
+        raise InputError(f"{path}: holds {len(done)} of {meta['n_times']} time points (an "
+                         "interrupted run?); rerun it to finish, or read with partial=True")
+    arrays = _load_npz_arrays(path) if fmt == "npz" else None
+    return _read_fields(path, fmt, done, meta, arrays) if done else []
+
+
+# ----------------------------------------------------------------------------- metadata
+
+def _new_meta(attrs: dict[str, Any], n_times: int) -> dict[str, Any]:
+    from dvcpipe import __version__
+
+    return {
+        **attrs,
+        "dvcpipe": {"format": _FORMAT, "version": __version__},
+        "n_times": n_times,
+        "stack_index": list(range(1, n_times + 1)),
+        "done": [],
+        "converged": [None] * n_times,
+        "iterations": [None] * n_times,
+        "time_info": {},
+    }
+
+
+def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[str, Any]:
+    info = to_json_safe(field.info)
+    iterations = info.get("iterations")
+    meta = json.loads(json.dumps(meta))
+    meta["done"] = sorted(set(meta["done"]) | {k})
+    meta["converged"][k] = bool(field.converged)
+    meta["iterations"][k] = iterations if isinstance(iterations, int) else None
+    meta["time_info"][str(k)] = info
+    return meta
+
+
+def _check_meta(meta: Any, path: Path) -> dict[str, Any]:
+    ok = (isinstance(meta, dict) and isinstance(meta.get("dvcpipe"), dict)
+          and meta["dvcpipe"].get("format") == _FORMAT
+          and all(k in meta for k in _RESERVED))
+    if not ok:
+        raise InputError(f"{path}: not a dvcpipe displacement store "
+                         "(pass --overwrite to replace it)")
+    return meta
+
+
+def _read_meta(path: Path, fmt: str) -> dict[str, Any]:
+    if fmt == "zarr":
+        import zarr
+
+        try:
+            group = zarr.open_group(path, mode="r")
+            meta = dict(group.attrs)
+        except Exception as exc:  # not a zarr store, or a damaged one
+            raise InputError(f"{path}: not a readable zarr store ({type(exc).__name__}); "
+                             "pass --overwrite to replace it") from None
+        return _check_meta(meta, path)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            meta = json.loads(str(npz["attrs_json"][()]))
+    except Exception as exc:  # not an npz, or an npz from elsewhere
+        raise InputError(f"{path}: not a dvcpipe displacement file ({type(exc).__name__}); "
+                         "pass --overwrite to replace it") from None
+    return _check_meta(meta, path)
+
+
+def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
+    info = dict(meta["time_info"].get(str(k), {}))
+    info.update(time_index=k, stack_index=meta["stack_index"][k],
+                converged=meta["converged"][k], iterations=meta["iterations"][k],
+                attrs={key: v for key, v in meta.items() if key != "time_info"})
+    return info
+
+
+def _read_fields(path: Path, fmt: str, ks: list[int], meta: dict[str, Any],
+                 arrays: dict[str, np.ndarray] | None) -> list[DisplacementField]:
+    if fmt == "zarr":
+        import zarr
+
+        group = zarr.open_group(path, mode="r")
+        grid = tuple(np.asarray(group[name][...]) for name in _GRID)
+        data = {name: [np.asarray(group[name][k]) for k in ks]
+                for name in ("u", "quality", "valid")}
+    else:
+        grid = tuple(arrays[name] for name in _GRID)
+        data = {name: [arrays[name][k] for k in ks] for name in ("u", "quality", "valid")}
+    return [DisplacementField(grid=grid, u=data["u"][i], quality=data["quality"][i],
+                              valid=data["valid"][i], info=_field_info(meta, k))
+            for i, k in enumerate(ks)]
+
+
+def _read_grid(path: Path, fmt: str, arrays: dict[str, np.ndarray] | None):
+    if fmt == "npz":
+        return tuple(arrays[name] for name in _GRID)
+    import zarr
+
+    group = zarr.open_group(path, mode="r")
+    return tuple(np.asarray(group[name][...]) for name in _GRID)
+
+
+# ----------------------------------------------------------------------------- zarr
+
+def _zarr_create(path: Path, n_times: int, grid, meta: dict[str, Any]) -> None:
+    import zarr
+
+    shape = tuple(len(g) for g in grid)
+    group = zarr.open_group(path, mode="w", zarr_format=3, attributes=meta)
+    # One chunk per time point: finishing a time point writes only its own chunks.
+    group.create_array("u", shape=(n_times, 3, *shape), chunks=(1, 3, *shape),
+                       dtype="float32", fill_value=np.nan)
+    group.create_array("quality", shape=(n_times, *shape), chunks=(1, *shape),
+                       dtype="float32", fill_value=np.nan)
+    group.create_array("valid", shape=(n_times, *shape), chunks=(1, *shape),
+                       dtype="bool", fill_value=False)
+    for name, g in zip(_GRID, grid, strict=True):
+        arr = group.create_array(name, shape=g.shape, dtype="float64", fill_value=np.nan,
+                                 attributes={"unit": "µm"})
+        arr[...] = g
+    group["u"].attrs.update({"unit": "µm", "components": ["uz", "uy", "ux"]})
+
+
+def _zarr_write_time(path: Path, k: int, field: DisplacementField,
+                     meta: dict[str, Any] | None = None) -> None:
+    """Write time point `k`'s chunks, then (if given) `meta`, which marks it done."""
+    import zarr
+
+    group = zarr.open_group(path, mode="r+")
+    group["u"][k] = field.u
+    group["quality"][k] = field.quality
+    group["valid"][k] = field.valid
+    if meta is not None:
+        # zarr's local store replaces the attributes file atomically.
+        group.attrs.put(meta)
+
+
+# ----------------------------------------------------------------------------- npz
+
+def _npz_empty(n_times: int, grid) -> dict[str, np.ndarray]:
+    shape = tuple(len(g) for g in grid)
+    return {
+        "u": np.full((n_times, 3, *shape), np.nan, dtype=np.float32),
+        "quality": np.full((n_times, *shape), np.nan, dtype=np.float32),
+        "valid": np.zeros((n_times, *shape), dtype=bool),
+        **{name: np.asarray(g, dtype=np.float64) for name, g in zip(_GRID, grid, strict=True)},
+    }
+
+
+def _npz_put(arrays: dict[str, np.ndarray], k: int,
+             field: DisplacementField) -> dict[str, np.ndarray]:
+    out = {name: a.copy() if name in ("u", "quality", "valid") else a
+           for name, a in arrays.items()}
+    out["u"][k] = field.u
+    out["quality"][k] = field.quality
+    out["valid"][k] = field.valid
+    return out
+
+
+def _npz_save(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, attrs_json=np.array(json.dumps(meta)), **arrays)
+
+
+def _load_npz_arrays(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path, allow_pickle=False) as npz:
+        return {name: npz[name] for name in ("u", "quality", "valid", *_GRID)}

@@ -1,0 +1,484 @@
+"""Confocal stacks from TIFF files: axes, channel, voxel size, lazy per-time-point reading.
+
+Public surface
+--------------
+Stack
+    A time series of ZYX volumes: ``data`` (T, Z, Y, X), read one volume at a time,
+    ``voxel_size`` (dz, dy, dx) in µm, ``source``, ``axes``, ``info``.
+read_stack(path, *, channel=None, voxel_size=None, axes=None) -> Stack
+    One file holding one volume (ZYX, CZYX) or a time series (TZYX, TCZYX).
+read_stacks(paths, *, channel=None, voxel_size=None, axes=None) -> Stack
+    One file per time point (or several multi-time files), concatenated along T.
+read_mask(path, shape) -> ndarray of bool
+    A ZYX mask TIFF (nonzero = excluded), checked against the stack's volume shape.
+
+Axes come from the file (OME-XML or ImageJ hyperstack metadata, or a tifffile ``axes``
+description); a bare 3D TIFF is ZYX; anything else without axis metadata needs `axes`.
+The voxel size comes from OME ``PhysicalSize{Z,Y,X}`` (units normalised to µm), else from
+ImageJ ``spacing`` plus the X/YResolution tags in ImageJ's ``unit``, else from `voxel_size`.
+An explicit `voxel_size` overrides the file's, and ``info["voxel_size_source"]`` says so.
+
+Data are memory-mapped when the file is uncompressed and contiguous, read through a zarr view
+of the TIFF otherwise (zarr installed), so indexing one time point reads only that volume.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import xml.etree.ElementTree as ET
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvcpipe.errors import InputError
+
+__all__ = ["Stack", "StackData", "read_mask", "read_stack", "read_stacks"]
+
+# Length units as written by OME, ImageJ and microscope software, in µm. Keys are lower case.
+_UNIT_UM = {
+    "µm": 1.0, "μm": 1.0, "um": 1.0, "micron": 1.0, "microns": 1.0, "micrometer": 1.0,
+    "micrometers": 1.0, "micrometre": 1.0, "micrometres": 1.0, "\\u00b5m": 1.0,
+    "nm": 1e-3, "nanometer": 1e-3, "nanometers": 1e-3, "nanometre": 1e-3, "nanometres": 1e-3,
+    "pm": 1e-6, "å": 1e-4, "angstrom": 1e-4,
+    "mm": 1e3, "millimeter": 1e3, "millimeters": 1e3, "millimetre": 1e3, "millimetres": 1e3,
+    "cm": 1e4, "centimeter": 1e4, "centimetre": 1e4,
+    "m": 1e6, "meter": 1e6, "meters": 1e6, "metre": 1e6, "metres": 1e6,
+}
+# ImageJ writes these when a stack carries no calibration.
+_UNCALIBRATED = {"", "pixel", "pixels", "px", "none"}
+_KNOWN_AXES = set("TCZYXS")
+
+
+def unit_to_um(unit: str, where: str) -> float:
+    """Factor converting a length in `unit` to µm; `InputError` naming `where` if unknown."""
+    key = unit.strip().lower()
+    if key not in _UNIT_UM:
+        raise InputError(f"{where}: unknown length unit {unit!r} (expected µm, nm, mm, ...)")
+    return _UNIT_UM[key]
+
+
+class StackData:
+    """A (T, Z, Y, X) array-like that reads one time point per index.
+
+    ``data[t]`` returns the ZYX volume of time point `t` as an ndarray of the file's dtype,
+    reading only that volume; floating-point volumes are checked for NaN/Inf as they are read.
+    ``np.asarray(data)`` loads everything. Slices along T give another `StackData`.
+    """
+
+    def __init__(self, loaders: Sequence[Callable[[], np.ndarray]], shape: tuple[int, ...],
+                 dtype: np.dtype, names: Sequence[str]):
+        self._loaders = list(loaders)
+        self._names = list(names)
+        self.shape = (len(self._loaders), *shape)
+        self.dtype = np.dtype(dtype)
+
+    @property
+    def ndim(self) -> int:
+        return 4
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, key):
+        if isinstance(key, slice):
+            idx = range(len(self))[key]
+            return StackData([self._loaders[i] for i in idx], self.shape[1:], self.dtype,
+                             [self._names[i] for i in idx])
+        rest = ()
+        if isinstance(key, tuple):
+            key, rest = key[0], key[1:]
+        t = int(key)
+        if not -len(self) <= t < len(self):
+            raise IndexError(f"time index {t} out of range for {len(self)} time points")
+        t %= len(self)
+        volume = np.asarray(self._loaders[t]())
+        if volume.shape != self.shape[1:]:
+            raise InputError(f"{self._names[t]}: volume has shape {volume.shape}, "
+                             f"expected {self.shape[1:]}")
+        if volume.dtype.kind in "fc" and not np.isfinite(volume).all():
+            raise InputError(f"{self._names[t]}: volume contains NaN or Inf values")
+        return volume[rest] if rest else volume
+
+    def __iter__(self):
+        for t in range(len(self)):
+            yield self[t]
+
+    def __array__(self, dtype=None, copy=None):
+        out = np.empty(self.shape, dtype=dtype or self.dtype)
+        for t in range(len(self)):
+            out[t] = self[t]
+        return out
+
+    def __repr__(self) -> str:
+        return f"StackData(shape={self.shape}, dtype={self.dtype})"
+
+
+@dataclass
+class Stack:
+    """A time series of 3D volumes with its voxel size.
+
+    Attributes
+    ----------
+    data : StackData
+        Shape (T, Z, Y, X); ``data[t]`` reads time point `t` only.
+    voxel_size : tuple of float
+        (dz, dy, dx) in µm.
+    source : str
+        The file name, or the file names joined by ", ".
+    axes : str
+        Axes of the source file(s) as read (e.g. ``"TCZYX"``).
+    info : dict
+        ``voxel_size_source`` (where the voxel size came from), ``files``, ``channel``,
+        ``reader`` per file (``"memmap"``, ``"zarr"`` or ``"loaded"``), ``dtype``.
+    """
+
+    data: StackData
+    voxel_size: tuple[float, float, float]
+    source: str
+    axes: str
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]:
+        """(T, Z, Y, X)."""
+        return self.data.shape
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def check_finite(self) -> None:
+        """Read every time point once (one at a time) and raise `InputError` on NaN/Inf."""
+        if self.data.dtype.kind in "fc":
+            for _ in self.data:
+                pass
+
+
+@dataclass
+class _FileVolumes:
+    """What one TIFF file contributes: loaders of its ZYX volumes and its metadata."""
+
+    loaders: list[Callable[[], np.ndarray]]
+    shape: tuple[int, int, int]
+    dtype: np.dtype
+    axes: str
+    voxel_size: tuple[float, float, float] | None
+    voxel_note: str
+    reader: str
+
+
+def read_stack(path: str | os.PathLike, *, channel: int | None = None,
+               voxel_size: Sequence[float] | None = None,
+               axes: str | None = None) -> Stack:
+    """Read one TIFF file (ZYX, CZYX, TZYX or TCZYX) as a lazy `Stack`.
+
+    Parameters
+    ----------
+    path : path-like
+        An OME-TIFF, ImageJ hyperstack or plain multi-page TIFF.
+    channel : int, optional
+        Index of the matrix channel; required when the file has more than one channel.
+    voxel_size : sequence of 3 float, optional
+        (dz, dy, dx) in µm. Used when the file has no calibration; overrides the file's when
+        given.
+    axes : str, optional
+        Axis letters of the file's (squeezed) data, from ``T C Z Y X`` (and ``S`` for samples,
+        treated as channels), e.g. ``"TZYX"``. Needed for a bare TIFF with more than three
+        dimensions; overrides the file's own axes.
+
+    Returns
+    -------
+    Stack
+        ``data`` has shape (T, Z, Y, X), T = 1 for a single volume.
+
+    Raises
+    ------
+    InputError
+        Missing or unreadable file, 2D data, ambiguous axes, channel missing or out of range,
+        no voxel size anywhere, unknown units.
+    """
+    return read_stacks([path], channel=channel, voxel_size=voxel_size, axes=axes)
+
+
+def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | None = None,
+                voxel_size: Sequence[float] | None = None,
+                axes: str | None = None) -> Stack:
+    """Read several TIFF files as one time series, in the given order.
+
+    Each file contributes its time points (one for a ZYX or CZYX file). Every file must have
+    the same volume shape and, where calibrated, the same voxel size. Parameters are as in
+    `read_stack`.
+
+    Returns
+    -------
+    Stack
+        ``data`` has shape (T, Z, Y, X), T = total number of time points.
+    """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    paths = [Path(p) for p in paths]
+    if not paths:
+        raise InputError("no input stacks given")
+    user_vs = _check_voxel_size(voxel_size) if voxel_size is not None else None
+    parts = [_open_volumes(p, channel=channel, axes=axes) for p in paths]
+
+    first = parts[0]
+    for p, part in zip(paths[1:], parts[1:], strict=True):
+        if part.shape != first.shape:
+            raise InputError(f"{p}: volume shape {part.shape} differs from {paths[0]}'s "
+                             f"{first.shape}")
+    calibrated = [(p, part.voxel_size) for p, part in zip(paths, parts, strict=True)
+                  if part.voxel_size is not None]
+    for p, vs in calibrated[1:]:
+        if not np.allclose(vs, calibrated[0][1], rtol=1e-6):
+            raise InputError(f"{p}: voxel size {_fmt(vs)} µm differs from "
+                             f"{calibrated[0][0]}'s {_fmt(calibrated[0][1])} µm")
+
+    if user_vs is not None:
+        vs = user_vs
+        note = "user"
+        if calibrated:
+            note = f"user (overrides the file's {_fmt(calibrated[0][1])} µm)"
+    elif calibrated:
+        vs = calibrated[0][1]
+        note = parts[paths.index(calibrated[0][0])].voxel_note
+    else:
+        hints = "; ".join(sorted({part.voxel_note for part in parts if part.voxel_note}))
+        raise InputError(f"{paths[0]}: no voxel size in the file"
+                         + (f" ({hints})" if hints else "")
+                         + "; pass voxel_size / --voxel-size DZ DY DX in µm")
+
+    loaders, names = [], []
+    for p, part in zip(paths, parts, strict=True):
+        loaders += part.loaders
+        names += [f"{p} (time point {t})" if len(part.loaders) > 1 else str(p)
+                  for t in range(len(part.loaders))]
+    dtype = np.result_type(*[part.dtype for part in parts])
+    data = StackData(loaders, first.shape, dtype, names)
+    info = {
+        "voxel_size_source": note,
+        "files": [str(p) for p in paths],
+        "channel": channel,
+        "reader": [part.reader for part in parts],
+        "dtype": str(dtype),
+    }
+    return Stack(data=data, voxel_size=vs, source=", ".join(str(p) for p in paths),
+                 axes=first.axes, info=info)
+
+
+def read_mask(path: str | os.PathLike, shape: Sequence[int]) -> np.ndarray:
+    """Read a ZYX mask TIFF: True (nonzero) marks voxels excluded from correlation.
+
+    Parameters
+    ----------
+    path : path-like
+        A single-volume, single-channel TIFF.
+    shape : sequence of 3 int
+        The (Z, Y, X) shape of the stack it belongs to.
+
+    Returns
+    -------
+    ndarray of bool, shape `shape`
+    """
+    part = _open_volumes(Path(path), channel=None, axes=None)
+    if len(part.loaders) != 1:
+        raise InputError(f"{path}: a mask must be one ZYX volume, found "
+                         f"{len(part.loaders)} time points")
+    mask = np.asarray(part.loaders[0]())
+    if mask.shape != tuple(shape):
+        raise InputError(f"{path}: mask shape {mask.shape} differs from the stack's "
+                         f"{tuple(shape)}")
+    if mask.dtype.kind in "fc" and not np.isfinite(mask).all():
+        raise InputError(f"{path}: mask contains NaN or Inf values")
+    return mask != 0
+
+
+def _fmt(vs: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{v:g}" for v in vs) + ")"
+
+
+def _check_voxel_size(voxel_size: Sequence[float]) -> tuple[float, float, float]:
+    try:
+        vs = tuple(float(v) for v in voxel_size)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"voxel size must be three numbers (dz, dy, dx) in µm: {exc}") from None
+    if len(vs) != 3 or not all(math.isfinite(v) and v > 0 for v in vs):
+        raise InputError(f"voxel size must be three positive numbers (dz, dy, dx) in µm, "
+                         f"got {voxel_size!r}")
+    return vs
+
+
+def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _FileVolumes:
+    import tifffile
+
+    if not path.exists():
+        raise InputError(f"{path}: no such file")
+    if not path.is_file():
+        raise InputError(f"{path}: not a file")
+    try:
+        with tifffile.TiffFile(path) as tif:
+            if not tif.series:
+                raise InputError(f"{path}: no image data in the TIFF")
+            series = tif.series[0]
+            file_axes, shape, dtype = series.axes.upper(), tuple(series.shape), series.dtype
+            voxel_size, voxel_note = _file_voxel_size(tif, path)
+    except InputError:
+        raise
+    except Exception as exc:  # tifffile raises many kinds on damaged or non-TIFF files
+        raise InputError(f"{path}: cannot read as TIFF ({type(exc).__name__}: "
+                         f"{str(exc).splitlines()[0] if str(exc) else 'no details'})") from None
+
+    ax = _resolve_axes(path, file_axes, shape, axes)
+    sizes = dict(zip(ax, shape, strict=True))
+    if "Z" not in ax or "Y" not in ax or "X" not in ax:
+        raise InputError(f"{path}: 2D data (axes {ax}, shape {shape}); DVC needs 3D volumes "
+                         "with Z, Y and X")
+    chan_axes = [a for a in ax if a in "CS" and sizes[a] > 1]
+    if len(chan_axes) > 1:
+        raise InputError(f"{path}: both C and S axes hold channels (axes {ax}); "
+                         "pass --axes to say which is which")
+    n_chan = sizes[chan_axes[0]] if chan_axes else 1
+    if channel is None and n_chan > 1:
+        raise InputError(f"{path}: {n_chan} channels (axes {ax}); pick the matrix channel "
+                         f"with channel= / --channel 0..{n_chan - 1}")
+    c = 0 if channel is None else int(channel)
+    if not 0 <= c < n_chan:
+        raise InputError(f"{path}: channel {channel} out of range: the file has {n_chan} "
+                         "channel(s)")
+
+    n_t = sizes.get("T", 1)
+    read, reader = _array_source(path, series_shape=shape)
+    spatial = [a for a in ax if a in "ZYX"]
+    order = tuple(spatial.index(a) for a in "ZYX")
+    vol_shape = (sizes["Z"], sizes["Y"], sizes["X"])
+
+    def make_loader(t: int) -> Callable[[], np.ndarray]:
+        index = tuple(t if a == "T" else c if a in "CS" else slice(None) for a in ax)
+
+        def load() -> np.ndarray:
+            try:
+                block = np.asarray(read(index))
+            except Exception as exc:  # truncated or damaged pages surface only on reading
+                raise InputError(f"{path}: cannot read time point {t} "
+                                 f"({type(exc).__name__}: {exc})") from None
+            return np.ascontiguousarray(np.transpose(block, order))
+        return load
+
+    return _FileVolumes(loaders=[make_loader(t) for t in range(n_t)], shape=vol_shape,
+                        dtype=np.dtype(dtype), axes=ax, voxel_size=voxel_size,
+                        voxel_note=voxel_note, reader=reader)
+
+
+def _resolve_axes(path: Path, file_axes: str, shape: tuple[int, ...], axes: str | None) -> str:
+    if axes is not None:
+        ax = axes.upper()
+        if len(ax) != len(shape) or len(set(ax)) != len(ax) or not set(ax) <= _KNOWN_AXES:
+            raise InputError(f"{path}: axes {axes!r} do not fit data of shape {shape}: give "
+                             f"{len(shape)} distinct letters from TCZYXS")
+        return ax
+    if len(shape) < 3:
+        raise InputError(f"{path}: 2D data (shape {shape}); DVC needs 3D volumes")
+    if set(file_axes) <= _KNOWN_AXES and len(set(file_axes)) == len(file_axes):
+        return file_axes
+    if len(shape) == 3 and file_axes.endswith("YX"):
+        return "ZYX"
+    raise InputError(f"{path}: {len(shape)}D data of shape {shape} without axis metadata "
+                     f"(axes {file_axes!r}); pass axes= / --axes, e.g. TZYX or CZYX")
+
+
+def _array_source(path: Path, series_shape: tuple[int, ...]):
+    """A function ``read(index)`` returning ``series0[index]``, and the reader's name.
+
+    A memory map when the data are uncompressed and contiguous; else a zarr view of the TIFF
+    opened per read (so no file handle outlives the call); else, without zarr, the whole
+    series loaded once.
+    """
+    import tifffile
+
+    try:
+        mm = tifffile.memmap(path, series=0, mode="r")
+    except Exception:  # compressed, tiled or non-contiguous: not memory-mappable
+        mm = None
+    if mm is not None and mm.shape == series_shape:
+        return (lambda index: mm[index]), "memmap"
+    try:
+        import zarr
+    except ImportError:
+        data = tifffile.imread(path, series=0)
+        return (lambda index: data[index]), "loaded"
+
+    def read(index):
+        with tifffile.TiffFile(path) as tif, tif.series[0].aszarr(level=0) as store:
+            return zarr.open(store, mode="r")[index]
+    return read, "zarr"
+
+
+def _file_voxel_size(tif, path: Path) -> tuple[tuple[float, float, float] | None, str]:
+    """The file's calibration in µm, or None with a note on what was found."""
+    vs, note = None, ""
+    if tif.is_ome and tif.ome_metadata:
+        vs, note = _ome_voxel_size(tif.ome_metadata, path)
+    if vs is None and tif.is_imagej and tif.imagej_metadata is not None:
+        vs, ij_note = _imagej_voxel_size(tif.imagej_metadata, tif.pages.first, path)
+        note = ij_note if vs is not None or not note else f"{note}; {ij_note}"
+    return vs, note
+
+
+def _ome_voxel_size(xml: str, path: Path) -> tuple[tuple[float, float, float] | None, str]:
+    try:
+        root = ET.fromstring(xml)
+    except ET.ParseError as exc:
+        return None, f"unparsable OME-XML: {exc}"
+    pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
+    if pixels is None:
+        return None, "OME-XML without Pixels"
+    sizes, missing = [], []
+    for ax in "ZYX":
+        value = pixels.get(f"PhysicalSize{ax}")
+        if value is None:
+            missing.append(f"PhysicalSize{ax}")
+            continue
+        # OME's default unit for PhysicalSize is the micrometre.
+        unit = pixels.get(f"PhysicalSize{ax}Unit", "µm")
+        try:
+            v = float(value)
+        except ValueError:
+            raise InputError(f"{path}: OME PhysicalSize{ax}={value!r} is not a number") from None
+        sizes.append(v * unit_to_um(unit, f"{path}: OME PhysicalSize{ax}Unit"))
+    if missing:
+        if len(missing) == 3:
+            return None, "OME-XML without PhysicalSize"
+        return None, f"OME-XML lacks {', '.join(missing)}"
+    if not all(math.isfinite(v) and v > 0 for v in sizes):
+        raise InputError(f"{path}: OME PhysicalSize values must be positive, got {sizes}")
+    return tuple(sizes), "OME PhysicalSizeZ/Y/X"
+
+
+def _imagej_voxel_size(meta: dict, page,
+                       path: Path) -> tuple[tuple[float, float, float] | None, str]:
+    unit = str(meta.get("unit", "")).strip()
+    if unit.lower() in _UNCALIBRATED:
+        return None, "ImageJ metadata without a length unit"
+    factor = unit_to_um(unit, f"{path}: ImageJ unit")
+    spacing = meta.get("spacing")
+    xy = []
+    for tag in ("YResolution", "XResolution"):
+        res = page.tags.get(tag)
+        if res is None:
+            return None, f"ImageJ file without {tag}"
+        num, den = res.value
+        if num <= 0 or den <= 0:
+            return None, f"ImageJ file with {tag} {num}/{den}"
+        xy.append(den / num * factor)  # the tag holds pixels per unit
+    if spacing is None:
+        return None, "ImageJ metadata without 'spacing' (z step)"
+    try:
+        dz = float(spacing) * factor
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: ImageJ spacing={spacing!r} is not a number") from None
+    if not (math.isfinite(dz) and dz > 0):
+        raise InputError(f"{path}: ImageJ spacing must be positive, got {spacing!r}")
+    return (dz, xy[0], xy[1]), "ImageJ spacing + X/YResolution"

@@ -1,0 +1,201 @@
+"""Displacement stores (zarr v3 / npz) and VTK output.
+
+Fields are hand-made with known values (random u, a NaN/invalid pattern), so a round trip
+must give them back bit for bit: float32 data are stored as float32, comparisons are exact.
+The VTK files are parsed back with xml.etree and decoded independently of the writer.
+"""
+
+from __future__ import annotations
+
+import base64
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.errors import InputError
+from dvcpipe.io.results import DisplacementStore, read_displacements, write_displacements
+from dvcpipe.io.vtk import write_vtk
+
+FORMATS = ["zarr", "npz"]
+
+
+def make_field(seed: int, shape=(3, 4, 5), spacing=(2.0, 1.0, 0.5)) -> DisplacementField:
+    rng = np.random.default_rng(seed)
+    grid = tuple(np.arange(4, 4 + n) * s * 4 for n, s in zip(shape, spacing, strict=True))
+    u = rng.normal(size=(3, *shape)).astype(np.float32)
+    valid = rng.random(shape) > 0.2
+    u[:, ~valid] = np.nan
+    quality = rng.random(shape).astype(np.float32)
+    info = {"converged": bool(seed % 2), "iterations": 3 + seed,
+            "history": [np.float64(0.5), np.inf], "settings": {"window": (32, 32, 16)}}
+    return DisplacementField(grid=grid, u=u, quality=quality, valid=valid, info=info)
+
+
+def assert_same(a: DisplacementField, b: DisplacementField) -> None:
+    for ga, gb in zip(a.grid, b.grid, strict=True):
+        np.testing.assert_array_equal(ga, gb)
+    np.testing.assert_array_equal(a.u, b.u)  # NaN == NaN here
+    np.testing.assert_array_equal(a.valid, b.valid)
+    np.testing.assert_array_equal(a.quality, b.quality)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_round_trip_with_attrs(tmp_path, fmt):
+    fields = [make_field(s) for s in range(3)]
+    path = write_displacements(tmp_path / f"r.{fmt}", fields,
+                               attrs={"voxel_size": (2.0, 0.5, 0.5), "inputs": ["a.tif"]})
+    back = read_displacements(path)
+    assert len(back) == 3
+    for k, (a, b) in enumerate(zip(fields, back, strict=True)):
+        assert_same(a, b)
+        assert b.info["time_index"] == k and b.info["stack_index"] == k + 1
+        assert b.info["converged"] == a.converged
+        assert b.info["iterations"] == a.info["iterations"]
+        assert b.info["history"] == [0.5, None]  # non-finite floats become null
+        assert b.info["settings"] == {"window": [32, 32, 16]}
+        assert b.info["attrs"]["voxel_size"] == [2.0, 0.5, 0.5]
+        assert b.info["attrs"]["stack_index"] == [1, 2, 3]
+    with pytest.raises(InputError, match="exists"):
+        write_displacements(path, fields)
+    write_displacements(path, fields[:1], overwrite=True)
+    assert len(read_displacements(path)) == 1
+
+
+def test_zarr_layout_is_plain_zarr_v3(tmp_path):
+    import zarr
+
+    fields = [make_field(s) for s in range(2)]
+    path = write_displacements(tmp_path / "r.zarr", fields, attrs={"voxel_size": [1, 1, 1]})
+    group = zarr.open_group(path, mode="r")
+    assert group.metadata.zarr_format == 3
+    assert group["u"].shape == (2, 3, 3, 4, 5) and group["u"].dtype == np.float32
+    assert group["valid"].dtype == bool and group["quality"].shape == (2, 3, 4, 5)
+    np.testing.assert_array_equal(group["grid_x"][...], fields[0].grid[2])
+    assert group.attrs["converged"] == [False, True]
+    assert group.attrs["iterations"] == [3, 4]
+
+
+def test_npz_loads_without_pickle(tmp_path):
+    path = write_displacements(tmp_path / "r.npz", [make_field(0)])
+    with np.load(path, allow_pickle=False) as npz:
+        assert set(npz.files) >= {"u", "grid_z", "grid_y", "grid_x", "valid", "quality"}
+        assert npz["u"].shape == (1, 3, 3, 4, 5)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_incremental_store_resumes(tmp_path, fmt):
+    path = tmp_path / f"s.{fmt}"
+    attrs = {"settings": {"window": 32}, "inputs": ["a", "b", "c", "d"]}
+    fields = [make_field(s) for s in range(3)]
+    store = DisplacementStore(path, 3, attrs=attrs)
+    assert store.done == () and not path.exists()  # nothing is written before a result
+    store.write(1, fields[1])
+    # An interrupted run: a fresh store object sees exactly what was finished.
+    again = DisplacementStore(path, 3, attrs=attrs)
+    assert again.done == (1,) and not again.complete
+    assert_same(again.read(1), fields[1])
+    with pytest.raises(InputError, match="1 of 3"):
+        read_displacements(path)
+    part = read_displacements(path, partial=True)
+    assert [f.info["time_index"] for f in part] == [1]
+    again.write(0, fields[0])
+    again.write(2, fields[2])
+    assert again.complete
+    for a, b in zip(fields, read_displacements(path), strict=True):
+        assert_same(a, b)
+    assert sorted(DisplacementStore(path, 3, attrs=attrs).finished()) == [0, 1, 2]
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_store_of_another_run_is_not_mixed(tmp_path, fmt):
+    path = tmp_path / f"s.{fmt}"
+    store = DisplacementStore(path, 2, attrs={"settings": {"window": 32}})
+    store.write(0, make_field(0))
+    with pytest.raises(InputError, match=r"different run.*settings"):
+        DisplacementStore(path, 2, attrs={"settings": {"window": 16}})
+    with pytest.raises(InputError, match="n_times"):
+        DisplacementStore(path, 3, attrs={"settings": {"window": 32}})
+    # overwrite: the old store survives until the first new result replaces it
+    fresh = DisplacementStore(path, 2, attrs={"settings": {"window": 16}}, overwrite=True)
+    assert fresh.done == ()
+    assert len(read_displacements(path, partial=True)) == 1
+    fresh.write(1, make_field(5))
+    back = read_displacements(path, partial=True)
+    assert [f.info["time_index"] for f in back] == [1]
+    assert back[0].info["attrs"]["settings"] == {"window": 16}
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_foreign_file_is_refused(tmp_path, fmt):
+    path = tmp_path / f"x.{fmt}"
+    if fmt == "npz":
+        np.savez(path, a=np.zeros(3))
+    else:
+        path.mkdir()
+        (path / "junk.txt").write_text("not zarr")
+    with pytest.raises(InputError, match="overwrite"):
+        DisplacementStore(path, 2)
+    with pytest.raises(InputError):
+        read_displacements(path)
+
+
+def test_bad_suffix_and_grid_change(tmp_path):
+    with pytest.raises(InputError, match=r"\.zarr"):
+        DisplacementStore(tmp_path / "out.h5", 2)
+    store = DisplacementStore(tmp_path / "s.npz", 2)
+    store.write(0, make_field(0))
+    with pytest.raises(ValueError, match="grid"):
+        store.write(1, make_field(1, shape=(3, 4, 6)))
+
+
+def parse_array(el: ET.Element) -> np.ndarray:
+    """Decode a VTK XML DataArray (ascii, or binary with a separate UInt64 header)."""
+    dtype = {"Float32": "<f4", "UInt8": "u1"}[el.get("type")]
+    text = el.text.strip()
+    if el.get("format") == "ascii":
+        return np.array(text.split(), dtype=np.float64).astype(dtype)
+    nbytes = int(np.frombuffer(base64.b64decode(text[:12]), "<u8")[0])
+    data = np.frombuffer(base64.b64decode(text[12:]), dtype)
+    assert data.nbytes == nbytes
+    return data
+
+
+@pytest.mark.parametrize("encoding", ["base64", "ascii"])
+def test_vtk_parses_back(tmp_path, encoding):
+    fields = [make_field(0), make_field(1)]
+    pvd = write_vtk(tmp_path / "vtk", fields, encoding=encoding, times=[5.0, 10.0])
+    coll = ET.parse(pvd).getroot()
+    sets = coll.findall("./Collection/DataSet")
+    assert [float(d.get("timestep")) for d in sets] == [5.0, 10.0]
+    for field, ds in zip(fields, sets, strict=True):
+        root = ET.parse(pvd.parent / ds.get("file")).getroot()
+        assert root.get("type") == "ImageData" and root.get("header_type") == "UInt64"
+        image = root.find("ImageData")
+        nz, ny, nx = field.shape
+        assert image.get("WholeExtent") == f"0 {nx - 1} 0 {ny - 1} 0 {nz - 1}"
+        # make_field: grid = (4 + i) * 4 * spacing -> origin 16 * spacing, step 4 * spacing
+        np.testing.assert_allclose([float(v) for v in image.get("Origin").split()],
+                                   [8.0, 16.0, 32.0])
+        np.testing.assert_allclose([float(v) for v in image.get("Spacing").split()],
+                                   [2.0, 4.0, 8.0])
+        arrays = {el.get("Name"): parse_array(el) for el in image.iter("DataArray")}
+        disp = arrays["displacement"].reshape(nz, ny, nx, 3)
+        # VTK point order: x fastest; components (x, y, z)
+        for comp, axis in ((0, 2), (1, 1), (2, 0)):
+            np.testing.assert_array_equal(disp[..., comp], field.u[axis])
+        np.testing.assert_array_equal(arrays["valid"].reshape(nz, ny, nx), field.valid)
+        np.testing.assert_array_equal(arrays["quality"].reshape(nz, ny, nx), field.quality)
+        mag = np.sqrt((field.u.astype(np.float64) ** 2).sum(axis=0))
+        np.testing.assert_allclose(arrays["magnitude"].reshape(nz, ny, nx), mag, rtol=1e-6)
+    with pytest.raises(InputError, match="exists"):
+        write_vtk(tmp_path / "vtk", fields)
+
+
+def test_vtk_refuses_irregular_grid(tmp_path):
+    f = make_field(0)
+    f.grid = (f.grid[0], np.array([0.0, 1.0, 3.0, 4.0]), f.grid[2])
+    with pytest.raises(ValueError, match="uniform"):
+        write_vtk(tmp_path, [f])
+    assert not any(tmp_path.iterdir())  # nothing written
