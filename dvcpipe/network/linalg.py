@@ -30,7 +30,7 @@ Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSol
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 from typing import Protocol
 
 import numpy as np
@@ -51,7 +51,13 @@ __all__ = [
 
 _AUTO_ORDER = ("pardiso", "cholmod", "superlu")
 _ALL = ("pardiso", "cholmod", "superlu", "amg")
-_MODULE = {"pardiso": "pypardiso", "cholmod": "sksparse", "superlu": "scipy", "amg": "pyamg"}
+_MODULE = {"pardiso": "pypardiso", "cholmod": "scikit-sparse", "superlu": "scipy", "amg": "pyamg"}
+_IMPORT = {
+    "pardiso": "pypardiso.pardiso_wrapper",
+    "cholmod": "sksparse.cholmod",
+    "superlu": "scipy.sparse.linalg",
+    "amg": "pyamg",
+}
 
 
 class LinearSolverError(RuntimeError):
@@ -72,11 +78,12 @@ class SparseSolver(Protocol):
 
 
 def _installed(name: str) -> bool:
-    module = _MODULE[name]
-    if importlib.util.find_spec(module) is None:
+    # Import rather than find_spec: a wheel whose shared library fails to load (MKL,
+    # SuiteSparse) is not available either.
+    try:
+        importlib.import_module(_IMPORT[name])
+    except (ImportError, OSError):
         return False
-    if name == "cholmod":
-        return importlib.util.find_spec("sksparse.cholmod") is not None
     return True
 
 

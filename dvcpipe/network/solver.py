@@ -353,6 +353,8 @@ class _Newton:
         self.tol, self.atol, self.max_iterations = tol, atol, max_iterations
         self.count = _Counters()
         self._fallback_solver: SparseSolver | None = None
+        self.failure = ""
+        self.fatal = False
 
     def norms(self, f: NDArray[np.float64]) -> tuple[float, float]:
         t = self.truss
@@ -465,7 +467,10 @@ class _Newton:
         self.count.iterations += 1
         try:
             duf = self.direction(st, rhs, descent=False)
-        except LinearSolverError:
+        except LinearSolverError as exc:
+            # The tangent at an equilibrium does not depend on the step size: cutting the
+            # step cannot help, so this failure is final.
+            self.failure, self.fatal = f"tangent at the last equilibrium: {exc}", True
             return u, st, f, False
         trial_u = u + dp
         trial_u[t.free_dofs] += duf
@@ -477,6 +482,7 @@ class _Newton:
             trial_u[t.free_dofs] += alpha * duf
             st_new = t.state(trial_u)
         if st_new is None:
+            self.failure = "the load step collapses or overstretches an element"
             return u, st, f, False
         u, st = trial_u, st_new
         f = t.internal_force(st)
@@ -488,19 +494,25 @@ class _Newton:
             self.count.iterations += 1
             try:
                 duf = self.direction(st, rhs, descent=True)
-            except LinearSolverError:
+            except LinearSolverError as exc:
+                self.failure = str(exc)
                 return u, st, f, False
             du_full = np.zeros_like(u)
             du_full[t.free_dofs] = duf
             g0 = -float(rhs @ duf)
             if not g0 < 0.0:
+                self.failure = "no descent direction"
                 return u, st, f, False
             found = self.line_search(u, du_full, g0)
             if found is None:
+                self.failure = "line search found no admissible state"
                 return u, st, f, False
             u, st, f = found
             self.count.history.append(self.norms(f)[0])
-        return u, st, f, self.is_converged(f)
+        if self.is_converged(f):
+            return u, st, f, True
+        self.failure = f"{self.max_iterations} Newton iterations"
+        return u, st, f, False
 
 
 def solve(
@@ -638,11 +650,11 @@ def solve(
         else:
             cuts += 1
             total_cuts += 1
-            if cuts > int(max_step_cuts):
+            if cuts > int(max_step_cuts) or newton.fatal:
                 u, st, f = u_new, st_new, f_new
                 message = (
-                    f"no convergence: load step {dlam:.3g} failed after {cuts - 1} cuts at "
-                    f"load factor {lam:.4g}"
+                    f"no convergence at load factor {lam:.4g} (step {dlam:.3g}, "
+                    f"{cuts - 1} cuts): {newton.failure}"
                 )
                 break
             dlam *= 0.5
