@@ -52,7 +52,6 @@ from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
 __all__ = [
     "DisplacementStore",
     "read_displacements",
-    "to_json_safe",
     "write_displacements",
 ]
 
@@ -62,20 +61,20 @@ _RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iteratio
 _GRID = ("grid_z", "grid_y", "grid_x")
 
 
-def to_json_safe(obj: Any) -> Any:
+def _json_safe(obj: Any) -> Any:
     """A JSON-serialisable copy of `obj`: numpy values to Python, tuples to lists,
     dataclasses to dicts, paths to strings, non-finite floats to None, other objects to repr.
     """
     if isinstance(obj, Mapping):
-        return {str(k): to_json_safe(v) for k, v in obj.items()}
+        return {str(k): _json_safe(v) for k, v in obj.items()}
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+        return {f.name: _json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (list, tuple, set, frozenset)):
-        return [to_json_safe(v) for v in obj]
+        return [_json_safe(v) for v in obj]
     if isinstance(obj, np.ndarray):
-        return to_json_safe(obj.tolist())
+        return _json_safe(obj.tolist())
     if isinstance(obj, np.generic):
-        return to_json_safe(obj.item())
+        return _json_safe(obj.item())
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if obj is None or isinstance(obj, (bool, int, str)):
@@ -87,7 +86,7 @@ def to_json_safe(obj: Any) -> Any:
 
 def _normalise(attrs: Mapping[str, Any]) -> dict[str, Any]:
     # The JSON round trip makes a fresh run's attributes compare equal to stored ones.
-    return json.loads(json.dumps(to_json_safe(attrs)))
+    return json.loads(json.dumps(_json_safe(attrs)))
 
 
 def _store_format(path: Path) -> str:
@@ -329,7 +328,7 @@ def _new_meta(attrs: dict[str, Any], n_times: int) -> dict[str, Any]:
 
 
 def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[str, Any]:
-    info = to_json_safe(field.info)
+    info = _json_safe(field.info)
     iterations = info.get("iterations")
     meta = json.loads(json.dumps(meta))
     meta["done"] = sorted(set(meta["done"]) | {k})

@@ -321,7 +321,7 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
     try:
         with tifffile.TiffFile(path) as tif:
             if not tif.series:
-                raise InputError(f"{path}: no image data in the TIFF")
+                raise InputError(f"{path}: cannot read as TIFF (no image data)")
             series = tif.series[0]
             file_axes, shape, dtype = series.axes.upper(), tuple(series.shape), series.dtype
             voxel_size, voxel_note = _file_voxel_size(tif, path)

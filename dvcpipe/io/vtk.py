@@ -5,6 +5,8 @@ Public surface
 write_vtk(directory, fields, *, times=None, name="displacement", encoding="base64",
           overwrite=False) -> Path
     One ``.vti`` (VTK XML ImageData) per field plus a ``.pvd`` collection.
+vtk_outputs(directory, n_fields, name="displacement") -> list[Path]
+    The paths `write_vtk` writes (to check they are free before a long run).
 
 Each ``.vti`` holds the grid's origin and spacing in µm and, as point data, ``displacement``
 (a 3-vector in VTK's (x, y, z) component order, µm), ``magnitude`` (|u|, µm), ``valid``
@@ -27,7 +29,7 @@ import numpy as np
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.io.atomic import atomic_path, check_outputs_free
 
-__all__ = ["write_vtk"]
+__all__ = ["vtk_outputs", "write_vtk"]
 
 _VTK_TYPES = {np.dtype("<f4"): "Float32", np.dtype("<f8"): "Float64", np.dtype("u1"): "UInt8"}
 
@@ -73,15 +75,22 @@ def write_vtk(directory: str | os.PathLike, fields: Sequence[DisplacementField],
     times = [float(t) for t in times]
     if len(times) != len(fields):
         raise ValueError(f"{len(times)} times for {len(fields)} fields")
-    directory = Path(directory)
-    vti_names = [f"{name}_{k:04d}.vti" for k in range(len(fields))]
-    pvd = directory / f"{name}.pvd"
-    check_outputs_free([directory / n for n in vti_names] + [pvd], overwrite)
+    outputs = vtk_outputs(directory, len(fields), name)
+    check_outputs_free(outputs, overwrite)
     documents = [_vti_document(f, encoding) for f in fields]  # validate all before writing
-    for vti, doc in zip(vti_names, documents, strict=True):
-        _write_xml(directory / vti, doc)
-    _write_xml(pvd, _pvd_document(vti_names, times))
-    return pvd
+    for path, doc in zip(outputs[:-1], documents, strict=True):
+        _write_xml(path, doc)
+    _write_xml(outputs[-1], _pvd_document([p.name for p in outputs[:-1]], times))
+    return outputs[-1]
+
+
+def vtk_outputs(directory: str | os.PathLike, n_fields: int,
+                name: str = "displacement") -> list[Path]:
+    """The files `write_vtk` writes for `n_fields` fields: the ``.vti`` files, then the
+    ``.pvd``."""
+    directory = Path(directory)
+    return [directory / f"{name}_{k:04d}.vti" for k in range(n_fields)] + [
+        directory / f"{name}.pvd"]
 
 
 def _uniform_axis(g: np.ndarray, axis: str) -> tuple[float, float]:
