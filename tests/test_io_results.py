@@ -50,7 +50,7 @@ def test_round_trip_with_attrs(tmp_path, fmt):
     assert len(back) == 3
     for k, (a, b) in enumerate(zip(fields, back, strict=True)):
         assert_same(a, b)
-        assert b.info["time_index"] == k and b.info["stack_index"] == k + 1
+        assert b.info["stack_index"] == k + 1
         assert b.info["converged"] == a.converged
         assert b.info["iterations"] == a.info["iterations"]
         assert b.info["history"] == [0.5, None]  # non-finite floats become null
@@ -99,7 +99,7 @@ def test_incremental_store_resumes(tmp_path, fmt):
     with pytest.raises(InputError, match="1 of 3"):
         read_displacements(path)
     part = read_displacements(path, partial=True)
-    assert [f.info["time_index"] for f in part] == [1]
+    assert [f.info["stack_index"] for f in part] == [2]
     again.write(0, fields[0])
     again.write(2, fields[2])
     assert again.complete
@@ -123,7 +123,7 @@ def test_store_of_another_run_is_not_mixed(tmp_path, fmt):
     assert len(read_displacements(path, partial=True)) == 1
     fresh.write(1, make_field(5))
     back = read_displacements(path, partial=True)
-    assert [f.info["time_index"] for f in back] == [1]
+    assert [f.info["stack_index"] for f in back] == [2]
     assert back[0].info["attrs"]["settings"] == {"window": 16}
 
 

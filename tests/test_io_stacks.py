@@ -179,3 +179,24 @@ def test_read_mask(tmp_path, tczyx):
     np.testing.assert_array_equal(got, mask > 0)
     with pytest.raises(InputError, match="shape"):
         read_mask(path, (5, 6, 8))
+
+
+@pytest.mark.parametrize("compression", [None, "zlib"])
+def test_one_time_point_is_read_without_loading_the_series(tmp_path, compression):
+    import tracemalloc
+
+    rng = np.random.default_rng(2)
+    data = rng.integers(0, 4000, size=(40, 16, 64, 64)).astype(np.uint16)  # 5.2 MB
+    path = write_ome(tmp_path / "long.ome.tif", data, "TZYX", compression=compression,
+                     PhysicalSizeZ=1.0, PhysicalSizeY=0.2, PhysicalSizeX=0.2)
+    stack = read_stack(path)
+    tracemalloc.start()
+    try:
+        vol = stack.data[13]
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    np.testing.assert_array_equal(vol, data[13])
+    # One volume is 1/40 of the series (131 kB); zarr and the decoder add a few buffers of
+    # that size (~0.6 MB measured), far below the 5.2 MB that loading the series takes.
+    assert peak < data.nbytes / 4, (stack.info["reader"], peak)

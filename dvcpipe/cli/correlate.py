@@ -107,15 +107,14 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from dvcpipe import __version__, dvc
-    from dvcpipe.io import DisplacementStore, read_mask, read_stack, read_stacks, write_vtk
+    from dvcpipe.io import DisplacementStore, read_mask, read_stacks, write_vtk
     from dvcpipe.io.atomic import check_outputs_free
     from dvcpipe.io.vtk import vtk_outputs
 
     window = _triple(args.window, "--window")
     spacing = _triple(args.spacing, "--spacing")
-    kwargs = dict(channel=args.channel, voxel_size=args.voxel_size, axes=args.axes)
     paths = list(args.stacks)
-    stack = read_stack(paths[0], **kwargs) if len(paths) == 1 else read_stacks(paths, **kwargs)
+    stack = read_stacks(paths, channel=args.channel, voxel_size=args.voxel_size, axes=args.axes)
     if len(stack) < 2:
         raise InputError(f"{stack.source}: {len(stack)} time point; correlation needs a "
                          "reference and at least one later stack")

@@ -89,6 +89,18 @@ def _normalise(attrs: Mapping[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(_json_safe(attrs)))
 
 
+def _differing_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """Dotted names of the entries that differ between two nested mappings."""
+    out = []
+    for key in sorted(set(a) | set(b)):
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            out += _differing_keys(va, vb, f"{prefix}{key}.")
+        elif va != vb:
+            out.append(f"{prefix}{key}")
+    return out
+
+
 def _store_format(path: Path) -> str:
     suffix = path.suffix.lower()
     if suffix == ".zarr":
@@ -151,7 +163,7 @@ class DisplacementStore:
         from dvcpipe import __version__
 
         old = {k: v for k, v in meta.items() if k not in _RESERVED}
-        differ = sorted(k for k in set(old) | set(self.attrs) if old.get(k) != self.attrs.get(k))
+        differ = _differing_keys(old, self.attrs)
         if meta["n_times"] != self.n_times:
             differ.insert(0, f"n_times ({meta['n_times']} vs {self.n_times})")
         if meta["dvcpipe"].get("version") != __version__:
@@ -288,9 +300,10 @@ def read_displacements(path: str | os.PathLike, *,
     Returns
     -------
     list of DisplacementField
-        In time order. ``info`` holds the field's own info (JSON-safe), plus ``time_index``
-        (k), ``stack_index`` (k + 1), ``converged``, ``iterations`` and ``attrs`` (the
-        store's attributes, including the reserved ones).
+        In time order. ``info`` holds the field's own info (JSON-safe), plus
+        ``stack_index`` (k + 1: the deformed stack entry k compares with stack 0),
+        ``converged``, ``iterations`` and ``attrs`` (the store's attributes, including the
+        reserved ones).
 
     Raises
     ------
@@ -370,7 +383,7 @@ def _read_meta(path: Path, fmt: str) -> dict[str, Any]:
 
 def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
     info = dict(meta["time_info"].get(str(k), {}))
-    info.update(time_index=k, stack_index=meta["stack_index"][k],
+    info.update(stack_index=meta["stack_index"][k],
                 converged=meta["converged"][k], iterations=meta["iterations"][k],
                 attrs={key: v for key, v in meta.items() if key != "time_info"})
     return info

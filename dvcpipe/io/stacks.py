@@ -64,8 +64,9 @@ def unit_to_um(unit: str, where: str) -> float:
 class StackData:
     """A (T, Z, Y, X) array-like that reads one time point per index.
 
-    ``data[t]`` returns the ZYX volume of time point `t` as an ndarray of the file's dtype,
-    reading only that volume; floating-point volumes are checked for NaN/Inf as they are read.
+    ``data[t]`` returns the ZYX volume of time point `t` as an ndarray of the file's dtype
+    (a read-only memory-mapped view when the file allows), reading only that volume;
+    floating-point volumes are checked for NaN/Inf as they are read.
     ``np.asarray(data)`` loads everything. Slices along T give another `StackData`.
     """
 
