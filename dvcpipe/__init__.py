@@ -17,6 +17,8 @@ _PUBLIC = {
     "fit_decay": "dvcpipe.fit",
     "fit_cells": "dvcpipe.fit",
     "DisplacementField": "dvcpipe.dvc",
+    "correlate": "dvcpipe.dvc",
+    "correlate_series": "dvcpipe.dvc",
     "InputError": "dvcpipe.errors",
     "read_stack": "dvcpipe.io",
     "read_stacks": "dvcpipe.io",

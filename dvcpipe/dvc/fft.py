@@ -1,0 +1,340 @@
+"""Batched zero-normalised cross-correlation (ZNCC) of subsets by FFT.
+
+Subsets are cut from two volumes, centred on their valid voxels, normalised to unit norm and
+zero-padded to an FFT-friendly size (`scipy.fft.next_fast_len`); their circular
+cross-correlation comes from one batched `rfftn`/`irfftn` over the subset axis. The peak of
+the correlation is the ZNCC at that lag (1 = perfect match). Batches are sized to a memory
+budget. The compiled kernels have pure-numpy references (``*_reference``) used by the tests.
+
+Public surface
+--------------
+fft_shape(window) -> padded FFT shape
+extract_subsets(a, b, starts, window, fft_shape, saturation) -> (sa, sb, stats)
+find_peaks(corr, max_lag) -> (lag, neighbourhood, peak)
+zncc_peaks(a, b, starts, window, *, max_lag, saturation, memory_mb, workers) -> SubsetPeaks
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.fft
+from numba import njit, prange
+
+__all__ = ["SubsetPeaks", "extract_subsets", "fft_shape", "find_peaks", "zncc_peaks"]
+
+# Columns of the per-subset statistics returned by `extract_subsets`.
+N_USED, STD_A, STD_B, N_SATURATED = range(4)
+
+
+def fft_shape(window: Sequence[int]) -> tuple[int, int, int]:
+    """FFT size per axis: the next fast length at or above the window."""
+    return tuple(scipy.fft.next_fast_len(int(w), real=True) for w in window)
+
+
+@njit(cache=True, parallel=True)
+def _extract(a, b, starts, window, fshape, saturation):  # pragma: no cover - compiled
+    nb = starts.shape[0]
+    nz, ny, nx = a.shape
+    wz, wy, wx = window[0], window[1], window[2]
+    sa = np.zeros((nb, fshape[0], fshape[1], fshape[2]), dtype=np.float32)
+    sb = np.zeros((nb, fshape[0], fshape[1], fshape[2]), dtype=np.float32)
+    stats = np.zeros((nb, 4))
+    for k in prange(nb):
+        z0, y0, x0 = starts[k, 0], starts[k, 1], starts[k, 2]
+        n = 0
+        sum_a = 0.0
+        sum_b = 0.0
+        n_sat = 0
+        for i in range(wz):
+            z = z0 + i
+            if z < 0 or z >= nz:
+                continue
+            for j in range(wy):
+                y = y0 + j
+                if y < 0 or y >= ny:
+                    continue
+                for m in range(wx):
+                    x = x0 + m
+                    if x < 0 or x >= nx:
+                        continue
+                    va = a[z, y, x]
+                    vb = b[z, y, x]
+                    if np.isfinite(va) and np.isfinite(vb):
+                        n += 1
+                        sum_a += va
+                        sum_b += vb
+                        if va >= saturation or vb >= saturation:
+                            n_sat += 1
+        stats[k, 0] = n
+        stats[k, 3] = n_sat
+        if n == 0:
+            continue
+        mean_a = sum_a / n
+        mean_b = sum_b / n
+        ss_a = 0.0
+        ss_b = 0.0
+        for i in range(wz):
+            z = z0 + i
+            if z < 0 or z >= nz:
+                continue
+            for j in range(wy):
+                y = y0 + j
+                if y < 0 or y >= ny:
+                    continue
+                for m in range(wx):
+                    x = x0 + m
+                    if x < 0 or x >= nx:
+                        continue
+                    va = a[z, y, x]
+                    vb = b[z, y, x]
+                    if np.isfinite(va) and np.isfinite(vb):
+                        da = va - mean_a
+                        db = vb - mean_b
+                        sa[k, i, j, m] = da
+                        sb[k, i, j, m] = db
+                        ss_a += da * da
+                        ss_b += db * db
+        stats[k, 1] = np.sqrt(ss_a / n)
+        stats[k, 2] = np.sqrt(ss_b / n)
+        # Unit norm: the circular correlation of the pair is then the ZNCC at each lag.
+        ia = 1.0 / np.sqrt(ss_a) if ss_a > 0 else 0.0
+        ib = 1.0 / np.sqrt(ss_b) if ss_b > 0 else 0.0
+        for i in range(wz):
+            for j in range(wy):
+                for m in range(wx):
+                    sa[k, i, j, m] *= ia
+                    sb[k, i, j, m] *= ib
+    return sa, sb, stats
+
+
+def extract_subsets(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequence[int],
+                    fshape: Sequence[int], saturation: float = np.inf):
+    """Cut, centre and normalise subsets of two volumes.
+
+    Parameters
+    ----------
+    a, b : ndarray, float32, shape (nz, ny, nx)
+        Volumes; NaN voxels (masked, outside after warping) are left out of a subset, in both.
+    starts : ndarray, int64, shape (nb, 3)
+        First voxel (z, y, x) of each subset; subsets may reach beyond the volume (those
+        voxels are left out).
+    window : (wz, wy, wx)
+        Subset shape in voxels.
+    fshape : (fz, fy, fx)
+        Padded shape (>= window).
+    saturation : float
+        Voxels at or above this value count as saturated.
+
+    Returns
+    -------
+    sa, sb : ndarray, float32, shape (nb, fz, fy, fx)
+        Zero-mean, unit-norm subsets (zero at left-out voxels and in the padding).
+    stats : ndarray, float64, shape (nb, 4)
+        Per subset: voxels used, standard deviation of a and of b, saturated voxels.
+    """
+    return _extract(np.ascontiguousarray(a, dtype=np.float32),
+                    np.ascontiguousarray(b, dtype=np.float32),
+                    np.ascontiguousarray(starts, dtype=np.int64),
+                    np.asarray(window, dtype=np.int64), np.asarray(fshape, dtype=np.int64),
+                    float(saturation))
+
+
+def extract_subsets_reference(a, b, starts, window, fshape, saturation=np.inf):
+    """Pure-numpy reference of `extract_subsets`."""
+    nb = len(starts)
+    sa = np.zeros((nb, *fshape), dtype=np.float32)
+    sb = np.zeros((nb, *fshape), dtype=np.float32)
+    stats = np.zeros((nb, 4))
+    pad = [(w, w) for w in window]
+    ap = np.pad(a.astype(np.float64), pad, constant_values=np.nan)
+    bp = np.pad(b.astype(np.float64), pad, constant_values=np.nan)
+    for k, s in enumerate(starts):
+        sl = tuple(slice(s[i] + window[i], s[i] + 2 * window[i]) for i in range(3))
+        va, vb = ap[sl], bp[sl]
+        ok = np.isfinite(va) & np.isfinite(vb)
+        n = ok.sum()
+        stats[k, 0] = n
+        stats[k, 3] = np.sum(ok & ((va >= saturation) | (vb >= saturation)))
+        if n == 0:
+            continue
+        da = np.where(ok, va - va[ok].mean(), 0.0)
+        db = np.where(ok, vb - vb[ok].mean(), 0.0)
+        stats[k, 1] = np.sqrt(np.sum(da ** 2) / n)
+        stats[k, 2] = np.sqrt(np.sum(db ** 2) / n)
+        na, nb_ = np.sqrt(np.sum(da ** 2)), np.sqrt(np.sum(db ** 2))
+        win = tuple(slice(0, w) for w in window)
+        sa[k][win] = da / na if na > 0 else 0.0
+        sb[k][win] = db / nb_ if nb_ > 0 else 0.0
+    return sa, sb, stats
+
+
+@njit(cache=True, parallel=True)
+def _peaks(corr, max_lag):  # pragma: no cover - compiled
+    nb, fz, fy, fx = corr.shape
+    lag = np.zeros((nb, 3), dtype=np.int64)
+    nbhd = np.zeros((nb, 27))
+    peak = np.full(nb, -np.inf)
+    for k in prange(nb):
+        best = -np.inf
+        bz = 0
+        by = 0
+        bx = 0
+        for dz in range(-max_lag[0], max_lag[0] + 1):
+            iz = dz % fz
+            for dy in range(-max_lag[1], max_lag[1] + 1):
+                iy = dy % fy
+                for dx in range(-max_lag[2], max_lag[2] + 1):
+                    v = corr[k, iz, iy, dx % fx]
+                    if v > best:
+                        best = v
+                        bz = dz
+                        by = dy
+                        bx = dx
+        peak[k] = best
+        lag[k, 0] = bz
+        lag[k, 1] = by
+        lag[k, 2] = bx
+        q = 0
+        for i in range(-1, 2):
+            for j in range(-1, 2):
+                for m in range(-1, 2):
+                    nbhd[k, q] = corr[k, (bz + i) % fz, (by + j) % fy, (bx + m) % fx]
+                    q += 1
+    return lag, nbhd, peak
+
+
+def find_peaks(corr: np.ndarray, max_lag: Sequence[int]):
+    """Integer correlation peak of each subset and its 3x3x3 neighbourhood.
+
+    Parameters
+    ----------
+    corr : ndarray, float32, shape (nb, fz, fy, fx)
+        Circular cross-correlations (lag 0 at index 0).
+    max_lag : (3,) int
+        Lags searched per axis: -max_lag .. max_lag.
+
+    Returns
+    -------
+    lag : ndarray, int64, shape (nb, 3)
+        Signed lag (z, y, x) of the maximum.
+    neighbourhood : ndarray, float64, shape (nb, 27)
+        Correlation at lag + (i, j, k), i, j, k in (-1, 0, 1), C order (circular).
+    peak : ndarray, float64, shape (nb,)
+        The maximum.
+    """
+    return _peaks(np.ascontiguousarray(corr, dtype=np.float32),
+                  np.asarray(max_lag, dtype=np.int64))
+
+
+def find_peaks_reference(corr, max_lag):
+    """Pure-numpy reference of `find_peaks`."""
+    nb, fz, fy, fx = corr.shape
+    rz, ry, rx = (np.arange(-m, m + 1) for m in max_lag)
+    lag = np.zeros((nb, 3), dtype=np.int64)
+    nbhd = np.zeros((nb, 27))
+    peak = np.zeros(nb)
+    for k in range(nb):
+        sub = corr[k][np.ix_(rz % fz, ry % fy, rx % fx)]
+        i = np.unravel_index(np.argmax(sub), sub.shape)
+        lag[k] = (rz[i[0]], ry[i[1]], rx[i[2]])
+        peak[k] = sub[i]
+        o = np.arange(-1, 2)
+        nbhd[k] = corr[k][np.ix_((lag[k, 0] + o) % fz, (lag[k, 1] + o) % fy,
+                                 (lag[k, 2] + o) % fx)].ravel()
+    return lag, nbhd, peak
+
+
+@dataclass
+class SubsetPeaks:
+    """Correlation peaks of a set of subsets.
+
+    Attributes
+    ----------
+    lag : (nb, 3) int64
+        Integer displacement of b relative to a, in voxels (z, y, x).
+    neighbourhood : (nb, 27) float64
+        Correlation around the peak, for the sub-voxel estimators.
+    peak : (nb,) float64
+        ZNCC at the integer peak.
+    stats : (nb, 4) float64
+        See `extract_subsets`.
+    timings : dict
+        Seconds spent in extraction, FFTs and peak search.
+    """
+
+    lag: np.ndarray
+    neighbourhood: np.ndarray
+    peak: np.ndarray
+    stats: np.ndarray
+    timings: dict = field(default_factory=dict)
+
+
+def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
+               max_lag: Sequence[int] | None = None, saturation: float = np.inf,
+               memory_mb: float = 256.0, workers: int = -1) -> SubsetPeaks:
+    """ZNCC of subsets of `a` and `b` at the same places, by batched FFT, and their peaks.
+
+    Parameters
+    ----------
+    a, b : ndarray, float32, shape (nz, ny, nx)
+        Reference-side and deformed-side volumes (NaN = left out).
+    starts : ndarray, int64, shape (nb, 3)
+        First voxel of each subset.
+    window : (wz, wy, wx)
+        Subset shape in voxels.
+    max_lag : (3,) int, optional
+        Search radius in voxels; default just under half the window.
+    saturation : float
+        See `extract_subsets`.
+    memory_mb : float
+        Budget for one batch (subsets, spectra and correlations together), MiB.
+    workers : int
+        Threads for scipy.fft (-1: all).
+
+    Returns
+    -------
+    SubsetPeaks
+        A positive lag means b's content sits at larger coordinates than a's.
+    """
+    window = tuple(int(w) for w in window)
+    fshape = fft_shape(window)
+    if max_lag is None:
+        max_lag = [max(1, min(w // 2, (f - 1) // 2)) for w, f in zip(window, fshape,
+                                                                      strict=True)]
+    n_real = int(np.prod(fshape))
+    n_cplx = fshape[0] * fshape[1] * (fshape[2] // 2 + 1)
+    # Two real subsets, two spectra (complex64), one correlation: bytes per subset.
+    per_subset = 4 * (3 * n_real) + 8 * (2 * n_cplx)
+    batch = max(1, int(memory_mb * 2 ** 20 // per_subset))
+    nb = len(starts)
+    lag = np.zeros((nb, 3), dtype=np.int64)
+    nbhd = np.zeros((nb, 27))
+    peak = np.zeros(nb)
+    stats = np.zeros((nb, 4))
+    t = {"extract_s": 0.0, "fft_s": 0.0, "peak_s": 0.0}
+    axes = (1, 2, 3)
+    for lo in range(0, nb, batch):
+        hi = min(nb, lo + batch)
+        t0 = time.perf_counter()
+        sa, sb, stats[lo:hi] = extract_subsets(a, b, starts[lo:hi], window, fshape, saturation)
+        t1 = time.perf_counter()
+        fa = scipy.fft.rfftn(sa, s=fshape, axes=axes, workers=workers)
+        del sa
+        fb = scipy.fft.rfftn(sb, s=fshape, axes=axes, workers=workers)
+        del sb
+        np.conjugate(fa, out=fa)
+        fa *= fb
+        del fb
+        corr = scipy.fft.irfftn(fa, s=fshape, axes=axes, workers=workers)
+        del fa
+        t2 = time.perf_counter()
+        lag[lo:hi], nbhd[lo:hi], peak[lo:hi] = find_peaks(corr, max_lag)
+        t3 = time.perf_counter()
+        t["extract_s"] += t1 - t0
+        t["fft_s"] += t2 - t1
+        t["peak_s"] += t3 - t2
+    return SubsetPeaks(lag=lag, neighbourhood=nbhd, peak=peak, stats=stats, timings=t)

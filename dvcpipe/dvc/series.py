@@ -1,0 +1,175 @@
+"""Displacement fields of a time series of volumes.
+
+Public surface
+--------------
+correlate_series(stacks, *, mode="cumulative" | "incremental", done, on_result, progress,
+                 **correlate_kwargs) -> list[DisplacementField]
+sample_field(field, points_um) -> displacement (P, 3) µm at arbitrary points (trilinear)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from dvcpipe.dvc.engine import correlate
+from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.errors import InputError
+
+__all__ = ["correlate_series", "sample_field"]
+
+MODES = ("cumulative", "incremental")
+
+
+def _trilinear(values: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
+    # values (nc, nz, ny, nx) with NaN where unknown; NaN more than half a grid step beyond
+    # the outer grid points (closer, the end cell is extended linearly: material points of
+    # the outer layer move a little), or where one of the 8 surrounding points is NaN.
+    nc = values.shape[0]
+    idx, frac = [], []
+    inside = np.ones(len(points), dtype=bool)
+    for a in range(3):
+        g = grid[a]
+        if len(g) == 1:
+            inside &= np.isfinite(points[:, a])
+            idx.append(np.zeros(len(points), dtype=np.int64))
+            frac.append(np.zeros(len(points)))
+            continue
+        t = (points[:, a] - g[0]) / (g[1] - g[0])
+        inside &= (t >= -0.5) & (t <= len(g) - 0.5)
+        i0 = np.clip(np.floor(np.nan_to_num(t)), 0, len(g) - 2).astype(np.int64)
+        idx.append(i0)
+        frac.append(np.nan_to_num(t) - i0)
+    out = np.zeros((len(points), nc))
+    for corner in range(8):
+        bits = [(corner >> (2 - a)) & 1 for a in range(3)]
+        w = np.ones(len(points))
+        sel = []
+        for a in range(3):
+            step = 1 if len(grid[a]) > 1 else 0
+            sel.append(idx[a] + bits[a] * step)
+            w *= frac[a] if bits[a] else 1.0 - frac[a]
+        v = values[:, sel[0], sel[1], sel[2]].T
+        # A zero weight must not let a NaN neighbour spoil an exact grid hit.
+        out += np.where(w[:, None] != 0, w[:, None] * v, 0.0)
+    out[~inside] = np.nan
+    return out
+
+
+def sample_field(field: DisplacementField, points_um: np.ndarray) -> np.ndarray:
+    """Displacement at arbitrary points by trilinear interpolation of the valid grid.
+
+    Parameters
+    ----------
+    field : DisplacementField
+    points_um : ndarray, shape (P, 3)
+        Positions (z, y, x) in µm in the field's reference configuration.
+
+    Returns
+    -------
+    ndarray, float64, shape (P, 3)
+        (uz, uy, ux) in µm; NaN more than half a grid step outside the grid, or next to an
+        invalid grid point.
+    """
+    points = np.asarray(points_um, dtype=np.float64).reshape(-1, 3)
+    u = np.where(field.valid[None], field.u.astype(np.float64), np.nan)
+    return _trilinear(u, field.grid, points)
+
+
+def _compose(total: DisplacementField, increment: DisplacementField) -> DisplacementField:
+    # u_k(X) = u_{k-1}(X) + du(X + u_{k-1}(X)): the increment is measured in the
+    # configuration of time k-1, so it is sampled where each material point is then.
+    z, y, x = np.meshgrid(*total.grid, indexing="ij")
+    points = np.stack([z.ravel(), y.ravel(), x.ravel()], axis=1)
+    u_prev = np.where(total.valid[None], total.u.astype(np.float64), np.nan)
+    here = points + u_prev.reshape(3, -1).T
+    finite = np.all(np.isfinite(here), axis=1)
+    du = np.full_like(here, np.nan)
+    du[finite] = sample_field(increment, here[finite])
+    u = u_prev + du.T.reshape(u_prev.shape)
+    q_inc = np.full(len(points), np.nan)
+    q_inc[finite] = _trilinear(increment.quality[None].astype(np.float64), increment.grid,
+                               here[finite])[:, 0]
+    valid = total.valid & np.all(np.isfinite(u), axis=0)
+    u[:, ~valid] = np.nan
+    quality = np.fmin(total.quality, q_inc.reshape(total.shape))
+    info = {**increment.info,
+            "converged": total.converged and increment.converged,
+            "increment_n_valid": int(increment.valid.sum())}
+    return DisplacementField(grid=total.grid, u=u, quality=quality, valid=valid, info=info)
+
+
+def correlate_series(
+    stacks: Sequence[np.ndarray],
+    *,
+    mode: str = "cumulative",
+    done: Mapping[int, DisplacementField] | None = None,
+    on_result: Callable[[int, DisplacementField], None] | None = None,
+    progress: bool = False,
+    **correlate_kwargs: Any,
+) -> list[DisplacementField]:
+    """Displacement of every stack relative to the first.
+
+    Parameters
+    ----------
+    stacks : sequence of N array_like, each (nz, ny, nx)
+        Volumes in time order; may be lazy (each is read when needed).
+    mode : {"cumulative", "incremental"}
+        "cumulative": stack 0 against stack k+1, the previous field as the initial guess
+        (robust to drift, needs the gel to stay similar to its first image).
+        "incremental": stack k against stack k+1, the increments summed along material
+        trajectories, u_k(X) = u_{k-1}(X) + du_k(X + u_{k-1}(X)) (tolerates large total
+        deformation; errors accumulate).
+    done : mapping {k: DisplacementField}, optional
+        Entries already finished: not recomputed, still used to continue.
+    on_result : callable, optional
+        ``on_result(k, field)`` as each new entry finishes (e.g. to store it).
+    progress : bool
+        Progress bar over time points (and `correlate`'s own over iterations).
+    **correlate_kwargs
+        Passed to `dvcpipe.dvc.correlate` (voxel_size, preset, window, ...).
+
+    Returns
+    -------
+    list of DisplacementField, length N - 1
+        Entry k is the displacement of stack k+1 relative to stack 0, on the grid of the
+        first stack; ``info["time_index"] = k + 1`` and ``info["mode"]``.
+    """
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {MODES}, got {mode!r}")
+    n = len(stacks)
+    if n < 2:
+        raise InputError(f"a series needs at least two stacks, got {n}")
+    if "initial" in correlate_kwargs:
+        raise InputError("correlate_series chooses the initial guesses itself")
+    done = dict(done or {})
+    results: list[DisplacementField] = []
+    previous: DisplacementField | None = None
+    previous_increment: DisplacementField | None = None
+    bar = tqdm(total=n - 1, desc="time points", unit="t", disable=not progress)
+    try:
+        for k in range(n - 1):
+            if k in done:
+                field = done[k]
+                previous_increment = None
+            elif mode == "cumulative":
+                field = correlate(stacks[0], stacks[k + 1], initial=previous,
+                                  progress=progress, **correlate_kwargs)
+            else:
+                increment = correlate(stacks[k], stacks[k + 1], initial=previous_increment,
+                                      progress=progress, **correlate_kwargs)
+                field = increment if previous is None else _compose(previous, increment)
+                previous_increment = increment
+            if k not in done:
+                field.info.update({"time_index": k + 1, "mode": mode})
+                if on_result is not None:
+                    on_result(k, field)
+            results.append(field)
+            previous = field
+            bar.update(1)
+    finally:
+        bar.close()
+    return results

@@ -1,0 +1,333 @@
+"""Warping volumes by a displacement field: grid-to-voxel interpolation and image sampling.
+
+Every compiled kernel here has a pure-numpy reference (the ``*_reference`` functions) that the
+tests compare it with.
+
+Public surface
+--------------
+INTERPOLATIONS : "quintic", "cubic" (B-splines) and "linear"
+prefilter(volume, order) -> B-spline coefficients (float32, mirror boundary)
+warp(image, field, factor, *, interpolation) -> image sampled at x + factor * field(x)
+grid_to_points(values, origin, step, coords) -> a grid field sampled on a tensor-product of
+    per-axis coordinates (trilinear, linear extrapolation beyond the grid)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numba import njit, prange
+from scipy import ndimage
+
+__all__ = ["INTERPOLATIONS", "grid_to_points", "prefilter", "warp"]
+
+#: Interpolation name -> B-spline order (1 = trilinear, applied to the image itself).
+INTERPOLATIONS = {"quintic": 5, "cubic": 3, "linear": 1}
+
+
+def prefilter(volume: np.ndarray, order: int = 3) -> np.ndarray:
+    """B-spline coefficients of `volume` (mirror boundary), float32, same shape.
+
+    For ``order=1`` the volume itself (as float32) is returned: trilinear interpolation
+    needs no prefilter.
+    """
+    if order == 1:
+        return np.asarray(volume, dtype=np.float32)
+    return ndimage.spline_filter(np.asarray(volume, dtype=np.float32), order=order,
+                                 output=np.float32, mode="mirror")
+
+
+@njit(cache=True, inline="always")
+def _mirror(j, n):
+    # scipy's "mirror": reflect about the first and last voxel centres (d c b | a b c d | c b a).
+    if n == 1:
+        return 0
+    period = 2 * (n - 1)
+    j = abs(j) % period
+    return period - j if j > n - 1 else j
+
+
+@njit(cache=True, inline="always")
+def _bspline3(t, w):
+    # Cubic B-spline weights of the taps floor(x)-1 .. floor(x)+2, t = x - floor(x).
+    t2 = t * t
+    t3 = t2 * t
+    w[0] = (1.0 - t) ** 3 / 6.0
+    w[1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0
+    w[2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0
+    w[3] = t3 / 6.0
+
+
+@njit(cache=True, inline="always")
+def _bspline5(t, w):
+    # Quintic B-spline weights of the taps floor(x)-2 .. floor(x)+3: beta5(t + 2 - m), with
+    # beta5(x) = sum_k (-1)^k C(6, k) max(0, x + 3 - k)^5 / 120.
+    binom = (1.0, 6.0, 15.0, 20.0, 15.0, 6.0, 1.0)
+    for m in range(6):
+        x = t + 2.0 - m
+        acc = 0.0
+        for k in range(7):
+            v = x + 3.0 - k
+            if v > 0:
+                sign = 1.0 if k % 2 == 0 else -1.0
+                acc += sign * binom[k] * v ** 5
+        w[m] = acc / 120.0
+
+
+@njit(cache=True, parallel=True)
+def _warp_quintic(coeffs, field, factor):  # pragma: no cover - compiled
+    nz, ny, nx = coeffs.shape
+    out = np.empty((nz, ny, nx), dtype=np.float32)
+    for iz in prange(nz):
+        wz = np.empty(6)
+        wy = np.empty(6)
+        wx = np.empty(6)
+        iy_tap = np.empty(6, dtype=np.int64)
+        ix_tap = np.empty(6, dtype=np.int64)
+        for iy in range(ny):
+            for ix in range(nx):
+                pz = iz + factor * field[0, iz, iy, ix]
+                py = iy + factor * field[1, iz, iy, ix]
+                px = ix + factor * field[2, iz, iy, ix]
+                if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
+                        or px < 0.0 or px > nx - 1.0):
+                    out[iz, iy, ix] = np.nan
+                    continue
+                fz = np.floor(pz)
+                fy = np.floor(py)
+                fx = np.floor(px)
+                _bspline5(pz - fz, wz)
+                _bspline5(py - fy, wy)
+                _bspline5(px - fx, wx)
+                z0 = int(fz) - 2
+                y0 = int(fy) - 2
+                x0 = int(fx) - 2
+                for k in range(6):
+                    iy_tap[k] = _mirror(y0 + k, ny)
+                    ix_tap[k] = _mirror(x0 + k, nx)
+                acc = 0.0
+                for a in range(6):
+                    jz = _mirror(z0 + a, nz)
+                    for b in range(6):
+                        row = 0.0
+                        jy = iy_tap[b]
+                        for c in range(6):
+                            row += wx[c] * coeffs[jz, jy, ix_tap[c]]
+                        acc += wz[a] * wy[b] * row
+                out[iz, iy, ix] = acc
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _warp_cubic(coeffs, field, factor):  # pragma: no cover - compiled
+    nz, ny, nx = coeffs.shape
+    out = np.empty((nz, ny, nx), dtype=np.float32)
+    for iz in prange(nz):
+        wz = np.empty(4)
+        wy = np.empty(4)
+        wx = np.empty(4)
+        iy_tap = np.empty(4, dtype=np.int64)
+        ix_tap = np.empty(4, dtype=np.int64)
+        for iy in range(ny):
+            for ix in range(nx):
+                pz = iz + factor * field[0, iz, iy, ix]
+                py = iy + factor * field[1, iz, iy, ix]
+                px = ix + factor * field[2, iz, iy, ix]
+                if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
+                        or px < 0.0 or px > nx - 1.0):
+                    out[iz, iy, ix] = np.nan
+                    continue
+                fz = np.floor(pz)
+                fy = np.floor(py)
+                fx = np.floor(px)
+                _bspline3(pz - fz, wz)
+                _bspline3(py - fy, wy)
+                _bspline3(px - fx, wx)
+                z0 = int(fz) - 1
+                y0 = int(fy) - 1
+                x0 = int(fx) - 1
+                for k in range(4):
+                    iy_tap[k] = _mirror(y0 + k, ny)
+                    ix_tap[k] = _mirror(x0 + k, nx)
+                acc = 0.0
+                for a in range(4):
+                    jz = _mirror(z0 + a, nz)
+                    for b in range(4):
+                        row = 0.0
+                        jy = iy_tap[b]
+                        for c in range(4):
+                            row += wx[c] * coeffs[jz, jy, ix_tap[c]]
+                        acc += wz[a] * wy[b] * row
+                out[iz, iy, ix] = acc
+    return out
+
+
+@njit(cache=True, parallel=True)
+def _warp_linear(image, field, factor):  # pragma: no cover - compiled
+    nz, ny, nx = image.shape
+    out = np.empty((nz, ny, nx), dtype=np.float32)
+    for iz in prange(nz):
+        for iy in range(ny):
+            for ix in range(nx):
+                pz = iz + factor * field[0, iz, iy, ix]
+                py = iy + factor * field[1, iz, iy, ix]
+                px = ix + factor * field[2, iz, iy, ix]
+                if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
+                        or px < 0.0 or px > nx - 1.0):
+                    out[iz, iy, ix] = np.nan
+                    continue
+                z0 = min(int(pz), max(nz - 2, 0))
+                y0 = min(int(py), max(ny - 2, 0))
+                x0 = min(int(px), max(nx - 2, 0))
+                tz = pz - z0
+                ty = py - y0
+                tx = px - x0
+                z1 = min(z0 + 1, nz - 1)
+                y1 = min(y0 + 1, ny - 1)
+                x1 = min(x0 + 1, nx - 1)
+                c00 = image[z0, y0, x0] * (1 - tx) + image[z0, y0, x1] * tx
+                c01 = image[z0, y1, x0] * (1 - tx) + image[z0, y1, x1] * tx
+                c10 = image[z1, y0, x0] * (1 - tx) + image[z1, y0, x1] * tx
+                c11 = image[z1, y1, x0] * (1 - tx) + image[z1, y1, x1] * tx
+                out[iz, iy, ix] = ((c00 * (1 - ty) + c01 * ty) * (1 - tz)
+                                   + (c10 * (1 - ty) + c11 * ty) * tz)
+    return out
+
+
+def warp(image: np.ndarray, field: np.ndarray, factor: float, *,
+         interpolation: str = "cubic") -> np.ndarray:
+    """Sample `image` at ``x + factor * field(x)`` for every voxel x.
+
+    Parameters
+    ----------
+    image : ndarray, float32, shape (nz, ny, nx)
+        For ``"quintic"`` and ``"cubic"`` the B-spline coefficients from `prefilter` (order 5
+        or 3); for ``"linear"`` the image itself.
+    field : ndarray, float32, shape (3, nz, ny, nx)
+        Displacement (z, y, x) in voxels at every voxel.
+    factor : float
+        Multiplies the field (e.g. -0.5 and +0.5 for symmetric warping).
+    interpolation : {"quintic", "cubic", "linear"}
+
+    Returns
+    -------
+    ndarray, float32, shape (nz, ny, nx)
+        NaN where the sample point lies outside the volume (beyond the outer voxel centres):
+        nothing is extrapolated.
+    """
+    image = np.ascontiguousarray(image, dtype=np.float32)
+    field = np.ascontiguousarray(field, dtype=np.float32)
+    if field.shape != (3, *image.shape):
+        raise ValueError(f"field shape {field.shape} does not match image {image.shape}")
+    if interpolation == "quintic":
+        return _warp_quintic(image, field, float(factor))
+    if interpolation == "cubic":
+        return _warp_cubic(image, field, float(factor))
+    if interpolation == "linear":
+        return _warp_linear(image, field, float(factor))
+    raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, "
+                     f"got {interpolation!r}")
+
+
+def warp_reference(image: np.ndarray, field: np.ndarray, factor: float, *,
+                   interpolation: str = "cubic") -> np.ndarray:
+    """Pure scipy reference of `warp` (`image` as `warp` takes it)."""
+    shape = image.shape
+    grid = np.indices(shape, dtype=np.float64)
+    pos = grid + factor * field.astype(np.float64)
+    if interpolation in ("quintic", "cubic"):
+        out = ndimage.map_coordinates(image.astype(np.float64), pos,
+                                      order=INTERPOLATIONS[interpolation], mode="mirror",
+                                      prefilter=False)
+    else:
+        out = ndimage.map_coordinates(image.astype(np.float64), pos, order=1,
+                                      mode="nearest")
+    outside = np.zeros(shape, dtype=bool)
+    for a in range(3):
+        outside |= (pos[a] < 0) | (pos[a] > shape[a] - 1)
+    out[outside] = np.nan
+    return out.astype(np.float32)
+
+
+def _axis_weights(n_grid: int, origin: float, step: float, coords: np.ndarray):
+    # Lower grid index and fractional offset of each coordinate; the cell index is clamped
+    # so that beyond the grid the end cell's line is extended (linear extrapolation).
+    if n_grid == 1:
+        return np.zeros(len(coords), dtype=np.int64), np.zeros(len(coords))
+    t = (np.asarray(coords, dtype=np.float64) - origin) / step
+    i0 = np.clip(np.floor(t), 0, n_grid - 2).astype(np.int64)
+    return i0, t - i0
+
+
+@njit(cache=True, parallel=True)
+def _grid_to_points(values, iz0, tz, iy0, ty, ix0, tx):  # pragma: no cover - compiled
+    nc, gz, gy, gx = values.shape
+    nz, ny, nx = len(iz0), len(iy0), len(ix0)
+    out = np.empty((nc, nz, ny, nx), dtype=np.float32)
+    dz = 1 if gz > 1 else 0
+    dy = 1 if gy > 1 else 0
+    dx = 1 if gx > 1 else 0
+    for iz in prange(nz):
+        a0 = iz0[iz]
+        wz = tz[iz]
+        for iy in range(ny):
+            b0 = iy0[iy]
+            wy = ty[iy]
+            for ix in range(nx):
+                c0 = ix0[ix]
+                wx = tx[ix]
+                for c in range(nc):
+                    v00 = values[c, a0, b0, c0] * (1 - wx) + values[c, a0, b0, c0 + dx] * wx
+                    v01 = (values[c, a0, b0 + dy, c0] * (1 - wx)
+                           + values[c, a0, b0 + dy, c0 + dx] * wx)
+                    v10 = (values[c, a0 + dz, b0, c0] * (1 - wx)
+                           + values[c, a0 + dz, b0, c0 + dx] * wx)
+                    v11 = (values[c, a0 + dz, b0 + dy, c0] * (1 - wx)
+                           + values[c, a0 + dz, b0 + dy, c0 + dx] * wx)
+                    out[c, iz, iy, ix] = ((v00 * (1 - wy) + v01 * wy) * (1 - wz)
+                                          + (v10 * (1 - wy) + v11 * wy) * wz)
+    return out
+
+
+def grid_to_points(values: np.ndarray, origin: Sequence[float], step: Sequence[float],
+                   coords: Sequence[np.ndarray]) -> np.ndarray:
+    """Trilinear interpolation of a field on a regular grid at a tensor product of points.
+
+    Parameters
+    ----------
+    values : ndarray, shape (nc, gz, gy, gx)
+        Field components on the grid (no NaN).
+    origin, step : (3,) float
+        Grid-point coordinates along each axis are ``origin + step * i``.
+    coords : three 1D arrays
+        Coordinates (same units as origin) along z, y, x at which to evaluate.
+
+    Returns
+    -------
+    ndarray, float32, shape (nc, len(coords[0]), len(coords[1]), len(coords[2]))
+        Beyond the outermost grid points the end cells are extended linearly, so a linear
+        field is reproduced exactly everywhere.
+    """
+    values = np.ascontiguousarray(values, dtype=np.float64)
+    w = [_axis_weights(values.shape[1 + a], float(origin[a]), float(step[a]), coords[a])
+         for a in range(3)]
+    return _grid_to_points(values, w[0][0], w[0][1], w[1][0], w[1][1], w[2][0], w[2][1])
+
+
+def grid_to_points_reference(values: np.ndarray, origin: Sequence[float],
+                             step: Sequence[float], coords: Sequence[np.ndarray]) -> np.ndarray:
+    """Pure-numpy reference of `grid_to_points`: separable weight matrices and einsum."""
+    mats = []
+    for a in range(3):
+        n_grid = values.shape[1 + a]
+        i0, t = _axis_weights(n_grid, float(origin[a]), float(step[a]), coords[a])
+        m = np.zeros((len(i0), n_grid))
+        rows = np.arange(len(i0))
+        if n_grid == 1:
+            m[:, 0] = 1.0
+        else:
+            m[rows, i0] += 1.0 - t
+            m[rows, i0 + 1] += t
+        mats.append(m)
+    return np.einsum("zi,yj,xk,cijk->czyx", *mats, values).astype(np.float32)

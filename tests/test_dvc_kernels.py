@@ -1,0 +1,168 @@
+"""Each compiled DVC kernel against its pure-numpy reference, and the estimators on
+analytic peaks."""
+
+import numpy as np
+import pytest
+import scipy.fft
+
+from dvcpipe.dvc import fft, outliers, subpixel, warp
+
+
+@pytest.fixture(scope="module")
+def volume():
+    rng = np.random.default_rng(0)
+    from scipy.ndimage import gaussian_filter
+
+    return gaussian_filter(rng.normal(size=(12, 14, 16)), 1.2).astype(np.float32)
+
+
+@pytest.mark.parametrize("interpolation", ["quintic", "cubic", "linear"])
+def test_warp_matches_scipy_reference(volume, interpolation):
+    rng = np.random.default_rng(1)
+    # Displacements of up to 3 voxels: some sample points fall outside (NaN in both).
+    field = rng.uniform(-3, 3, size=(3, *volume.shape)).astype(np.float32)
+    coeffs = warp.prefilter(volume, warp.INTERPOLATIONS[interpolation])
+    got = warp.warp(coeffs, field, 0.5, interpolation=interpolation)
+    want = warp.warp_reference(coeffs, field, 0.5, interpolation=interpolation)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(want))
+    assert np.isnan(got).any() and np.isfinite(got).any()
+    # float32 sums of 8-216 taps against scipy's float64: round-off of order 1e-6.
+    np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=2e-5)
+
+
+@pytest.mark.parametrize("interpolation", ["quintic", "cubic"])
+def test_spline_warp_interpolates_samples(volume, interpolation):
+    # Integer displacements land on voxels: a B-spline interpolant returns the samples.
+    field = np.zeros((3, *volume.shape), dtype=np.float32)
+    field[2] = 2.0
+    coeffs = warp.prefilter(volume, warp.INTERPOLATIONS[interpolation])
+    got = warp.warp(coeffs, field, 1.0, interpolation=interpolation)
+    np.testing.assert_allclose(got[:, :, :-2], volume[:, :, 2:], atol=1e-5)
+    assert np.isnan(got[:, :, -2:]).all()
+
+
+def test_grid_to_points_matches_reference_and_keeps_linear_fields():
+    rng = np.random.default_rng(2)
+    values = rng.normal(size=(3, 3, 4, 5))
+    origin, step = (1.5, 2.0, 0.5), (4.0, 3.0, 2.5)
+    coords = [np.arange(-2, 14, 0.7), np.arange(0, 15, 1.0), np.arange(-1, 13, 0.9)]
+    got = warp.grid_to_points(values, origin, step, coords)
+    want = warp.grid_to_points_reference(values, origin, step, coords)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+    # A linear field is reproduced exactly, including beyond the outer grid points.
+    gz, gy, gx = (o + s * np.arange(n) for o, s, n in zip(origin, step, (3, 4, 5),
+                                                           strict=True))
+    lin = (0.3 * gz[:, None, None] - 0.2 * gy[None, :, None] + 0.1 * gx[None, None, :]
+           + 1.0)[None]
+    got = warp.grid_to_points(lin, origin, step, coords)[0]
+    z, y, x = np.meshgrid(*coords, indexing="ij")
+    np.testing.assert_allclose(got, 0.3 * z - 0.2 * y + 0.1 * x + 1.0, atol=1e-5)
+
+
+def test_extract_subsets_matches_reference(volume):
+    b = np.roll(volume, 1, axis=2).copy()
+    b[3, 4, 5] = np.nan  # a left-out voxel
+    starts = np.array([[0, 0, 0], [2, 3, 4], [-2, 8, 10], [5, 6, 9]], dtype=np.int64)
+    window, fshape = (6, 6, 8), (8, 8, 8)
+    got = fft.extract_subsets(volume, b, starts, window, fshape, saturation=1.5)
+    want = fft.extract_subsets_reference(volume, b, starts, window, fshape, saturation=1.5)
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-5, atol=1e-6)
+    # Unit norm: the correlation of a subset with itself peaks at exactly 1.
+    np.testing.assert_allclose(np.sum(got[0].astype(np.float64) ** 2, axis=(1, 2, 3)), 1.0,
+                               rtol=1e-5)
+
+
+def test_find_peaks_matches_reference_and_recovers_a_shift(volume):
+    shift = (2, -1, 3)
+    b = np.roll(volume, shift, axis=(0, 1, 2))
+    starts = np.zeros((1, 3), dtype=np.int64)
+    sa, sb, _ = fft.extract_subsets(volume, b, starts, volume.shape, volume.shape)
+    corr = scipy.fft.irfftn(np.conj(scipy.fft.rfftn(sa, axes=(1, 2, 3)))
+                            * scipy.fft.rfftn(sb, axes=(1, 2, 3)), s=volume.shape,
+                            axes=(1, 2, 3)).astype(np.float32)
+    rng = np.random.default_rng(3)
+    corr = np.concatenate([corr, rng.random((3, *volume.shape), dtype=np.float32)])
+    got = fft.find_peaks(corr, (4, 4, 4))
+    want = fft.find_peaks_reference(corr, (4, 4, 4))
+    for g, w in zip(got, want, strict=True):
+        np.testing.assert_allclose(g, w, rtol=1e-6)
+    # A circular shift is recovered exactly, with ZNCC 1.
+    assert tuple(got[0][0]) == shift
+    assert got[2][0] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_zncc_peaks_batches_give_the_same_answer(volume):
+    b = np.roll(volume, (1, 0, -2), axis=(0, 1, 2))
+    starts = np.array([[z, y, 2] for z in (0, 2, 4) for y in (0, 3, 6)], dtype=np.int64)
+    one = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=64)
+    many = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=1e-3)  # 1 per batch
+    np.testing.assert_array_equal(one.lag, many.lag)
+    np.testing.assert_allclose(one.neighbourhood, many.neighbourhood, atol=1e-6)
+
+
+def _peak_samples(offset, fn):
+    o = np.arange(-1.0, 2.0)
+    z, y, x = (g.ravel() for g in np.meshgrid(o, o, o, indexing="ij"))
+    return fn(z - offset[0], y - offset[1], x - offset[2])[None]
+
+
+def test_gaussian_estimator_is_exact_on_a_gaussian_peak():
+    offset = (0.31, -0.17, 0.45)
+    c = _peak_samples(offset, lambda z, y, x: 0.9 * np.exp(-(z**2 / 2.4 + y**2 / 1.6
+                                                             + x**2 / 3.0)))
+    got, ok = subpixel.gaussian3(c)
+    assert ok[0]
+    # The log of a separable Gaussian is an exact parabola per axis.
+    np.testing.assert_allclose(got[0], offset, atol=1e-12)
+
+
+def test_quadratic_estimator_is_exact_on_a_rotated_quadric():
+    offset = np.array([0.2, -0.35, 0.1])
+    h = np.array([[-2.0, 0.4, 0.1], [0.4, -1.5, 0.3], [0.1, 0.3, -1.0]])
+
+    def quadric(z, y, x):
+        d = np.stack([z, y, x])
+        return 1.0 + 0.5 * np.einsum("i...,ij,j...->...", d, h, d)
+
+    got, ok = subpixel.quadratic27(_peak_samples(offset, quadric))
+    assert ok[0]
+    np.testing.assert_allclose(got[0], offset, atol=1e-10)
+
+
+def test_estimators_reject_a_non_peak():
+    flat = np.zeros((1, 27))
+    flat[0, 22] = 1.0  # the maximum is at a neighbour, not at the centre
+    for name in subpixel.ESTIMATORS:
+        _, ok = subpixel.subvoxel(flat, name)
+        assert not ok[0]
+
+
+def test_median_test_matches_reference_and_flags_an_outlier():
+    rng = np.random.default_rng(4)
+    u = rng.normal(scale=0.02, size=(3, 5, 6, 7)) + np.array([1.0, -2.0, 0.5])[:, None, None,
+                                                                               None]
+    u[:, 2, 3, 3] += (1.5, 0.0, 0.0)
+    valid = rng.random((5, 6, 7)) > 0.15
+    valid[2, 3, 3] = True
+    got = outliers.median_test(u, valid)
+    want = outliers.median_test_reference(u, valid)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_allclose(got[1], want[1], equal_nan=True)
+    # The 1.5-voxel jump is 15 eps away from the neighbours; nothing else is (noise 0.2 eps).
+    assert got[0][2, 3, 3]
+    assert got[0].sum() == 1
+
+
+def test_fill_and_smooth_keep_linear_fields():
+    z, y, x = np.meshgrid(np.arange(5.0), np.arange(6.0), np.arange(7.0), indexing="ij")
+    lin = np.stack([0.1 * z + 0.2 * y, -0.3 * x + 1, np.full_like(z, 2.0)])
+    np.testing.assert_allclose(outliers.smooth(lin), lin, atol=1e-12)
+    valid = np.ones(z.shape, dtype=bool)
+    valid[1:3, 2:4, 2:5] = False
+    filled = outliers.fill_invalid(np.where(valid, lin, np.nan), valid)
+    assert np.all(np.isfinite(filled))
+    np.testing.assert_array_equal(filled[:, valid], lin[:, valid])
+    # The grid-Nyquist pattern is removed entirely in the interior.
+    nyq = ((-1.0) ** (z + y + x))[None]
+    assert np.abs(outliers.smooth(nyq)[:, 1:-1, 1:-1, 1:-1]).max() < 1e-12
