@@ -1,0 +1,300 @@
+"""Building blocks shared by the scenes beyond the free circle: mirror planes, cells cut out of
+a lattice, the solve with a scene's options, and the usual summary numbers.
+
+Private to `dvcpipe.network.scenes`; the scenes' own modules are the public surface.
+
+Mirror planes
+-------------
+A problem that is mirror-symmetric about a plane is modelled on one side only. The plane's
+nodes keep the normal coordinate of the lattice (their jitter is tangential only), their
+normal displacement is prescribed zero, and every element lying *in* the plane (both ends
+on it) gets half its rigidity, because in the full network it is shared by the two mirror
+halves. With these three rules the half model is exactly the half of a mirror-symmetric
+full network (`reflect` builds that full network; the tests compare the two), and its
+energy is half the full one. A plane saves the nodes on one side of it: a half, a quarter
+with two planes.
+
+Cells
+-----
+A cell is a region of the lattice (an ellipse, a ball). `cut_cell` keeps its outline — by
+default the inside nodes with an element to an outside node, one to two nodes thick and
+closed — and removes the other inside nodes and the elements joining two outline nodes; the
+scene prescribes the outline's displacement.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+import numpy as np
+
+from dvcpipe.errors import InputError
+from dvcpipe.network.analysis import strain_summary
+from dvcpipe.network.lattice import Network, jitter, remove_elements, select_nodes
+
+# Edges of the strain histogram stored with every run (as the circle scene stores it).
+STRAIN_BINS = np.concatenate([-np.geomspace(1.0, 1e-6, 31), np.geomspace(1e-6, 1.0, 31)])
+
+
+@dataclass(frozen=True)
+class BaseParams:
+    """Parameters every network scene shares (see `dvcpipe.network.scenes.circle.Params`).
+
+    Attributes
+    ----------
+    connectivity : float
+        Target mean connectivity C of strong elements, up to the lattice's maximum
+        (8 in 2D, 14 in 3D).
+    rho : float
+        Compression/tension stiffness ratio of the law, 0 < ρ <= 1.
+    law : {"bilinear", "wlc"}
+    law_options : dict
+        Extra keyword arguments of the law.
+    jitter : float
+        Node jitter as a fraction of the spacing h, in [0, 1).
+    weak : float
+        Rigidity of a weak (deleted) element relative to a strong one, in (0, 1).
+    seed : int
+        Seeds jitter and dilution (independent streams).
+    geometric : bool
+        Geometrically exact solve (False: linearised kinematics).
+    tol : float
+        Solver tolerance: out-of-balance force over reaction force.
+    max_iterations, load_steps : int or None
+        Solver limits; None takes the solver's defaults.
+    linear_solver : str
+        Passed to the solver.
+    store_fields : bool
+        Also store nodes, elements, displacements and element strains with the result.
+    """
+
+    connectivity: float = 8.0
+    rho: float = 0.1
+    law: Literal["bilinear", "wlc"] = "bilinear"
+    law_options: dict[str, float] = field(default_factory=dict)
+    jitter: float = 0.2
+    weak: float = 1e-6
+    seed: int = 0
+    geometric: bool = True
+    tol: float = 1e-8
+    max_iterations: int | None = None
+    load_steps: int | None = None
+    linear_solver: str = "auto"
+    store_fields: bool = False
+
+    def check_common(self, c_max: float) -> None:
+        """Validate the shared fields; `c_max` is the lattice's maximum connectivity."""
+        if not 0.0 < self.connectivity <= c_max:
+            raise InputError(f"connectivity must be in (0, {c_max:g}] for this lattice, "
+                             f"got {self.connectivity}")
+        if not 0.0 < self.rho <= 1.0:
+            raise InputError(f"rho must be in (0, 1], got {self.rho}")
+        if self.law not in ("bilinear", "wlc"):
+            raise InputError(f"law must be 'bilinear' or 'wlc', got {self.law!r}")
+        if not 0.0 <= self.jitter < 1.0:
+            raise InputError(f"jitter must be in [0, 1) (a fraction of h), got {self.jitter}")
+        if not 0.0 < self.weak < 1.0:
+            raise InputError(f"weak must be in (0, 1), got {self.weak}")
+        if not self.tol > 0:
+            raise InputError(f"tol must be > 0, got {self.tol}")
+
+
+def plain(params) -> dict:
+    """Parameters as JSON-ready values (tuples as lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(params).items()}
+
+
+def seeds(seed: int) -> tuple[np.random.Generator, np.random.Generator]:
+    """Independent generators for jitter and dilution (as the circle scene draws them)."""
+    jitter_seed, dilution_seed = np.random.SeedSequence(seed).spawn(2)
+    return np.random.default_rng(jitter_seed), np.random.default_rng(dilution_seed)
+
+
+@dataclass(frozen=True)
+class Plane:
+    """The mirror plane ``x[axis] = value``."""
+
+    axis: int
+    value: float = 0.0
+
+    def on(self, positions: np.ndarray, h: float) -> np.ndarray:
+        """Nodes on the plane (lattice positions within round-off of it), shape (N,)."""
+        return np.abs(positions[:, self.axis] - self.value) <= 1e-9 * h
+
+
+def mirror_jitter(net: Network, fraction: float, planes: list[Plane], *,
+                  seed: np.random.Generator) -> Network:
+    """`jitter` the nodes, keeping each plane's nodes on it (tangential jitter only)."""
+    h = float(net.info["spacing"])
+    on = [p.on(net.nodes, h) for p in planes]
+    out = jitter(net, fraction, seed=seed)
+    nodes = out.nodes.copy()
+    for p, mask in zip(planes, on, strict=True):
+        nodes[mask, p.axis] = p.value
+    return replace(out, nodes=nodes)
+
+
+def plane_weights(net: Network, planes: list[Plane]) -> np.ndarray:
+    """Share of each element that belongs to the modelled part: 1/2 per mirror plane it lies
+    in, else 1, shape (M,). Sums over elements weighted by it count each element of the full
+    mirror-symmetric network once per image."""
+    h = float(net.info["spacing"])
+    w = np.ones(net.n_elements)
+    for p in planes:
+        on = p.on(net.nodes, h)
+        w[on[net.elements[:, 0]] & on[net.elements[:, 1]]] *= 0.5
+    return w
+
+
+def halve_in_plane(net: Network, planes: list[Plane]) -> Network:
+    """Halve the rigidity of elements lying in a mirror plane (once per plane)."""
+    return replace(net, stiffness=net.stiffness * plane_weights(net, planes))
+
+
+def mirror_conditions(prescribed: np.ndarray, nodes: np.ndarray, planes: list[Plane],
+                      h: float) -> np.ndarray:
+    """Zero normal displacement on each plane's nodes (components not already prescribed)."""
+    out = prescribed.copy()
+    for p in planes:
+        on = p.on(nodes, h)
+        col = out[:, p.axis]
+        col[on & np.isnan(col)] = 0.0
+    return out
+
+
+def reflect(net: Network, plane: Plane) -> tuple[Network, np.ndarray]:
+    """The full mirror-symmetric network of a half model.
+
+    Off-plane nodes and the elements not lying in the plane are mirrored; in-plane elements
+    get back their full rigidity. Returns the network (the half's nodes first, then the
+    mirror images) and ``index``: for every node of the full network, the half-model node it
+    is or mirrors (`reflect_field` maps a displacement field with it).
+    """
+    h = float(net.info["spacing"])
+    on = plane.on(net.nodes, h)
+    off = np.flatnonzero(~on)
+    image = net.nodes[off].copy()
+    image[:, plane.axis] = 2.0 * plane.value - image[:, plane.axis]
+    new_id = np.arange(net.n_nodes)
+    new_id[off] = net.n_nodes + np.arange(off.size)
+    in_plane = on[net.elements[:, 0]] & on[net.elements[:, 1]]
+    mirrored = new_id[net.elements[~in_plane]]
+    k = net.stiffness.copy()
+    k[in_plane] *= 2.0
+    full = Network(
+        nodes=np.vstack([net.nodes, image]),
+        elements=np.vstack([net.elements, mirrored]),
+        stiffness=np.concatenate([k, net.stiffness[~in_plane]]),
+        strong=np.concatenate([net.strong, net.strong[~in_plane]]),
+        info={**net.info},
+    )
+    index = np.concatenate([np.arange(net.n_nodes), off])
+    return full, index
+
+
+def reflect_field(u: np.ndarray, index: np.ndarray, n_half: int, axis: int) -> np.ndarray:
+    """Displacements on a `reflect`-ed network: images copy their node, normal negated."""
+    out = u[index].copy()
+    out[n_half:, axis] *= -1.0
+    return out
+
+
+def cut_cell(net: Network, inside: np.ndarray,
+             shell: np.ndarray | None = None) -> tuple[Network, np.ndarray]:
+    """Remove a cell's interior: returns the network and the outline mask ``cell`` (N,).
+
+    Parameters
+    ----------
+    net : Network
+    inside : ndarray, shape (N,), bool
+        Nodes inside (or on) the cell's surface.
+    shell : ndarray, shape (N,), bool, optional
+        The outline to keep (a subset of `inside`); default: the inside nodes with an
+        element to an outside node. Elements from the matrix to removed nodes go with them.
+    """
+    el = net.elements
+    if shell is None:
+        touches_out = np.zeros(net.n_nodes, dtype=bool)
+        cross = inside[el[:, 0]] != inside[el[:, 1]]
+        touches_out[el[cross].ravel()] = True
+        shell = inside & touches_out
+    keep = ~inside | shell
+    net = select_nodes(net, keep)
+    cell = shell[keep]
+    net = remove_elements(net, cell[net.elements[:, 0]] & cell[net.elements[:, 1]])
+    if not cell.any():
+        raise InputError("the cell holds no lattice node; raise the resolution")
+    return net, cell
+
+
+def solve_scene(net: Network, prescribed: np.ndarray, params: BaseParams):
+    """Solve with the scene's law and solver options; returns ``(solution, seconds)``."""
+    from dvcpipe.network.scenes.circle import make_law
+    from dvcpipe.network.solver import solve
+
+    options = {"tol": params.tol, "geometric": params.geometric,
+               "linear_solver": params.linear_solver}
+    if params.max_iterations is not None:
+        options["max_iterations"] = params.max_iterations
+    if params.load_steps is not None:
+        options["load_steps"] = params.load_steps
+    law = make_law(params.law, params.rho, params.law_options)
+    t0 = time.perf_counter()
+    sol = solve(net.nodes, net.elements, stiffness=net.stiffness, law=law,
+                prescribed=prescribed, **options)
+    return sol, time.perf_counter() - t0
+
+
+def base_scalars(net: Network, prescribed: np.ndarray, sol, solve_s: float) -> dict:
+    """Convergence, size and strain-summary numbers every scene reports."""
+    out = {
+        "converged": bool(sol.converged),
+        "iterations": int(sol.iterations),
+        "residual": float(sol.residual),
+        "solve_s": solve_s,
+        "n_nodes": net.n_nodes,
+        "n_elements": net.n_elements,
+        "dof": int(np.count_nonzero(np.isnan(prescribed))),
+        "connectivity_actual": net.connectivity,
+    }
+    out.update({f"strain_{k}": v
+                for k, v in strain_summary(sol.strain, strong=net.strong).items()})
+    return out
+
+
+def strain_histogram(strain: np.ndarray, strong: np.ndarray) -> dict[str, np.ndarray]:
+    """``strain_bins`` and ``strain_counts`` of the strong elements."""
+    counts, _ = np.histogram(np.clip(strain[strong], -1.0, 1.0), bins=STRAIN_BINS)
+    return {"strain_bins": STRAIN_BINS, "strain_counts": counts}
+
+
+def field_arrays(net: Network, sol) -> dict[str, np.ndarray]:
+    """The full fields stored with ``store_fields``."""
+    return {"nodes": net.nodes, "elements": net.elements, "strong": net.strong,
+            "stiffness": net.stiffness, "displacement": np.asarray(sol.u),
+            "strain": np.asarray(sol.strain)}
+
+
+def displacement_gradient(positions: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Apparent displacement gradient: least-squares fit ``u = G X + c`` over the nodes.
+
+    Parameters
+    ----------
+    positions : ndarray, shape (N, d)
+        Reference positions.
+    u : ndarray, shape (N, d)
+        Displacements.
+
+    Returns
+    -------
+    ndarray, shape (d, d)
+        ``G[i, j] = ∂u_i/∂X_j``; its diagonal holds the apparent engineering strains.
+    """
+    X = np.asarray(positions, dtype=np.float64)
+    if X.shape[0] <= X.shape[1]:
+        raise InputError(f"a gradient fit needs more than {X.shape[1]} nodes")
+    design = np.hstack([X - X.mean(axis=0), np.ones((X.shape[0], 1))])
+    coef, *_ = np.linalg.lstsq(design, np.asarray(u, dtype=np.float64), rcond=None)
+    return coef[:-1].T
