@@ -266,3 +266,14 @@ def test_noise_estimates():
 def test_profile_noise():
     prof = radial_profile([contracting_field()] * 4, CENTRE, length_um=40)
     assert profile_noise(0.06, prof.table) == pytest.approx(0.06 / np.sqrt(12))
+
+
+def test_auto_directions_prefer_fine_axes():
+    f = contracting_field()
+    # Uniform matrix: only the voxel anisotropy (z 3x coarser) distinguishes directions.
+    # The weight min(vs)/|vs * d| is 1 in the x-y plane and 1/3 along z, so the three
+    # picks must lie close to the plane: |d_z| below 0.3 costs at most 20% of the weight.
+    d = choose_directions(f, CENTRE, n_paths=3, length_um=60, voxel_size=(3.0, 1.0, 1.0))
+    assert np.all(np.abs(d[:, 0]) < 0.3), d
+    d_iso = choose_directions(f, CENTRE, n_paths=3, length_um=60, voxel_size=(1, 1, 1))
+    assert np.abs(d_iso[:, 0]).max() > 0.3  # without anisotropy z is not avoided

@@ -232,7 +232,10 @@ def choose_directions(
 
     Each of `n_candidates` Fibonacci-sphere directions is scored by the mean, over its
     samples and over `fields`, of ``valid * quality`` at the nearest grid point (0 inside
-    the cell body when `body` has a mask). Directions are then taken greedily by score,
+    the cell body when `body` has a mask). With `voxel_size` the score is also multiplied
+    by ``min(voxel_size) / |voxel_size * d|``, the resolution along the direction relative
+    to the finest, so paths along a coarse (z) axis are taken only where the in-plane matrix
+    is poor. Directions are then taken greedily by score,
     skipping any closer than `min_angle_deg` to one already taken; if fewer than `n_paths`
     remain the angle is relaxed by steps of 0.8.
 
@@ -247,7 +250,8 @@ def choose_directions(
     body : CellBody, optional
         Its mask (if any) marks samples that lie in the cell.
     voxel_size : sequence of 3 floats, optional
-        (dz, dy, dx) µm of the volume the body mask belongs to; needed with a mask.
+        (dz, dy, dx) µm of the imaged volume: weights directions by resolution, and
+        places the body mask (needed with a mask).
     n_candidates : int
         Number of candidate directions.
     min_angle_deg : float
@@ -282,6 +286,12 @@ def choose_directions(
             f"shorter paths or allow truncation"
         )
     score = _path_scores(fields, centre, cand, r, lengths, body, voxel_size)
+    if voxel_size is not None:
+        # A path along a coarse axis samples a field measured at that axis's resolution
+        # (confocal z is typically 2-5x coarser): weight by the finest voxel edge over the
+        # voxel extent along the direction, so in-plane paths win unless their matrix is poor.
+        vs = np.asarray(voxel_size, dtype=np.float64)
+        score = score * vs.min() / np.sqrt(((cand * vs) ** 2).sum(axis=1))
     if not truncate:
         score = np.where(fits, score, -1.0)
     order = np.argsort(-score, kind="stable")
@@ -335,7 +345,8 @@ def make_paths(
     truncate : bool
         End paths at the grid's edge instead of raising.
     voxel_size : sequence of 3 floats, optional
-        (dz, dy, dx) µm of the body mask's volume (automatic directions with a mask).
+        (dz, dy, dx) µm of the imaged volume (automatic directions: resolution weighting,
+        and needed with a body mask).
 
     Raises
     ------

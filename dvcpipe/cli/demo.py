@@ -1,0 +1,69 @@
+"""`dvcpipe demo`: a synthetic experiment from stacks to decay fit, with the truth beside it."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → decay, truth vs fit"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "demo", help=HELP,
+        description="Write a synthetic confocal time series (4 stacks, 48x96x96 voxels of "
+        "2x1x1 µm: a cell contracting with u = u0 (a/r)^0.5, u0 growing over 3 time points, "
+        "in a fibre network; plus a repeat scan of the reference) and the experiment.toml "
+        "that analyses it, run that pipeline, and print the recovered decay power n next to "
+        "the truth. Figures: results/field.png and results/decay/decay.png.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
+                   help="where the stacks, experiment.toml and results/ go")
+    p.add_argument("--seed", type=int, default=0, help="seed of the fibre network and noise")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in DIR")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="dask.distributed scheduler for the time points; else local")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes; without it, the usable CPUs")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    import time
+
+    import pandas as pd
+
+    from dvcpipe.errors import InputError
+    from dvcpipe.io.atomic import check_outputs_free
+    from dvcpipe.pipelines import run_pipeline
+    from dvcpipe.pipelines.experiment import write_synthetic_experiment
+
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    out = args.out
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out} exists and is not a directory")
+    check_outputs_free([out / "experiment.toml", out / "results"], args.overwrite)
+    start = time.perf_counter()
+    print(f"writing the synthetic series to {out} ...")
+    truth = write_synthetic_experiment(out, seed=args.seed)
+    summary = run_pipeline(out / "experiment.toml", out / "results",
+                           overwrite=args.overwrite, scheduler=args.scheduler,
+                           workers=args.workers, progress=not args.no_progress)
+    fit = pd.read_csv(out / "results" / "decay" / "fits.csv").iloc[0]
+    noise = summary["noise"]
+    print()
+    print(f"decay power n:  truth {truth['n']:.3f}   recovered {fit['n']:.3f} "
+          f"± {fit['n_stderr']:.3f} (95% CI {fit['n_ci_low']:.3f} .. {fit['n_ci_high']:.3f})")
+    print(f"noise floor:    {noise['sd_um']:.4f} µm on the averaged u(r) "
+          f"({noise['method']}; {noise['point_sd_um']:.4f} µm per grid point)")
+    if not summary["dvc_all_converged"]:
+        print("WARNING: some correlations did not converge (see results/summary.json)")
+    print(f"figures:        {out / 'results' / 'field.png'}, "
+          f"{out / 'results' / 'decay' / 'decay.png'}")
+    print(f"re-run:         dvcpipe run {out / 'experiment.toml'} --out {out / 'results'} "
+          f"--overwrite")
+    print(f"done in {time.perf_counter() - start:.0f} s")
+    return 0

@@ -1,0 +1,50 @@
+"""`dvcpipe run FILE.toml`: run a declarative pipeline (any kind) into an output directory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+HELP = "run a pipeline file (kind = decay, experiment, simulate, ...)"
+
+
+def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    p = sub.add_parser(
+        "run", help=HELP, description="Run a TOML pipeline file. Its top-level 'kind' picks "
+        "the pipeline; relative paths in it are relative to the file. The resolved "
+        "configuration is written beside the outputs as config.resolved.json.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("pipeline", type=Path, metavar="FILE.toml", help="pipeline file")
+    p.add_argument("--out", type=Path, default=None, metavar="DIR",
+                   help="output directory; without it, results/<file name without .toml>")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace existing outputs instead of refusing (or resuming)")
+    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="dask.distributed scheduler, e.g. tcp://host:8786; else local")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="local worker processes; without it, the usable CPUs")
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    return p
+
+
+def run(args: argparse.Namespace) -> int:
+    from dvcpipe.errors import InputError
+    from dvcpipe.pipelines import run_pipeline
+
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers must be >= 1, got {args.workers}")
+    out = args.out if args.out is not None else Path("results") / args.pipeline.stem
+    summary = run_pipeline(args.pipeline, out, overwrite=args.overwrite,
+                           scheduler=args.scheduler, workers=args.workers,
+                           progress=not args.no_progress)
+    print(json.dumps(_brief(summary), indent=2, default=str))
+    print(f"outputs in {out}")
+    return 0
+
+
+def _brief(summary: dict) -> dict:
+    """Top-level scalars of a summary (nested tables stay in the files)."""
+    return {k: v for k, v in summary.items() if isinstance(v, str | int | float | bool)
+            or v is None}

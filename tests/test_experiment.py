@@ -1,0 +1,294 @@
+"""The experiment pipeline: end to end on a synthetic series, resume, dask, bad input."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import tifffile
+
+import dvcpipe.dvc
+from dvcpipe.dvc import DisplacementField
+from dvcpipe.errors import InputError
+from dvcpipe.io.results import read_displacements
+from dvcpipe.paths import RadialPaths, sample_paths
+from dvcpipe.pipelines import run_pipeline
+from dvcpipe.pipelines.experiment import demo_sections, experiment_toml, write_synthetic_experiment
+
+# ----------------------------------------------------------------------------- e2e
+
+
+def test_end_to_end_recovers_decay_power(tmp_path):
+    truth = write_synthetic_experiment(tmp_path / "data", repeat=False, seed=1)
+    sections = demo_sections(truth)
+    sections["fit"]["n_boot"] = 100
+    toml = tmp_path / "data" / "e2e.toml"
+    toml.write_text(experiment_toml(sections))
+    out = tmp_path / "res"
+    summary = run_pipeline(toml, out, workers=1, progress=False)
+    fit = pd.read_csv(out / "decay" / "fits.csv").iloc[0]
+    # The issue's acceptance bound. The known field has n = 0.5 exactly; the DVC's own
+    # error (a ~2% bias plus noise) is what the tolerance has to absorb.
+    assert fit["n"] == pytest.approx(truth["n"], abs=0.05)
+    assert summary["dvc_all_converged"]
+
+    info = json.loads((out / "paths.json").read_text())["demo"]
+    # Centre from the cell channel: the segmented sphere's centroid is within half the
+    # coarsest voxel (2 µm in z) of the true centre.
+    assert np.allclose(info["centre_um"], truth["centre_um"], atol=1.0)
+    assert info["centre_method"] == "channel"
+
+    # Averaging over paths and time points lowers the scatter of u(r) about the truth.
+    fields = read_displacements(out / STORE)
+    table = pd.read_csv(out / "profiles.csv")
+    paths = RadialPaths(centre_um=np.array(info["centre_um"]),
+                        directions=np.array(info["directions_zyx"]),
+                        r_um=table["r_um"].to_numpy(dtype=float),
+                        lengths_um=np.array(info["lengths_um"]))
+    a, n, u0 = truth["cell_radius_um"], truth["n"], np.array(truth["u0_um"])
+    shape_r = (a / paths.r_um) ** n
+    single = np.stack([sample_paths(f, paths) / (u * shape_r) - 1.0
+                       for f, u in zip(fields, u0, strict=True)])
+    averaged = table["u_um"].to_numpy() / (u0.mean() * shape_r) - 1.0
+    rms_single = np.sqrt(np.mean(single ** 2))
+    rms_avg = np.sqrt(np.mean(averaged ** 2))
+    # 6 paths x 3 time points: errors that differ between paths and time points average
+    # out, those shared (a common bias) do not, so demand a clear but modest gain.
+    assert rms_avg < 0.7 * rms_single, (rms_single, rms_avg)
+    # And the averaged u(r) itself is within 5% of the truth at every sampled radius.
+    assert np.all(np.abs(averaged) < 0.05), averaged
+
+    assert summary["noise"]["sd_um"] > 0
+    for name in ("profiles.csv", "paths.json", "field.png", "summary.json",
+                 "config.resolved.json", "decay/fits.csv", "decay/decay.png"):
+        assert (out / name).exists(), name
+    resolved = json.loads((out / "config.resolved.json").read_text())
+    assert Path(resolved["input"]["stacks"][0]).is_absolute()
+
+
+# ----------------------------------------------------------------------------- plumbing
+
+STORE = "displacements.zarr"
+SHAPE = (12, 20, 20)
+CENTRE = (6.0, 10.0, 10.0)
+
+
+def _write_stacks(directory: Path, n_stacks: int, cell: np.ndarray | None = None):
+    """Stacks whose intensity encodes their time point t (the fake correlation reads it)."""
+    directory.mkdir(parents=True, exist_ok=True)
+    names = []
+    for t in range(n_stacks):
+        gel = np.full(SHAPE, 10.0 + t, dtype=np.float32)
+        data = gel if cell is None else np.stack([gel, cell], axis=1)
+        name = f"t{t}.tif"
+        tifffile.imwrite(directory / name, data, imagej=True, resolution=(1.0, 1.0),
+                         metadata={"axes": "ZYX" if cell is None else "ZCYX",
+                                   "spacing": 1.0, "unit": "um"})
+        names.append(name)
+    return names
+
+
+def _analytic(amplitude: float) -> DisplacementField:
+    grid = [np.arange(0.0, n, 2.0) for n in SHAPE]  # grid points on even µm
+    z, y, x = np.meshgrid(*grid, indexing="ij")
+    d = np.stack([z - CENTRE[0], y - CENTRE[1], x - CENTRE[2]])
+    r = np.maximum(np.sqrt((d ** 2).sum(0)), 1e-9)
+    u = -amplitude * (2.0 / r) ** 0.5 * d / r
+    return DisplacementField(grid=grid, u=u, quality=np.full(z.shape, 0.9),
+                             valid=r >= 2.0, info={"converged": True})
+
+
+@pytest.fixture
+def fake_correlate(monkeypatch):
+    """Stand-in for the DVC engine: the analytic field scaled by the stack's time point.
+
+    The pipeline's bookkeeping (which time points run, what is stored, resuming) is what
+    these tests check; the engine itself is tested on its own and end to end above.
+    """
+    state = {"calls": [], "fail_at": None}
+
+    def correlate(reference, deformed, *, voxel_size, mask=None, **settings):
+        t = round(float(np.mean(deformed)) - float(np.mean(reference)))
+        state["calls"].append(t)
+        if state["fail_at"] is not None and len(state["calls"]) == state["fail_at"]:
+            raise KeyboardInterrupt  # what a killed run looks like to the caller
+        return _analytic(0.1 * t)
+
+    monkeypatch.setattr(dvcpipe.dvc, "correlate", correlate)
+    return state
+
+
+def _toml(directory: Path, names, **over) -> Path:
+    sections = {
+        "kind": "experiment",
+        "input": {"stacks": names},
+        "dvc": {"preset": "fast"},
+        "cells": [{"label": "c1", "centre": list(CENTRE)}],
+        "paths": {"directions": [[0, 1, 0], [0, 0, 1], [0, -1, 0]], "length_um": 7.0,
+                  "r_min_um": 3.0, "step_um": 1.0},
+        "noise": {"method": "given", "sd_um": 0.01},
+        "fit": {"n_boot": 20},
+    }
+    for key, value in over.items():
+        section, _, name = key.partition("__")
+        if name:
+            sections[section][name] = value
+        else:
+            sections[section] = value
+    path = directory / "exp.toml"
+    path.write_text(experiment_toml(sections))
+    return path
+
+
+def _results(out: Path):
+    return (pd.read_csv(out / "profiles.csv"), pd.read_csv(out / "decay" / "fits.csv"))
+
+
+def test_resume_after_interruption(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 6)  # reference + 5 time points
+    toml = _toml(tmp_path / "data", names)
+
+    fake_correlate["fail_at"] = 3  # killed while correlating the 3rd time point
+    out = tmp_path / "run"
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(toml, out, workers=1, progress=False)
+    assert fake_correlate["calls"] == [1, 2, 3]
+    # The two finished time points are stored; no analysis output exists yet.
+    assert [f.info["stack_index"] for f in read_displacements(out / STORE, partial=True)] \
+        == [1, 2]
+    assert not (out / "profiles.csv").exists() and not (out / "decay").exists()
+
+    fake_correlate["fail_at"] = None
+    fake_correlate["calls"].clear()
+    run_pipeline(toml, out, workers=1, progress=False)
+    assert fake_correlate["calls"] == [3, 4, 5]  # finished points are not redone
+
+    fake_correlate["calls"].clear()
+    ref = tmp_path / "uninterrupted"
+    run_pipeline(toml, ref, workers=1, progress=False)
+    assert fake_correlate["calls"] == [1, 2, 3, 4, 5]
+    for a, b in zip(_results(out), _results(ref), strict=True):
+        pd.testing.assert_frame_equal(a, b)
+    # The averaged u(r) is the mean amplitude 0.3 times the analytic (2/r)^0.5: exact
+    # at grid points, trilinear in between (the paths run along grid lines).
+    prof = _results(out)[0]
+    on_grid = prof["r_um"] % 2 == 0
+    np.testing.assert_allclose(prof["u_um"][on_grid], 0.3 * (2 / prof["r_um"][on_grid]) ** 0.5,
+                               rtol=1e-6)
+
+
+def test_finished_run_is_not_overwritten(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 3)
+    toml = _toml(tmp_path / "data", names)
+    out = tmp_path / "run"
+    run_pipeline(toml, out, workers=1, progress=False)
+    with pytest.raises(InputError, match="output exists"):
+        run_pipeline(toml, out, workers=1, progress=False)
+    fake_correlate["calls"].clear()
+    run_pipeline(toml, out, workers=1, progress=False, overwrite=True)
+    assert fake_correlate["calls"] == [1, 2]  # --overwrite recomputes
+
+
+def test_changed_settings_do_not_resume(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 4)
+    out = tmp_path / "run"
+    fake_correlate["fail_at"] = 2
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(_toml(tmp_path / "data", names), out, workers=1, progress=False)
+    fake_correlate["fail_at"] = None
+    changed = _toml(tmp_path / "data", names, dvc={"preset": "fast", "window": 8})
+    with pytest.raises(InputError, match="different run"):
+        run_pipeline(changed, out, workers=1, progress=False)
+
+
+def test_dask_local_cluster_gives_the_same_result(tmp_path, fake_correlate):
+    distributed = pytest.importorskip("distributed")
+    names = _write_stacks(tmp_path / "data", 4)
+    toml = _toml(tmp_path / "data", names)
+    run_pipeline(toml, tmp_path / "local", workers=1, progress=False)
+    # In-process workers (threads) see the stand-in engine; the tasks still travel through
+    # the scheduler, futures and as_completed exactly as on a real cluster.
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_pipeline(toml, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                     progress=False)
+    for a, b in zip(_results(tmp_path / "local"), _results(tmp_path / "dask"), strict=True):
+        pd.testing.assert_frame_equal(a, b)
+
+
+def test_times_choose_time_points(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 4)
+    out = tmp_path / "run"
+    run_pipeline(_toml(tmp_path / "data", names, paths__times=[3]), out, workers=1,
+                 progress=False)
+    prof = pd.read_csv(out / "profiles.csv")
+    on_grid = prof["r_um"] % 2 == 0
+    # Only time point 3: amplitude 0.3 (the fake's 0.1 t).
+    np.testing.assert_allclose(prof["u_um"][on_grid], 0.3 * (2 / prof["r_um"][on_grid]) ** 0.5,
+                               rtol=1e-6)
+    assert json.loads((out / "summary.json").read_text())["times"] == [3]
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"cells": [{"label": "c1", "centre": [6.0, 10.0, 25.0]}]}, r"outside the volume"),
+    ({"cells": [{"label": "c1", "centre": [6, 10, 30], "centre_units": "voxel"}]},
+     r"outside the volume"),
+    ({"paths__times": [0, 1]}, r"'paths\.times' \[0\] out of range: time points are 1\.\.2"),
+    ({"paths__times": [3]}, r"out of range"),
+    ({"paths__length_um": 12.0}, r"path 1 .* leaves the volume"),
+    ({"noise": {"method": "repeat"}}, r"needs 'input\.repeat'"),
+    ({"noise": {"method": "given"}}, r"needs 'noise\.sd_um'"),
+    ({"cells": [{"label": "c1"}]}, r"'input\.cell_channel' is not set"),
+    ({"dvc": {"preset": "fastest"}}, r"'dvc\.preset' must be one of"),
+    ({"cells": [{"label": "a", "centre": [6, 10, 10]}, {"label": "a", "centre": [6, 9, 9]}]},
+     r"labels repeat"),
+])
+def test_bad_input_writes_nothing(tmp_path, fake_correlate, over, message):
+    names = _write_stacks(tmp_path / "data", 3)
+    out = tmp_path / "run"
+    with pytest.raises(InputError, match=message):
+        run_pipeline(_toml(tmp_path / "data", names, **over), out, workers=1, progress=False)
+    assert not out.exists()
+    assert fake_correlate["calls"] == []
+
+
+def test_empty_cell_channel_and_bad_mask(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 3, cell=np.full(SHAPE, 5.0, np.float32))
+    cells = {"cells": [{"label": "c1"}]}
+    toml = _toml(tmp_path / "data", names, input={"stacks": names, "channel": 0,
+                                                  "cell_channel": 1}, **cells)
+    with pytest.raises(InputError, match=r"cells\[0\] \(c1\): cell channel is empty"):
+        run_pipeline(toml, tmp_path / "run", workers=1)
+    np.save(tmp_path / "data" / "m.npy", np.ones((3, 3, 3), bool))
+    toml = _toml(tmp_path / "data", names, input={"stacks": names, "channel": 0},
+                 cells=[{"label": "c1", "mask": "m.npy"}])
+    with pytest.raises(InputError, match=r"has shape \(3, 3, 3\), the stacks \(12, 20, 20\)"):
+        run_pipeline(toml, tmp_path / "run", workers=1)
+    assert not (tmp_path / "run").exists()
+
+
+def test_cell_mask_centre_and_exclusion(tmp_path, fake_correlate, monkeypatch):
+    names = _write_stacks(tmp_path / "data", 3)
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in SHAPE], indexing="ij")
+    mask = (z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 <= 2.0 ** 2
+    np.save(tmp_path / "data" / "cell.npy", mask)
+    seen = []
+    inner = dvcpipe.dvc.correlate
+
+    def spy(reference, deformed, *, mask=None, **kw):
+        seen.append(mask)
+        return inner(reference, deformed, **kw)
+
+    monkeypatch.setattr(dvcpipe.dvc, "correlate", spy)
+    out = tmp_path / "run"
+    run_pipeline(_toml(tmp_path / "data", names, cells=[{"label": "c1", "mask": "cell.npy"}]),
+                 out, workers=1, progress=False)
+    info = json.loads((out / "paths.json").read_text())["c1"]
+    np.testing.assert_allclose(info["centre_um"], CENTRE)  # a ball is centred exactly
+    assert info["centre_method"] == "mask"
+    # The body is excluded from the correlation subsets.
+    assert all(m is not None and np.array_equal(m, mask) for m in seen) and len(seen) == 2
