@@ -16,7 +16,7 @@ from dvcpipe.errors import InputError
 __all__ = ["main"]
 
 # Subcommand modules, in the order `dvcpipe --help` lists them.
-_COMMANDS = ("correlate", "decay", "run", "demo")
+_COMMANDS = ("correlate", "decay", "run", "demo", "simulate")
 
 
 def build_parser() -> argparse.ArgumentParser:

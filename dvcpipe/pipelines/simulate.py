@@ -1,0 +1,255 @@
+"""Pipeline kind ``simulate``: a sweep of network-model runs of one scene.
+
+A TOML file such as ``pipelines/fig3_circle.toml``::
+
+    kind = "simulate"
+    scene = "circle"            # a key of dvcpipe.network.scenes.SCENES
+
+    [params]                    # scene parameters shared by every run
+    resolution = 2.0
+
+    [sweep]                     # every combination of these lists is one run
+    connectivity = [2.5, 3, 4, 8]
+    rho = [0.1, 1.0]
+    law = ["bilinear", "wlc"]
+    seed = [0, 1, 2]
+
+    [plot]
+    x = "connectivity"          # the swept parameter on the figure's horizontal axis
+
+Public surface: `Config` (the file's schema), `run(config, out_dir, ...)` (the protocol of
+``dvcpipe run``), `runs(config)` (the expanded list of ``(key, params)``).
+
+Outputs in ``out_dir``:
+
+``runs/<key>.json`` + ``runs/<key>.npz``
+    One run each (`SceneResult.save`), written as the run finishes; a rerun skips the keys
+    whose JSON exists with the same parameters (resume) and refuses ones stored with other
+    parameters unless ``overwrite`` (then every run is recomputed).
+``runs.csv``
+    One row per run: swept parameters, convergence, exponents, strain summary.
+``summary.csv``
+    Mean, SD and count over seeds (converged runs only) of ``n_power`` and ``n_finite`` for
+    each combination of the other swept parameters, with the number of unconverged runs.
+``n_vs_<x>.png``
+    The exponents against `plot.x` (mean ± SD over seeds) beside the ring-averaged u(r)
+    curves (`dvcpipe.plots.network.plot_sweep`).
+``config.resolved.json``
+    The validated configuration.
+
+The derived tables and the figure are rebuilt from every stored run on each invocation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from dvcpipe.errors import InputError
+from dvcpipe.io.atomic import atomic_path
+from dvcpipe.pipelines.config import from_mapping, to_plain
+
+__all__ = ["Config", "PlotConfig", "run", "runs"]
+
+# Exponents aggregated over seeds in summary.csv.
+_EXPONENTS = ("n_power", "n_finite")
+
+
+@dataclass(frozen=True)
+class PlotConfig:
+    """Figure options: `x` is the swept parameter on the horizontal axis."""
+
+    x: str = "connectivity"
+
+
+@dataclass(frozen=True)
+class Config:
+    """Schema of a ``kind = "simulate"`` pipeline file.
+
+    Attributes
+    ----------
+    kind : "simulate"
+    scene : str
+        Scene name (`dvcpipe.network.scenes.SCENES`).
+    params : dict
+        Scene parameters shared by every run (the scene's ``Params`` fields).
+    sweep : dict of lists
+        Swept scene parameters; the runs are the Cartesian product, in file order.
+    plot : PlotConfig
+    """
+
+    kind: Literal["simulate"] = "simulate"
+    scene: str = "circle"
+    params: dict[str, Any] = field(default_factory=dict)
+    sweep: dict[str, list[Any]] = field(default_factory=dict)
+    plot: PlotConfig = field(default_factory=PlotConfig)
+
+    def __post_init__(self) -> None:
+        from dvcpipe.network.scenes import get_scene
+
+        fields = {f.name for f in dataclasses.fields(get_scene(self.scene).Params)}
+        for table in ("params", "sweep"):
+            for key in getattr(self, table):
+                if key not in fields:
+                    raise InputError(f"unknown scene parameter '{table}.{key}' for scene "
+                                     f"{self.scene!r}; allowed: {', '.join(sorted(fields))}")
+        both = set(self.params) & set(self.sweep)
+        if both:
+            raise InputError(f"parameter(s) {', '.join(sorted(both))} given in both "
+                             "'params' and 'sweep'")
+        for key, values in self.sweep.items():
+            if not values:
+                raise InputError(f"'sweep.{key}' is an empty list")
+        if self.plot.x not in self.sweep:
+            raise InputError(f"'plot.x' = {self.plot.x!r} is not a swept parameter; "
+                             f"swept: {', '.join(self.sweep) or 'none'}")
+        runs(self)  # every combination must be a valid parameter set
+
+
+def runs(config: Config) -> list[tuple[str, Any]]:
+    """Expand the sweep: ``[(key, params), ...]`` with the scene's validated ``Params``."""
+    from dvcpipe.network.scenes import get_scene
+
+    params_cls = get_scene(config.scene).Params
+    names = list(config.sweep)
+    out = []
+    for values in itertools.product(*(config.sweep[k] for k in names)):
+        combo = dict(zip(names, values, strict=True))
+        where = "sweep(" + ", ".join(f"{k}={v!r}" for k, v in combo.items()) + ")"
+        try:
+            params = from_mapping(params_cls, {**config.params, **combo}, where)
+        except InputError as exc:
+            if str(exc).startswith(("unknown key", "missing", "'")):
+                raise
+            raise InputError(f"{where}: {exc}") from None
+        out.append((_run_key(combo), params))
+    keys = [k for k, _ in out]
+    if len(set(keys)) != len(keys):
+        raise InputError("the sweep lists repeat a value: two runs would share a key")
+    return out
+
+
+def run(config: Config, out_dir: Path, *, overwrite: bool = False,
+        scheduler: str | None = None, workers: int | None = None,
+        progress: bool = True) -> dict:
+    """Run (or resume) the sweep and write the tables and the figure.
+
+    Returns
+    -------
+    dict
+        ``runs`` (total), ``computed`` (this time), ``resumed`` (already stored),
+        ``unconverged``, and the output paths ``runs_csv``, ``summary_csv``, ``figure``.
+    """
+    from dvcpipe.batch import Task, run_tasks
+    from dvcpipe.network.scenes import SceneResult
+
+    out_dir = Path(out_dir)
+    run_dir = out_dir / "runs"
+    todo = runs(config)
+    plain = {key: to_plain(dataclasses.asdict(p)) for key, p in todo}
+    stored = {} if overwrite else _stored_params(run_dir, plain)
+    with atomic_path(out_dir / "config.resolved.json") as tmp:
+        tmp.write_text(json.dumps(to_plain(config), indent=1))
+
+    def on_result(key: str, result: SceneResult) -> None:
+        result.save(run_dir / key)
+
+    tasks = [Task(key, _simulate_task, (config.scene, plain[key])) for key, _ in todo]
+    computed = run_tasks(tasks, is_done=lambda key: key in stored, on_result=on_result,
+                         scheduler=scheduler, workers=workers, progress=progress,
+                         desc=f"simulate {config.scene}")
+    results = {key: SceneResult.load(run_dir / key) for key, _ in todo}
+    table = _runs_table(results, list(config.sweep))
+    summary = _summary_table(table, list(config.sweep))
+    paths = {"runs_csv": out_dir / "runs.csv", "summary_csv": out_dir / "summary.csv",
+             "figure": out_dir / f"n_vs_{config.plot.x}.png"}
+    with atomic_path(paths["runs_csv"]) as tmp:
+        table.to_csv(tmp, index=False)
+    with atomic_path(paths["summary_csv"]) as tmp:
+        summary.to_csv(tmp, index=False)
+    from dvcpipe.plots.network import plot_sweep
+
+    fig = plot_sweep(table, {k: (r.arrays["r"], r.arrays["u"]) for k, r in results.items()},
+                     x=config.plot.x)
+    with atomic_path(paths["figure"]) as tmp:
+        fig.savefig(tmp, dpi=150, format="png")
+    return {"runs": len(todo), "computed": len(computed), "resumed": len(todo) - len(computed),
+            "unconverged": int((~table["converged"].astype(bool)).sum()),
+            **{k: str(v) for k, v in paths.items()}}
+
+
+def _simulate_task(scene: str, params: dict):
+    """Worker: build the scene's Params from plain values, simulate, strip in-memory parts."""
+    from dvcpipe.network.scenes import get_scene
+
+    module = get_scene(scene)
+    return module.simulate(from_mapping(module.Params, params)).stripped()
+
+
+def _stored_params(run_dir: Path, plain: dict[str, dict]) -> dict[str, dict]:
+    """Keys already stored with identical parameters; InputError for a conflicting one."""
+    done = {}
+    for key, params in plain.items():
+        path = run_dir / f"{key}.json"
+        if not path.exists() or not (run_dir / f"{key}.npz").exists():
+            continue
+        try:
+            stored = json.loads(path.read_text())["params"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"{path}: unreadable stored run ({exc}); pass --overwrite "
+                             "to recompute") from None
+        if stored != params:
+            diff = sorted(k for k in set(stored) | set(params)
+                          if stored.get(k) != params.get(k))
+            raise InputError(f"{path} was computed with other parameters "
+                             f"({', '.join(diff)}); pass --overwrite or use another --out")
+        done[key] = stored
+    return done
+
+
+def _runs_table(results: dict, swept: list[str]):
+    import pandas as pd
+
+    rows = []
+    for key, res in results.items():
+        row = {"key": key}
+        row.update({k: _cell(res.params[k]) for k in swept})
+        row.update(res.scalars)
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _summary_table(table, swept: list[str]):
+    import pandas as pd
+
+    groups = [k for k in swept if k != "seed"]
+    ok = table[table["converged"].astype(bool)]
+    rows = []
+    for combo, sub in (table.groupby(groups, sort=False) if groups else [((), table)]):
+        combo = combo if isinstance(combo, tuple) else (combo,)
+        good = ok.loc[ok.index.intersection(sub.index)]
+        row = dict(zip(groups, combo, strict=True))
+        row["runs"] = len(sub)
+        row["unconverged"] = len(sub) - len(good)
+        for name in _EXPONENTS:
+            row[f"{name}_mean"] = good[name].mean()
+            row[f"{name}_sd"] = good[name].std(ddof=1) if len(good) > 1 else float("nan")
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _cell(value: Any) -> Any:
+    return "-".join(map(str, value)) if isinstance(value, list | tuple) else value
+
+
+def _run_key(combo: dict[str, Any]) -> str:
+    parts = []
+    for k, v in combo.items():
+        text = _cell(v) if not isinstance(v, dict) else json.dumps(v, sort_keys=True)
+        parts.append(f"{k}-{text}")
+    return re.sub(r"[^A-Za-z0-9_.+\-=]+", "_", "__".join(parts)) or "run"
