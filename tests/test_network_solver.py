@@ -6,7 +6,12 @@ import pytest
 from dvcpipe.errors import InputError
 from dvcpipe.network import Bilinear, WormLikeChain, available_solvers, solve
 from dvcpipe.network.linalg import make_solver
-from dvcpipe.network.solver import _Truss
+from dvcpipe.network.solver import (
+    _assemble_kernel,
+    _Truss,
+    assemble_reference,
+    pattern_reference,
+)
 
 
 def grid_with_diagonals(nx, ny, h=1.0):
@@ -224,6 +229,28 @@ def test_tangent_matches_finite_differences_of_force(d, geometric, law):
         # The matrix-free product agrees with the assembled matrix.
         v = rng.normal(size=nodes.size)
         np.testing.assert_allclose(truss.tangent_apply(st, v), K @ v, atol=1e-12 * np.abs(K).max())
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_numba_pattern_and_assembly_match_numpy_reference(d):
+    rng = np.random.default_rng(20 + d)
+    nodes, elements = random_network(d, 40, 150, rng)
+    elements = np.concatenate([elements, elements[:5]])  # parallel duplicate elements
+    free = rng.random(nodes.shape) < 0.7
+    truss = _Truss(nodes, elements, np.ones(len(elements)), Bilinear(0.1), free, True)
+    free_index = np.full(nodes.size, -1)
+    free_index[truss.free_dofs] = np.arange(truss.n_free)
+    indptr, indices, position = pattern_reference(truss.i, truss.j, d, free_index, truss.n_free)
+    np.testing.assert_array_equal(truss._indptr, indptr)
+    np.testing.assert_array_equal(truss._indices, indices)
+    np.testing.assert_array_equal(truss._position, position)
+    c1, c2 = rng.normal(size=(2, len(elements)))
+    e = rng.normal(size=(len(elements), d))
+    nnz = int(indptr[-1])
+    # Same sums in a different order: agreement to round-off.
+    np.testing.assert_allclose(_assemble_kernel(position, c1, c2, e, nnz),
+                               assemble_reference(position, c1, c2, e, nnz),
+                               rtol=1e-13, atol=1e-13)
 
 
 def test_clipped_tangent_is_positive_semidefinite():

@@ -30,8 +30,10 @@ Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSol
 
 from __future__ import annotations
 
+import copy
+import functools
 import importlib
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse as sp
@@ -169,20 +171,47 @@ class _Cholmod:
         return x
 
 
+@functools.cache
+def _pardiso_template() -> Any:
+    # Constructing a PyPardisoSolver may search sys.prefix for libmkl_rt (seconds); the
+    # package's module-level instance has done it once, so new solvers copy its library handle.
+    import pypardiso
+
+    return pypardiso.ps
+
+
 class _Pardiso:
     name = "pardiso"
     requires_spd = True
 
     def __init__(self) -> None:
-        from pypardiso.pardiso_wrapper import PyPardisoError, PyPardisoSolver
+        from pypardiso.pardiso_wrapper import PyPardisoError
 
         self._error = PyPardisoError
-        self._solver = PyPardisoSolver(mtype=2)
+        solver = copy.copy(_pardiso_template())
+        # Fresh internal state: handle, parameters, permutation.
+        solver.pt = np.zeros_like(solver.pt)
+        solver.iparm = np.zeros_like(solver.iparm)
+        solver.perm = np.zeros(0, dtype=np.int32)
+        solver.set_matrix_type(2)
+        self._solver = solver
         self._analysed = False
+        self._upper: tuple[NDArray[np.bool_], NDArray[np.int32], NDArray[np.int32]] | None = None
+
+    def _triu(self, K: sp.csr_matrix) -> sp.csr_matrix:
+        # PARDISO's symmetric types read the upper triangle; the pattern is fixed, so the
+        # selection mask is computed once.
+        if self._upper is None:
+            rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+            mask = K.indices >= rows
+            counts = np.bincount(rows[mask], minlength=K.shape[0])
+            indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+            self._upper = (mask, indptr, K.indices[mask].astype(np.int32))
+        mask, indptr, indices = self._upper
+        return sp.csr_matrix((K.data[mask], indices, indptr), shape=K.shape)
 
     def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
-        A = sp.triu(K, format="csr")
-        A.sort_indices()
+        A = self._triu(K)
         rhs = np.asfortranarray(b, dtype=np.float64)
         solver = self._solver
         try:
@@ -216,7 +245,7 @@ class _AMG:
     name = "amg"
     requires_spd = True
     rtol = 1e-10
-    max_iterations = 2000
+    max_iterations = 500
 
     def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
         import pyamg
@@ -225,9 +254,20 @@ class _AMG:
         if np.any(A.diagonal() <= 0.0):
             raise NotPositiveDefiniteError("AMG-CG: non-positive diagonal entry")
         ml = pyamg.smoothed_aggregation_solver(A, symmetry="symmetric")
-        residuals: list[float] = []
-        x = ml.solve(
-            b, tol=self.rtol, accel="cg", maxiter=self.max_iterations, residuals=residuals
+        iterations = 0
+
+        def count(_: NDArray[np.float64]) -> None:
+            nonlocal iterations
+            iterations += 1
+
+        # scipy's CG rather than pyamg's: the latter forces its own warnings on.
+        x, _ = spla.cg(
+            A,
+            b,
+            rtol=self.rtol,
+            maxiter=self.max_iterations,
+            M=ml.aspreconditioner(cycle="V"),
+            callback=count,
         )
         bnorm = float(np.linalg.norm(b))
         if not np.all(np.isfinite(x)):
@@ -235,7 +275,7 @@ class _AMG:
         rel = float(np.linalg.norm(b - A @ x)) / bnorm if bnorm > 0 else 0.0
         if rel > 1e3 * self.rtol:
             raise NotPositiveDefiniteError(
-                f"AMG-CG stopped at relative residual {rel:.1e} after {len(residuals)} iterations"
+                f"AMG-CG stopped at relative residual {rel:.1e} after {iterations} iterations"
             )
         return x
 

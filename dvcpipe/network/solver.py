@@ -45,7 +45,7 @@ Newton.
 
 Convergence: ``‖f_free‖∞ ≤ tol · ‖f_prescribed‖∞ + atol`` — the largest out-of-balance force
 component at a free DOF against the largest reaction component. ``atol`` defaults to the
-round-off level of the force sums, ``16·ε_mach·k_max·max|x|/L_min`` (so that unloaded and
+round-off level of the force sums, ``2·ε_mach·k_max·max|x|/L_min`` (so that unloaded and
 rigidly moved networks, whose reactions are round-off themselves, converge). A solve that
 does not converge is returned with ``converged=False`` and a `RuntimeWarning`, or raises
 `RuntimeError` when ``strict=True``.
@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 from scipy.sparse.csgraph import connected_components
 
@@ -235,23 +236,28 @@ class _Truss:
     def _build_pattern(self) -> None:
         d = self.d
         n_free = self.free_dofs.size
-        index = np.full(self.n * d, -1, dtype=np.int64)
-        index[self.free_dofs] = np.arange(n_free)
-        # DOFs of the element in the order (i_0..i_{d-1}, j_0..j_{d-1})
-        dofs = np.concatenate(
-            [self.i[:, None] * d + np.arange(d), self.j[:, None] * d + np.arange(d)], axis=1
+        free_index = np.full(self.n * d, -1, dtype=np.int64)
+        free_index[self.free_dofs] = np.arange(n_free)
+        n = self.n
+        loops = np.arange(n)
+        adjacency = sp.csr_matrix(
+            (
+                np.ones(2 * self.i.size + n),
+                (np.concatenate([self.i, self.j, loops]), np.concatenate([self.j, self.i, loops])),
+            ),
+            shape=(n, n),
         )
-        local = index[dofs]  # (M, 2d), -1 where prescribed
-        rows = np.repeat(local[:, :, None], 2 * d, axis=2)
-        cols = np.repeat(local[:, None, :], 2 * d, axis=1)
-        keep = ((rows >= 0) & (cols >= 0)).reshape(-1)
-        self._keep = np.flatnonzero(keep)
-        key = rows.reshape(-1)[self._keep] * n_free + cols.reshape(-1)[self._keep]
-        unique, self._position = np.unique(key, return_inverse=True)
-        self._indices = (unique % n_free).astype(np.int32)
-        counts = np.bincount(unique // n_free, minlength=n_free)
-        self._indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-        self._nnz = unique.size
+        adjacency.sort_indices()
+        self._indptr, self._indices, self._position = _pattern_kernel(
+            adjacency.indptr.astype(np.int64),
+            adjacency.indices.astype(np.int64),
+            d,
+            free_index,
+            n_free,
+            self.i,
+            self.j,
+        )
+        self._nnz = int(self._indptr[-1])
         self.n_free = n_free
 
     # ------------------------------------------------------------------ kinematics
@@ -294,27 +300,23 @@ class _Truss:
             out[:, c] = np.bincount(self.j, col, self.n) - np.bincount(self.i, col, self.n)
         return out.reshape(-1)
 
-    def _blocks(
+    def _coefficients(
         self, st: dict[str, NDArray[np.float64]], clip_geometric: bool
-    ) -> NDArray[np.float64]:
-        """Per-element d×d tangent blocks K_e, shape (M, d, d)."""
-        e = st["e"]
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(c1, c2) with K_e = c1 e eᵀ + c2 I: c1 = dN/dl - N/l, c2 = N/l (geometric term)."""
         with np.errstate(invalid="ignore", over="ignore"):
             a = self.k * self.law.tangent(st["eps"]) / st["l"]
-        eet = e[:, :, None] * e[:, None, :]
         if not self.geometric:
-            return a[:, None, None] * eet
+            return a, np.zeros_like(a)
         b = st["N"] / st["l"]
         if clip_geometric:
             b = np.maximum(b, 0.0)
-        eye = np.eye(self.d)
-        return (a - b)[:, None, None] * eet + b[:, None, None] * eye
+        return a - b, b
 
     def tangent(self, st: dict[str, NDArray[np.float64]], clip_geometric: bool) -> sp.csr_matrix:
         """Free-free block of the tangent, CSR on the precomputed pattern."""
-        Ke = self._blocks(st, clip_geometric)
-        full = np.block([[Ke, -Ke], [-Ke, Ke]])  # (M, 2d, 2d)
-        data = np.bincount(self._position, full.reshape(-1)[self._keep], self._nnz)
+        c1, c2 = self._coefficients(st, clip_geometric)
+        data = _assemble_kernel(self._position, c1, c2, np.ascontiguousarray(st["e"]), self._nnz)
         return sp.csr_matrix(
             (data, self._indices, self._indptr), shape=(self.n_free, self.n_free)
         )
@@ -325,7 +327,146 @@ class _Truss:
         """Full tangent times a full displacement vector v (flat), without assembling."""
         V = v.reshape(self.n, self.d)
         dv = V[self.j] - V[self.i]
-        return self._scatter(np.einsum("mab,mb->ma", self._blocks(st, clip_geometric=False), dv))
+        c1, c2 = self._coefficients(st, clip_geometric=False)
+        e = st["e"]
+        fe = (c1 * np.einsum("md,md->m", e, dv))[:, None] * e + c2[:, None] * dv
+        return self._scatter(fe)
+
+
+# --------------------------------------------------------------------------- kernels
+# Each numba kernel below has a pure-numpy reference (`*_reference`) that the tests compare
+# it with; the references are also the readable statement of what the kernels compute.
+
+
+def _element_dofs(i: NDArray[np.int64], j: NDArray[np.int64], d: int) -> NDArray[np.int64]:
+    """Global DOFs of each element, order (i_0..i_{d-1}, j_0..j_{d-1}), shape (M, 2d)."""
+    return np.concatenate([i[:, None] * d + np.arange(d), j[:, None] * d + np.arange(d)], axis=1)
+
+
+def pattern_reference(
+    i: NDArray[np.int64],
+    j: NDArray[np.int64],
+    d: int,
+    free_index: NDArray[np.int64],
+    n_free: int,
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+    """CSR pattern of the free-free tangent and each element entry's slot in its data.
+
+    Returns ``(indptr, indices, position)``; ``position`` has shape (M, 2d, 2d) and holds the
+    index into the CSR data of element entry (α, β), or -1 where row or column is prescribed.
+    Every diagonal entry of a free DOF is in the pattern (the node's own block).
+    """
+    local = free_index[_element_dofs(i, j, d)]
+    rows = np.repeat(local[:, :, None], 2 * d, axis=2)
+    cols = np.repeat(local[:, None, :], 2 * d, axis=1)
+    keep = (rows >= 0) & (cols >= 0)
+    key = rows[keep] * n_free + cols[keep]
+    unique, inverse = np.unique(key, return_inverse=True)
+    position = np.full(rows.shape, -1, dtype=np.int64)
+    position[keep] = inverse
+    counts = np.bincount(unique // n_free, minlength=n_free)
+    indptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return indptr, (unique % n_free).astype(np.int64), position
+
+
+@njit(cache=True)
+def _pattern_kernel(node_indptr, node_indices, d, free_index, n_free, i, j):
+    # node_indptr/node_indices: node adjacency (with self loops), sorted column indices.
+    n = node_indptr.size - 1
+    free_per_node = np.zeros(n, dtype=np.int64)
+    for p in range(n):
+        for a in range(d):
+            if free_index[p * d + a] >= 0:
+                free_per_node[p] += 1
+    indptr = np.zeros(n_free + 1, dtype=np.int64)
+    for p in range(n):
+        width = 0
+        for t in range(node_indptr[p], node_indptr[p + 1]):
+            width += free_per_node[node_indices[t]]
+        for a in range(d):
+            r = free_index[p * d + a]
+            if r >= 0:
+                indptr[r + 1] = width
+    for r in range(n_free):
+        indptr[r + 1] += indptr[r]
+    indices = np.empty(indptr[n_free], dtype=np.int64)
+    for p in range(n):
+        for a in range(d):
+            r = free_index[p * d + a]
+            if r < 0:
+                continue
+            slot = indptr[r]
+            for t in range(node_indptr[p], node_indptr[p + 1]):
+                q = node_indices[t]
+                for b in range(d):
+                    c = free_index[q * d + b]
+                    if c >= 0:
+                        indices[slot] = c
+                        slot += 1
+    m_count = i.size
+    position = np.full((m_count, 2 * d, 2 * d), -1, dtype=np.int64)
+    dofs = np.empty(2 * d, dtype=np.int64)
+    for m in range(m_count):
+        for a in range(d):
+            dofs[a] = free_index[i[m] * d + a]
+            dofs[d + a] = free_index[j[m] * d + a]
+        for al in range(2 * d):
+            r = dofs[al]
+            if r < 0:
+                continue
+            lo = indptr[r]
+            hi = indptr[r + 1]
+            for be in range(2 * d):
+                c = dofs[be]
+                if c < 0:
+                    continue
+                # binary search in the sorted row
+                left = lo
+                right = hi
+                while left < right:
+                    mid = (left + right) // 2
+                    if indices[mid] < c:
+                        left = mid + 1
+                    else:
+                        right = mid
+                position[m, al, be] = left
+    return indptr, indices, position
+
+
+def assemble_reference(
+    position: NDArray[np.int64],
+    c1: NDArray[np.float64],
+    c2: NDArray[np.float64],
+    e: NDArray[np.float64],
+    nnz: int,
+) -> NDArray[np.float64]:
+    """CSR data of Σ_m [[K_e, -K_e], [-K_e, K_e]] with K_e = c1 e eᵀ + c2 I, on `position`."""
+    d = e.shape[1]
+    Ke = c1[:, None, None] * e[:, :, None] * e[:, None, :] + c2[:, None, None] * np.eye(d)
+    full = np.block([[Ke, -Ke], [-Ke, Ke]])
+    keep = position >= 0
+    return np.bincount(position[keep], full[keep], nnz)
+
+
+@njit(cache=True)
+def _assemble_kernel(position, c1, c2, e, nnz):
+    m_count, d = e.shape
+    data = np.zeros(nnz)
+    ke = np.empty((d, d))
+    for m in range(m_count):
+        for p in range(d):
+            for q in range(d):
+                ke[p, q] = c1[m] * e[m, p] * e[m, q]
+            ke[p, p] += c2[m]
+        for al in range(2):
+            for be in range(2):
+                sign = 1.0 if al == be else -1.0
+                for p in range(d):
+                    for q in range(d):
+                        slot = position[m, al * d + p, be * d + q]
+                        if slot >= 0:
+                            data[slot] += sign * ke[p, q]
+    return data
 
 
 # --------------------------------------------------------------------------- Newton
@@ -614,7 +755,7 @@ def solve(
     ubar = np.where(fixed, P, 0.0).reshape(-1)
     if atol is None:
         scale = float(np.abs(X).max() + np.abs(ubar).max())
-        atol = 16.0 * np.finfo(np.float64).eps * float(k.max()) * scale / float(truss.L.min())
+        atol = 2.0 * np.finfo(np.float64).eps * float(k.max()) * scale / float(truss.L.min())
     newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations))
 
     u = np.zeros(truss.n * truss.d)
