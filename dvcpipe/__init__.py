@@ -20,6 +20,7 @@ _PUBLIC = {
     "correlate": "dvcpipe.dvc",
     "correlate_series": "dvcpipe.dvc",
     "InputError": "dvcpipe.errors",
+    "solve": "dvcpipe.network",
     "read_stack": "dvcpipe.io",
     "read_stacks": "dvcpipe.io",
     "read_displacements": "dvcpipe.io",
