@@ -1,0 +1,281 @@
+"""`dvcpipe correlate` end to end: known translations, outputs, resume, and bad input.
+
+The stacks are synthetic fibre networks rendered with `dvcpipe.synthetic` by moving the
+fibres by a known rigid translation (no image interpolation), written as OME-TIFFs with a
+physical voxel size, so the expected displacement in µm is known exactly.
+"""
+
+from __future__ import annotations
+
+import base64
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import tifffile
+
+from dvcpipe import synthetic
+from dvcpipe.cli import main
+from dvcpipe.io import read_displacements
+
+SHAPE = (32, 48, 48)
+VOXEL = (1.0, 0.5, 0.5)  # µm, z coarser than x, y as in confocal stacks
+# Integer translations in voxels (z, y, x) of stacks 1 and 2 against stack 0.
+SHIFTS_VOX = [(1, 2, -3), (2, 3, -1)]
+# The balanced preset with a window and grid small enough for these volumes.
+SMALL = ["--preset", "balanced", "--window", "16", "--spacing", "8", "--no-progress"]
+
+
+def render_series(shifts_vox=SHIFTS_VOX, seed=0):
+    fibres = synthetic.fibre_network(SHAPE, VOXEL, seed=seed)
+    vols = [synthetic.render(fibres, SHAPE, VOXEL, seed=seed + 1)]
+    for i, s in enumerate(shifts_vox):
+        shift_um = np.multiply(s, VOXEL)
+        vols.append(synthetic.render(fibres, SHAPE, VOXEL, seed=seed + 2 + i,
+                                     displacement=synthetic.translation(shift_um)))
+    return np.stack(vols).astype(np.float32)
+
+
+def write_ome(path, data, axes):
+    tifffile.imwrite(path, data, metadata={"axes": axes, "PhysicalSizeZ": VOXEL[0],
+                                           "PhysicalSizeY": VOXEL[1],
+                                           "PhysicalSizeX": VOXEL[2]})
+    return path
+
+
+@pytest.fixture(scope="module")
+def series():
+    return render_series()
+
+
+@pytest.fixture
+def multi_time(tmp_path, series):
+    return write_ome(tmp_path / "series.ome.tif", series, "TZYX")
+
+
+def run_cli(*argv) -> int:
+    return main(["correlate", *map(str, argv)])
+
+
+def one_line_error(capsys) -> str:
+    """The error line; it must be the last line of stderr, one line, with no traceback."""
+    lines = capsys.readouterr().err.strip().splitlines()
+    errors = [line for line in lines if line.startswith("dvcpipe correlate: error:")]
+    assert len(errors) == 1 and lines[-1] == errors[0], lines
+    assert not any("Traceback" in line for line in lines), lines
+    return errors[0]
+
+
+def test_help_lists_the_options(capsys):
+    with pytest.raises(SystemExit):
+        main(["correlate", "--help"])
+    out = capsys.readouterr().out
+    for flag in ("--out", "--voxel-size", "--channel", "--window", "--spacing", "--mode",
+                 "--preset", "--mask", "--vtk", "--overwrite", "--workers"):
+        assert flag in out
+
+
+def garbage(tmp_path, series):
+    p = tmp_path / "bad.tif"
+    p.write_bytes(b"II*\x00garbage-not-a-tiff")
+    return [p], "cannot read"
+
+
+def missing(tmp_path, series):
+    return [tmp_path / "nope.tif", tmp_path / "nope2.tif"], "no such file"
+
+
+def flat_2d(tmp_path, series):
+    p = tmp_path / "2d.tif"
+    tifffile.imwrite(p, series[0, 0])
+    return [p, p], "2D"
+
+
+def with_nan(tmp_path, series):
+    bad = series.copy()
+    bad[2, 5, 5, 5] = np.inf
+    return [write_ome(tmp_path / "nan.ome.tif", bad, "TZYX")], "NaN or Inf"
+
+
+def mismatched(tmp_path, series):
+    a = write_ome(tmp_path / "a.ome.tif", series[0], "ZYX")
+    b = write_ome(tmp_path / "b.ome.tif", series[1, :, :40], "ZYX")
+    return [a, b], "shape"
+
+
+def no_voxel_size(tmp_path, series):
+    p = tmp_path / "bare.tif"
+    tifffile.imwrite(p, series, metadata={"axes": "TZYX"})
+    return [p], "no voxel size"
+
+
+def single_stack(tmp_path, series):
+    return [write_ome(tmp_path / "one.ome.tif", series[0], "ZYX")], "at least one later"
+
+
+def channels(tmp_path, series):
+    data = np.stack([series, series], axis=1)
+    return [write_ome(tmp_path / "c.ome.tif", data, "TCZYX")], "--channel"
+
+
+@pytest.mark.parametrize("make", [garbage, missing, flat_2d, with_nan, mismatched,
+                                  no_voxel_size, single_stack, channels])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, series, capsys, make):
+    stacks, message = make(tmp_path, series)
+    out, vtk = tmp_path / "out.zarr", tmp_path / "vtk"
+    assert run_cli(*stacks, "--out", out, "--vtk", vtk, *SMALL) == 2
+    assert message in one_line_error(capsys)
+    assert not out.exists() and not vtk.exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--spacing", "0"], "--spacing must be >= 1"),
+    (["--window", "16", "16"], "one value or three"),
+    (["--out-suffix", ".h5"], ".zarr directory or an .npz"),
+    (["--mask-shape", (32, 48, 40)], "mask shape"),
+])
+def test_bad_options_exit_2_and_write_nothing(tmp_path, multi_time, capsys, argv, message):
+    out = tmp_path / "out.npz"
+    extra = list(argv)
+    if extra[0] == "--out-suffix":
+        out, extra = tmp_path / f"out{extra[1]}", []
+    elif extra[0] == "--mask-shape":
+        mask = tmp_path / "mask.tif"
+        tifffile.imwrite(mask, np.zeros(extra[1], np.uint8))
+        extra = ["--mask", mask]
+    assert run_cli(multi_time, "--out", out, *SMALL, *extra) == 2
+    assert message in one_line_error(capsys)
+    assert not out.exists()
+
+
+def median_shift_vox(field) -> np.ndarray:
+    """Median of the valid displacements per axis, in voxels (z, y, x)."""
+    u = field.u[:, field.valid]
+    return np.median(u, axis=1) / np.asarray(VOXEL)
+
+
+def parse_vti_vectors(path) -> np.ndarray:
+    """The ``displacement`` point data of a base64 .vti as (N, 3) (x, y, z components)."""
+    el = next(e for e in ET.parse(path).getroot().iter("DataArray")
+              if e.get("Name") == "displacement")
+    text = el.text.strip()
+    return np.frombuffer(base64.b64decode(text[12:]), "<f4").reshape(-1, 3)
+
+
+def test_translation_recovered_in_um_with_vtk(tmp_path, multi_time, capsys):
+    out, vtk = tmp_path / "out.npz", tmp_path / "vtk"
+    assert run_cli(multi_time, "--out", out, "--vtk", vtk, *SMALL) == 0
+    fields = read_displacements(out)
+    assert len(fields) == len(SHIFTS_VOX)
+    for k, (field, shift) in enumerate(zip(fields, SHIFTS_VOX, strict=True)):
+        assert field.info["stack_index"] == k + 1
+        assert field.valid.mean() > 0.8  # a fibre network textures every subset
+        # Integer shifts of a well-textured, noisy volume: the warped iteration lands within
+        # 0.01 voxel (measured); 0.05 voxel leaves room for noise yet catches an off-by-one,
+        # a unit (voxel vs µm) or a sign error, each >= 0.5 voxel here.
+        np.testing.assert_allclose(median_shift_vox(field), shift, atol=0.05)
+        attrs = field.info["attrs"]
+        assert attrs["voxel_size"] == list(VOXEL)
+        assert attrs["voxel_size_source"].startswith("OME")
+        assert attrs["inputs"][0]["name"] == multi_time.name
+        assert attrs["settings"]["window"] == 16 and attrs["settings"]["preset"] == "balanced"
+        vectors = parse_vti_vectors(vtk / f"displacement_{k:04d}.vti")
+        np.testing.assert_array_equal(vectors[:, 0], field.u[2].ravel())
+    assert (vtk / "displacement.pvd").exists()
+    # same command again: everything is done, nothing is recomputed or overwritten
+    assert run_cli(multi_time, "--out", out, *SMALL) == 0
+    assert "2 of 2 time point(s) already done" in capsys.readouterr().err
+
+
+def test_one_file_per_time_point_and_user_voxel_size(tmp_path, series):
+    paths = []
+    for t in range(len(series)):
+        paths.append(tmp_path / f"t{t}.tif")
+        tifffile.imwrite(paths[-1], series[t])  # bare ZYX, no calibration
+    out = tmp_path / "out.zarr"
+    # the user's voxel size, twice the true one, must scale the result in µm by 2
+    big = [2 * v for v in VOXEL]
+    assert run_cli(*paths, "--out", out, "--voxel-size", *big, *SMALL) == 0
+    fields = read_displacements(out)
+    for field, shift in zip(fields, SHIFTS_VOX, strict=True):
+        np.testing.assert_allclose(median_shift_vox(field) / 2, shift, atol=0.05)
+        assert field.info["attrs"]["voxel_size_source"] == "user"
+
+
+def test_mask_excludes_its_subsets(tmp_path, multi_time):
+    mask = np.zeros(SHAPE, np.uint8)
+    mask[:, :, :24] = 1  # x < 24 voxels excluded
+    mask_path = tmp_path / "mask.tif"
+    tifffile.imwrite(mask_path, mask)
+    out = tmp_path / "out.npz"
+    assert run_cli(multi_time, "--out", out, "--mask", mask_path, *SMALL) == 0
+    field = read_displacements(out)[0]
+    x_vox = field.grid[2] / VOXEL[2]
+    inside = x_vox + 8 <= 24  # the whole 16-voxel subset lies in the mask
+    outside = x_vox - 8 >= 24
+    assert inside.any() and outside.any()
+    assert not field.valid[:, :, inside].any()
+    assert np.isnan(field.u[:, :, :, inside]).all()
+    assert field.valid[:, :, outside].mean() > 0.8
+
+
+def test_interrupted_run_resumes_without_recomputing(tmp_path, multi_time, monkeypatch):
+    # zarr here; the npz store's resume bookkeeping is tested in test_io_results.py
+    fmt = "zarr"
+    from dvcpipe.dvc import series as series_module
+    from dvcpipe.io.results import DisplacementStore
+
+    calls = []
+    real_correlate = series_module.correlate
+
+    def counting_correlate(*args, **kwargs):
+        calls.append(1)
+        return real_correlate(*args, **kwargs)
+
+    monkeypatch.setattr(series_module, "correlate", counting_correlate)
+    real_write = DisplacementStore.write
+
+    def write_then_interrupt(self, k, field):
+        real_write(self, k, field)
+        raise KeyboardInterrupt  # Ctrl-C right after the first time point was stored
+
+    out = tmp_path / f"out.{fmt}"
+    with monkeypatch.context() as m:
+        m.setattr(DisplacementStore, "write", write_then_interrupt)
+        assert run_cli(multi_time, "--out", out, *SMALL) == 130
+    assert len(calls) == 1
+    assert [f.info["stack_index"] for f in read_displacements(out, partial=True)] == [1]
+
+    calls.clear()
+    assert run_cli(multi_time, "--out", out, *SMALL) == 0
+    assert len(calls) == 1  # only the unfinished time point was computed
+    resumed = read_displacements(out)
+
+    reference = tmp_path / f"uninterrupted.{fmt}"
+    assert run_cli(multi_time, "--out", reference, *SMALL) == 0
+    for a, b in zip(resumed, read_displacements(reference), strict=True):
+        # The resumed run starts time point 1 from the stored float32 field 0, which equals
+        # the in-memory one bit for bit, so the results must match exactly.
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.valid, b.valid)
+        np.testing.assert_array_equal(a.quality, b.quality)
+
+
+def test_store_of_other_settings_is_refused_then_overwritten(tmp_path, multi_time, capsys):
+    out = tmp_path / "out.npz"
+    assert run_cli(multi_time, "--out", out, *SMALL) == 0
+    capsys.readouterr()
+    before = out.read_bytes()
+    other = ["--preset", "balanced", "--window", "16", "--spacing", "6", "--no-progress"]
+    assert run_cli(multi_time, "--out", out, *other) == 2
+    assert "different run (differs in: settings.spacing)" in one_line_error(capsys)
+    assert out.read_bytes() == before
+    assert run_cli(multi_time, "--out", out, *other, "--overwrite") == 0
+    assert read_displacements(out)[0].info["attrs"]["settings"]["spacing"] == 6
+
+
+def test_window_larger_than_volume_writes_nothing(tmp_path, multi_time, capsys):
+    out = tmp_path / "out.zarr"
+    assert run_cli(multi_time, "--out", out, "--window", "64", "--no-progress") == 2
+    assert "window" in one_line_error(capsys)
+    assert not out.exists()
