@@ -11,13 +11,49 @@ Law, Bilinear(rho), WormLikeChain(rho, eps_c)
     Normalised stress-strain laws σ̂(ε) with ``stress`` and ``tangent`` (`dvcpipe.network.laws`).
 available_solvers()
     Installed sparse linear-solver backends (`dvcpipe.network.linalg`).
+Network, square_lattice_2d, cubic_lattice_3d, jitter, dilute, select_nodes, remove_elements,
+square_lattice_moduli
+    Lattices (C = 8 in 2D, 14 in 3D), node jitter, dilution to a connectivity C with weak
+    elements, sub-networks, Cauchy–Born moduli (`dvcpipe.network.lattice`).
+ring_average, ring_edges, RingProfile, strain_summary
+    Ring-averaged displacement and element-strain summaries (`dvcpipe.network.analysis`).
+SCENES, get_scene, SceneResult
+    Boundary-value scenes (``"circle"``, ...) and their stored results
+    (`dvcpipe.network.scenes`).
 """
 
+from dvcpipe.network.analysis import RingProfile, ring_average, ring_edges, strain_summary
+from dvcpipe.network.lattice import (
+    Network,
+    cubic_lattice_3d,
+    dilute,
+    jitter,
+    remove_elements,
+    select_nodes,
+    square_lattice_2d,
+    square_lattice_moduli,
+)
 from dvcpipe.network.laws import Bilinear, Law, WormLikeChain
 from dvcpipe.network.linalg import available_solvers
+from dvcpipe.network.scenes import SCENES, SceneResult, get_scene
 from dvcpipe.network.solver import NetworkSolution, solve
 
 __all__ = [
+    "SCENES",
+    "Network",
+    "RingProfile",
+    "SceneResult",
+    "cubic_lattice_3d",
+    "dilute",
+    "get_scene",
+    "jitter",
+    "remove_elements",
+    "ring_average",
+    "ring_edges",
+    "select_nodes",
+    "square_lattice_2d",
+    "square_lattice_moduli",
+    "strain_summary",
     "Bilinear",
     "Law",
     "NetworkSolution",

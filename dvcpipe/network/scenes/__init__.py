@@ -29,7 +29,6 @@ from typing import Any
 import numpy as np
 
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_path
 
 __all__ = ["SCENES", "SceneResult", "get_scene"]
 
@@ -82,6 +81,9 @@ class SceneResult:
 
     def save(self, stem: str | Path) -> None:
         """Write ``stem.npz`` (arrays) then ``stem.json`` (everything else), atomically."""
+        # Imported here so that the simulator itself does not depend on the I/O stage.
+        from dvcpipe.io.atomic import atomic_path
+
         stem = Path(stem)
         npz = stem.with_name(stem.name + ".npz")
         with atomic_path(npz) as tmp:
