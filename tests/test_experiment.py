@@ -292,3 +292,93 @@ def test_cell_mask_centre_and_exclusion(tmp_path, fake_correlate, monkeypatch):
     assert info["centre_method"] == "mask"
     # The body is excluded from the correlation subsets.
     assert all(m is not None and np.array_equal(m, mask) for m in seen) and len(seen) == 2
+
+
+# ----------------------------------------------------------------------------- decay CLI
+
+
+def _store(tmp_path, noise=0.0, fmt="zarr"):
+    from dvcpipe.io.results import write_displacements
+
+    rng = np.random.default_rng(4)
+    fields = []
+    for t in (1, 2, 3):
+        f = _analytic(0.1 * t)
+        if noise:
+            f.u = np.where(f.valid, f.u + rng.normal(0, noise, f.u.shape), np.nan)
+        fields.append(f)
+    return write_displacements(tmp_path / f"run.{fmt}", fields,
+                               attrs={"voxel_size": [1.0, 1.0, 1.0],
+                                      "stack_shape": [4, *SHAPE]})
+
+
+DECAY_FAST = ["--bootstrap", "20", "--direction", "0", "1", "0", "--direction", "0", "0", "1",
+              "--path-length", "8", "--path-start", "2", "--path-step", "2"]
+
+
+@pytest.mark.parametrize("fmt", ["zarr", "npz"])
+def test_decay_cli_samples_a_correlate_output(tmp_path, fmt):
+    from dvcpipe.cli import main
+
+    store = _store(tmp_path, fmt=fmt)
+    out = tmp_path / "fit"
+    assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
+                 "--noise-from", "given", "--noise-sd", "0.01", *DECAY_FAST]) == 0
+    fit = pd.read_csv(out / "fits.csv").iloc[0]
+    # Samples at grid points of the exact field u = 0.2 (2/r)^0.5 (mean amplitude of
+    # t = 1, 2, 3): the log fit returns n = 0.5 to round-off.
+    assert fit["n"] == pytest.approx(0.5, abs=1e-5)
+    assert fit["A"] == pytest.approx(0.2 * 2 ** 0.5, rel=1e-5)
+    # Voxel units: the same centre is voxel (6, 10, 10) at 1 µm voxels; --times picks t=3.
+    out3 = tmp_path / "fit3"
+    assert main(["decay", str(store), "--out", str(out3), "--centre", "6", "10", "10",
+                 "--centre-units", "voxel", "--times", "3", "--noise-from", "given",
+                 *DECAY_FAST]) == 0
+    assert pd.read_csv(out3 / "fits.csv").iloc[0]["A"] == pytest.approx(0.3 * 2 ** 0.5,
+                                                                        rel=1e-5)
+
+
+def test_decay_cli_estimates_the_noise(tmp_path, capsys):
+    from dvcpipe.cli import main
+
+    sd = 0.01
+    store = _store(tmp_path, noise=sd)
+    out = tmp_path / "fit"
+    assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
+                 *DECAY_FAST]) == 0
+    assert "noise SD of u(r) from the field's roughness" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    # Per grid point the roughness estimate sees sd; the averaged u(r) has 2 paths x 3
+    # times = 6 samples, so sd / sqrt(6). The small grid (~1000 second differences, a
+    # steep field near the cell) allows a 35% tolerance.
+    assert summary["noise_sd_um"] == pytest.approx(sd / np.sqrt(6), rel=0.35)
+
+
+@pytest.mark.parametrize("extra, message", [
+    ([], "exactly one of --centre, --cell-channel, --cell-mask"),
+    (["--centre", "6", "10", "40"], "outside the volume"),
+    (["--centre", "6", "10", "10", "--times", "4"], r"--times \[4\] out of range"),
+    (["--centre", "6", "10", "10", "--path-length", "30"], "leaves the displacement grid"),
+])
+def test_decay_cli_bad_correlate_options(tmp_path, capsys, extra, message):
+    import re
+
+    from dvcpipe.cli import main
+
+    store = _store(tmp_path)
+    out = tmp_path / "fit"
+    args = ["decay", str(store), "--out", str(out), "--bootstrap", "20",
+            "--direction", "0", "1", "0", "--path-length", "8", *extra]
+    assert main(args) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_path):
+    from dvcpipe.cli import main
+
+    out = tmp_path / "fit"
+    assert main(["decay", str(bundled_table_path), "--out", str(out), "--centre", "1", "2",
+                 "3"]) == 2
+    assert "--centre apply only to a correlate output" in capsys.readouterr().err
+    assert not out.exists()

@@ -352,7 +352,8 @@ def _store_attrs(config: Config, plan: _Plan) -> dict[str, Any]:
     return {
         "inputs": plan.spec["files"],
         "channel": plan.spec["channel"],
-        "voxel_size_um": list(plan.voxel_size),
+        "voxel_size": list(plan.voxel_size),
+        "stack_shape": [plan.n_stacks, *plan.shape],
         "dvc": to_plain(config.dvc),
         "cell_mask_voxels": int(plan.mask.sum()) if plan.mask is not None else 0,
     }
@@ -449,13 +450,13 @@ def sample_cell(fields, body, paths: PathsConfig, times: list[int], voxel_size, 
         raise InputError(f"cell {label}: {exc}") from None
 
 
-def _noise(config: Config, plan: _Plan, fields, repeat_path: Path, tables) -> dict[str, Any]:
+def _noise(config: Config, plan: _Plan, fields, repeat_path: Path, profiles) -> dict[str, Any]:
     import pandas as pd
 
     from dvcpipe.paths import estimate_noise, profile_noise
 
     method = config.noise.method
-    table = pd.concat(tables, ignore_index=True)
+    table = pd.concat([p.table for p in profiles], ignore_index=True)
     if method == "given":
         return {"method": method, "point_sd_um": None, "sd_um": float(config.noise.sd_um)}
     if method == "repeat":
@@ -463,20 +464,138 @@ def _noise(config: Config, plan: _Plan, fields, repeat_path: Path, tables) -> di
 
         point = estimate_noise(read_displacements(repeat_path)[0], method="repeat")
     else:
-        # Away from every cell (beyond 2 radii, or 20 µm for a bare centre) the field is
-        # smooth enough for its second differences to be noise.
-        per_time = []
-        for t in plan.times:
-            f = fields[t - 1]
-            z, y, x = np.meshgrid(*f.grid, indexing="ij")
-            near = np.zeros(f.shape, dtype=bool)
-            for b in plan.bodies:
-                rad = 2.0 * (b.radius_um or 10.0)
-                c = b.centre_um
-                near |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 < rad ** 2
-            per_time.append(estimate_noise(f, exclude=near))
-        point = float(np.median(per_time))
+        point = roughness_noise([fields[t - 1] for t in plan.times],
+                                [b.centre_um for b in plan.bodies],
+                                [_exclusion_radius(b, p) for b, p in zip(plan.bodies, profiles,
+                                                                         strict=True)])
     return {"method": method, "point_sd_um": point, "sd_um": profile_noise(point, table)}
+
+
+def roughness_noise(fields, centres_um, radii_um) -> float:
+    """Median over `fields` of `estimate_noise` (roughness) away from every cell.
+
+    Grid points within ``radii_um[i]`` of ``centres_um[i]`` are left out: near a cell the
+    field bends too sharply for its second differences to be noise alone.
+    """
+    from dvcpipe.paths import estimate_noise
+
+    per_time = []
+    for f in fields:
+        z, y, x = np.meshgrid(*f.grid, indexing="ij")
+        near = np.zeros(f.shape, dtype=bool)
+        for c, rad in zip(centres_um, radii_um, strict=True):
+            near |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 < rad ** 2
+        per_time.append(estimate_noise(f, exclude=near))
+    return float(np.median(per_time))
+
+
+def _exclusion_radius(body, profile) -> float:
+    """Two body radii, or where the paths start for a bare centre."""
+    return 2.0 * body.radius_um if body.radius_um else float(profile.paths.r_um[0])
+
+
+def profile_from_displacements(
+    path: str | Path,
+    *,
+    centre=None,
+    centre_units: Literal["um", "voxel"] = "um",
+    cell_channel: str | Path | None = None,
+    cell_channel_index: int | None = None,
+    cell_mask: str | Path | None = None,
+    n_paths: int = 3,
+    directions=None,
+    length_um: float = 100.0,
+    step_um: float | None = None,
+    r_min_um: float | None = None,
+    times: list[int] | None = None,
+    truncate: bool = False,
+    label: str = "1",
+    noise: bool = True,
+) -> tuple[Any, dict[str, Any] | None]:
+    """u(r) of one cell from a stored correlation (``dvcpipe correlate`` or this pipeline).
+
+    Parameters
+    ----------
+    path : path-like
+        A ``.zarr`` directory or ``.npz`` file of `dvcpipe.io.DisplacementStore`; its
+        attributes supply the voxel size (``voxel_size``) and, when present, the stack shape.
+    centre, centre_units
+        The cell centre (z, y, x) in µm or voxels; or else
+    cell_channel, cell_channel_index
+        A TIFF of the cell channel (its first time point is the reference) and the channel
+        index in it, segmented by `dvcpipe.paths.centre_from_channel`; or else
+    cell_mask
+        A mask file (`dvcpipe.paths.read_mask`).
+    n_paths, directions, length_um, step_um, r_min_um, truncate
+        As in `dvcpipe.paths.make_paths`.
+    times : list of int, optional
+        Stack time points 1..T (field k is stack k + 1 against stack 0); default all.
+    label : str
+        The ``cell`` column's value.
+    noise : bool
+        Also estimate the noise from the fields' roughness.
+
+    Returns
+    -------
+    (table, noise)
+        The ``cell, r_um, u_um, u_sd, n_samples`` table and the roughness noise estimate
+        ``{"method", "point_sd_um", "sd_um"}`` (``sd_um``: of the averaged u), or None.
+
+    Raises
+    ------
+    InputError
+        Not a finished store, no (or more than one) way to find the centre, no voxel size
+        in the store, or any error of the centre and path functions.
+    """
+    from dvcpipe.io.results import read_displacements
+    from dvcpipe.paths import (
+        centre_from_channel,
+        centre_from_coordinates,
+        centre_from_mask,
+        profile_noise,
+        radial_profile,
+        read_mask,
+    )
+
+    fields = read_displacements(path)
+    attrs = fields[0].info.get("attrs", {})
+    vs = attrs.get("voxel_size")
+    if vs is None:
+        raise InputError(f"{path}: the store records no voxel size ('voxel_size' attribute)")
+    given = [x is not None for x in (centre, cell_channel, cell_mask)]
+    if sum(given) != 1:
+        raise InputError("give exactly one of --centre, --cell-channel, --cell-mask to place "
+                         "the cell")
+    if "stack_shape" in attrs:
+        shape = tuple(attrs["stack_shape"][1:])
+    else:
+        # Without the stack's shape the grid's far corner bounds the volume from below.
+        shape = tuple(round(g[-1] / d) + 1 for g, d in zip(fields[0].grid, vs, strict=True))
+    if centre is not None:
+        body = centre_from_coordinates(centre, vs, shape, units=centre_units)
+    elif cell_mask is not None:
+        body = centre_from_mask(read_mask(cell_mask), vs)
+    else:
+        from dvcpipe.io.stacks import read_stacks
+
+        cells = read_stacks([cell_channel], channel=cell_channel_index, voxel_size=vs)
+        body = centre_from_channel(cells.data[0], vs)
+    n_fields = len(fields)
+    if times is not None:
+        bad = [t for t in times if not 1 <= t <= n_fields]
+        if bad:
+            raise InputError(f"--times {bad} out of range: {path} holds time points "
+                             f"1..{n_fields} (0 is the reference)")
+    prof = radial_profile(fields, body, directions=directions, n_paths=n_paths,
+                          length_um=length_um, step_um=step_um, r_min_um=r_min_um,
+                          times=None if times is None else [t - 1 for t in times],
+                          truncate=truncate, voxel_size=vs, cell=label)
+    if not noise:
+        return prof.table, None
+    point = roughness_noise([fields[k] for k in prof.times], [body.centre_um],
+                            [_exclusion_radius(body, prof)])
+    return prof.table, {"method": "roughness", "point_sd_um": point,
+                        "sd_um": profile_noise(point, prof.table)}
 
 
 def _analyse(config, plan, fields, repeat_path, out_dir, *, overwrite, scheduler, progress,
@@ -498,7 +617,7 @@ def _analyse(config, plan, fields, repeat_path, out_dir, *, overwrite, scheduler
                          desc="cells")
     profiles = [profiles[t.key] for t in tasks]
     tables = [p.table for p in profiles]
-    noise = _noise(config, plan, fields, repeat_path, tables)
+    noise = _noise(config, plan, fields, repeat_path, profiles)
 
     table = pd.concat(tables, ignore_index=True)
     paths_info = {
