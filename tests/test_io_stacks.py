@@ -134,7 +134,7 @@ def test_time_files_must_agree(tmp_path, tczyx):
 
 
 @pytest.mark.parametrize("case", ["missing", "garbage", "2d", "nan", "empty"])
-def test_bad_input_is_one_line_input_error(tmp_path, tczyx, case):
+def test_bad_input_is_one_line_input_error(tmp_path, tczyx, case, caplog):
     path = tmp_path / "x.tif"
     if case == "garbage":
         path.write_bytes(b"II*\x00" + b"\xff" * 64)
@@ -151,6 +151,8 @@ def test_bad_input_is_one_line_input_error(tmp_path, tczyx, case):
         stack.check_finite()
     assert "\n" not in str(err.value)
     assert str(path) in str(err.value)
+    # tifffile's own warnings about the damage go into the message, not onto stderr
+    assert not [r for r in caplog.records if r.name == "tifffile"]
 
 
 @pytest.mark.parametrize("bad", [(1, 1), (1, 0, 1), (1, -2, 1), (1, np.nan, 1), ("a", 1, 1)])

@@ -24,10 +24,13 @@ of the TIFF otherwise (zarr installed), so indexing one time point reads only th
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import os
+import re
 import xml.etree.ElementTree as ET
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -319,18 +322,21 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
         raise InputError(f"{path}: no such file")
     if not path.is_file():
         raise InputError(f"{path}: not a file")
-    try:
-        with tifffile.TiffFile(path) as tif:
-            if not tif.series:
-                raise InputError(f"{path}: cannot read as TIFF (no image data)")
-            series = tif.series[0]
-            file_axes, shape, dtype = series.axes.upper(), tuple(series.shape), series.dtype
-            voxel_size, voxel_note = _file_voxel_size(tif, path)
-    except InputError:
-        raise
-    except Exception as exc:  # tifffile raises many kinds on damaged or non-TIFF files
-        raise InputError(f"{path}: cannot read as TIFF ({type(exc).__name__}: "
-                         f"{str(exc).splitlines()[0] if str(exc) else 'no details'})") from None
+    with _tifffile_log() as log:
+        try:
+            with tifffile.TiffFile(path) as tif:
+                if not tif.series:
+                    raise InputError(f"{path}: cannot read as TIFF (no image data"
+                                     + (f"; {log[0]}" if log else "") + ")")
+                series = tif.series[0]
+                file_axes, shape, dtype = series.axes.upper(), tuple(series.shape), series.dtype
+                voxel_size, voxel_note = _file_voxel_size(tif, path)
+        except InputError:
+            raise
+        except Exception as exc:  # tifffile raises many kinds on damaged or non-TIFF files
+            text = str(exc).splitlines()[0] if str(exc) else "no details"
+            raise InputError(f"{path}: cannot read as TIFF ({type(exc).__name__}: "
+                             f"{text})") from None
 
     ax = _resolve_axes(path, file_axes, shape, axes)
     sizes = dict(zip(ax, shape, strict=True))
@@ -360,17 +366,48 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
         index = tuple(t if a == "T" else c if a in "CS" else slice(None) for a in ax)
 
         def load() -> np.ndarray:
-            try:
-                block = np.asarray(read(index))
-            except Exception as exc:  # truncated or damaged pages surface only on reading
-                raise InputError(f"{path}: cannot read time point {t} "
-                                 f"({type(exc).__name__}: {exc})") from None
+            with _tifffile_log() as log:
+                try:
+                    block = np.asarray(read(index))
+                except Exception as exc:  # truncated or damaged pages surface on reading
+                    detail = "; ".join([f"{type(exc).__name__}: {exc}", *log[:1]])
+                    raise InputError(f"{path}: cannot read time point {t} "
+                                     f"({detail})") from None
             return np.ascontiguousarray(np.transpose(block, order))
         return load
 
     return _FileVolumes(loaders=[make_loader(t) for t in range(n_t)], shape=vol_shape,
                         dtype=np.dtype(dtype), axes=ax, voxel_size=voxel_size,
                         voxel_note=voxel_note, reader=reader)
+
+
+@contextlib.contextmanager
+def _tifffile_log() -> Iterator[list[str]]:
+    """Collect tifffile's log messages in the block instead of printing them.
+
+    A damaged file makes tifffile log a warning and then fail; the caller puts the message
+    into its one-line error. If the block succeeds, the messages are logged as usual.
+    """
+    logger = logging.getLogger("tifffile")
+    records: list[logging.LogRecord] = []
+    messages: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            records.append(record)
+            # tifffile prefixes the object's repr, e.g. "<tifffile.TiffPages @8> ..."
+            messages.append(re.sub(r"^<[^>]*>\s*", "", record.getMessage()))
+
+    handler = Collect(logging.WARNING)
+    logger.addHandler(handler)
+    propagate, logger.propagate = logger.propagate, False
+    try:
+        yield messages
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = propagate
+    for record in records:
+        logger.handle(record)
 
 
 def _resolve_axes(path: Path, file_axes: str, shape: tuple[int, ...], axes: str | None) -> str:
