@@ -8,6 +8,11 @@ physical voxel size, so the expected displacement in µm is known exactly.
 from __future__ import annotations
 
 import base64
+import json
+import signal
+import subprocess
+import sys
+import time
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -279,3 +284,44 @@ def test_window_larger_than_volume_writes_nothing(tmp_path, multi_time, capsys):
     assert run_cli(multi_time, "--out", out, "--window", "64", "--no-progress") == 2
     assert "window" in one_line_error(capsys)
     assert not out.exists()
+
+
+@pytest.mark.slow  # a fresh interpreter per run: 10-30 s on 2 busy cores
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_killed_process_resumes(tmp_path, monkeypatch, sig):
+    # A real process killed mid-run: SIGKILL gives no chance to clean up, so only the atomic
+    # writes keep the store consistent; SIGTERM stops like Ctrl-C (exit 130).
+    shifts = [(0, 1, k % 3) for k in range(4)]
+    path = write_ome(tmp_path / "long.ome.tif", render_series(shifts, seed=3), "TZYX")
+    out = tmp_path / "out.zarr"
+    cmd = [sys.executable, "-m", "dvcpipe.cli", "correlate", str(path), "--out", str(out),
+           *SMALL]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    n_done = 0
+    while proc.poll() is None and time.monotonic() < deadline:
+        try:
+            n_done = len(json.loads((out / "zarr.json").read_text())["attributes"]["done"])
+        except (OSError, ValueError, KeyError):
+            n_done = 0
+        if n_done >= 1:
+            proc.send_signal(sig)
+            break
+        time.sleep(0.02)
+    rc = proc.wait(timeout=60)
+    proc.stderr.close()
+    assert 1 <= n_done < len(shifts), "the run finished before it could be killed"
+    assert rc == (130 if sig == signal.SIGTERM else -signal.SIGKILL)
+    finished = read_displacements(out, partial=True)
+    assert len(finished) >= n_done
+
+    from dvcpipe.dvc import series as series_module
+
+    calls = []
+    real_correlate = series_module.correlate
+    monkeypatch.setattr(series_module, "correlate",
+                        lambda *a, **kw: calls.append(1) or real_correlate(*a, **kw))
+    assert run_cli(path, "--out", out, *SMALL) == 0
+    assert len(calls) == len(shifts) - len(finished)
+    for field, shift in zip(read_displacements(out), shifts, strict=True):
+        np.testing.assert_allclose(median_shift_vox(field), shift, atol=0.05)

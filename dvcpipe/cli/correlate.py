@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import hashlib
+import signal
 import sys
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -146,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"  resuming {args.out}: {len(done)} of {n_times} time point(s) already done",
               file=sys.stderr)
     if not store.complete:
-        with _thread_limit(args.workers):
+        with _thread_limit(args.workers), _terminate_as_interrupt():
             dvc.correlate_series(
                 stack.data, mode=args.mode, done=done, on_result=store.write,
                 progress=args.progress, voxel_size=stack.voxel_size, preset=args.preset,
@@ -182,3 +184,21 @@ def _thread_limit(workers: int | None) -> Iterator[None]:
         yield
     finally:
         numba.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """Turn SIGTERM (a plain ``kill``) into KeyboardInterrupt inside the block, so a killed
+    run stops like Ctrl-C: temporary files are removed and the finished time points kept."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
