@@ -1,0 +1,250 @@
+"""Pipeline kind ``compare``: the measured decay of the bundled cells against the model.
+
+A TOML file such as ``pipelines/model_vs_data.toml``::
+
+    kind = "compare"
+    data = "../data/fibroblasts_fibrin_3d.csv"
+    cell_radius_um = 10.0       # a, to put the cells' r in units of the cell radius
+    r_ref = 3.0                 # every curve is normalised to 1 at r = r_ref · a
+
+    [fit]                       # dvcpipe.fit.fit_cells options for the cells
+    method = "log"
+
+    [models]                    # 3D contracting-sphere runs (dvcpipe.network.scenes.sphere)
+    rho = [0.1, 1.0]            # with and without microbuckling
+    connectivity = [3.5]
+    seeds = [0, 1]
+    [models.params]             # other sphere parameters
+    nodes = 49
+
+The cells are fitted with ``u = A r^-n`` (`dvcpipe.fit.fit_cells` on
+`dvcpipe.io.read_decay_table`); each cell's curve is divided by its fitted value at
+``r_ref · a``. Each model (ρ × C) is the seed average of the sphere's in-plane ring profile
+(geometric mean), divided by its value at ``r_ref`` (log–log interpolation); its n is the
+mean ± SD over seeds of the sphere's ``n_power``. The continuum references are the lines
+``r^-2`` (3D linear elasticity) and ``r^-1`` (3D, zero compression stiffness).
+
+Public surface: `Config`, `FitConfig`, `ModelConfig`, `run` (the protocol of ``dvcpipe run``).
+
+Outputs in ``out_dir``: ``models/<key>.json|.npz`` (one sphere run each, kept: a rerun only
+computes missing ones), ``comparison.csv`` (one row per cell, model and continuum line:
+source, label, n, n_sd, rho, connectivity, runs), ``profiles.csv`` (the normalised curves:
+source, label, r_over_a, u_norm), ``model_vs_data.png`` and ``config.resolved.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from dvcpipe.errors import InputError
+
+__all__ = ["Config", "FitConfig", "ModelConfig", "run"]
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Options of `dvcpipe.fit.fit_cells` for the measured cells."""
+
+    method: Literal["log", "weighted"] = "log"
+    noise_sd: float = 0.04
+    n_boot: int = 200
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The sphere runs: every combination of `rho`, `connectivity` and `seeds`.
+
+    Attributes
+    ----------
+    rho, connectivity : list of float
+    seeds : list of int
+    params : dict
+        Other `dvcpipe.network.scenes.sphere.Params` fields, shared by all runs.
+    """
+
+    rho: list[float] = field(default_factory=lambda: [0.1, 1.0])
+    connectivity: list[float] = field(default_factory=lambda: [3.5])
+    seeds: list[int] = field(default_factory=lambda: [0])
+    params: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Config:
+    """Schema of a ``kind = "compare"`` pipeline file.
+
+    Attributes
+    ----------
+    kind : "compare"
+    data : Path
+        Decay table (``cell, r_um, u_um``).
+    cell_radius_um : float
+        Cell radius a (µm) that scales the measured r.
+    r_ref : float
+        Normalisation radius in units of a, inside every cell's measured range.
+    fit : FitConfig
+    models : ModelConfig
+    """
+
+    kind: Literal["compare"] = "compare"
+    data: Path = Path("data/fibroblasts_fibrin_3d.csv")
+    cell_radius_um: float = 10.0
+    r_ref: float = 3.0
+    fit: FitConfig = field(default_factory=FitConfig)
+    models: ModelConfig = field(default_factory=ModelConfig)
+
+    def __post_init__(self) -> None:
+        if not self.cell_radius_um > 0:
+            raise InputError(f"cell_radius_um must be > 0, got {self.cell_radius_um}")
+        if not self.r_ref > 1.0:
+            raise InputError(f"r_ref must be > 1 (units of a), got {self.r_ref}")
+        fixed = {"rho", "connectivity", "seed"} & set(self.models.params)
+        if fixed:
+            raise InputError(f"models.params must not set {', '.join(sorted(fixed))}; "
+                             "they are the lists models.rho, models.connectivity, "
+                             "models.seeds")
+        if not (self.models.rho and self.models.connectivity and self.models.seeds):
+            raise InputError("models.rho, models.connectivity and models.seeds must not "
+                             "be empty")
+        model_runs(self)
+
+
+def model_runs(config: Config) -> list[tuple[str, dict]]:
+    """``[(key, plain sphere params), ...]``, validated against the sphere's ``Params``."""
+    from dvcpipe.network.scenes import sphere
+    from dvcpipe.pipelines.config import from_mapping, to_plain
+
+    out = []
+    m = config.models
+    for rho in m.rho:
+        for c in m.connectivity:
+            for seed in m.seeds:
+                values = {**m.params, "rho": rho, "connectivity": c, "seed": seed}
+                params = from_mapping(sphere.Params, values, "models")
+                key = f"sphere__C-{c:g}__rho-{rho:g}__seed-{seed}"
+                out.append((key, to_plain(dataclasses.asdict(params))))
+    return out
+
+
+def run(config: Config, out_dir: Path, *, overwrite: bool = False,
+        scheduler: str | None = None, workers: int | None = None,
+        progress: bool = True) -> dict:
+    """Fit the cells, run (or resume) the sphere models, write table and figure.
+
+    Returns
+    -------
+    dict
+        ``cells``, ``models``, ``computed``, ``unconverged``, ``n_cells_mean`` and the paths
+        ``table``, ``profiles``, ``figure``.
+    """
+    import pandas as pd
+
+    from dvcpipe.batch import Task, run_tasks
+    from dvcpipe.fit import fit_cells
+    from dvcpipe.io import read_decay_table
+    from dvcpipe.io.atomic import atomic_path
+    from dvcpipe.network.scenes import SceneResult
+    from dvcpipe.plots.decay import save_figure
+    from dvcpipe.plots.scenes import plot_model_vs_data
+
+    table = read_decay_table(config.data)
+    decay = fit_cells(table, method=config.fit.method, noise_sd=config.fit.noise_sd,
+                      n_boot=config.fit.n_boot, seed=config.fit.seed)
+    a, r_ref = config.cell_radius_um, config.r_ref
+    cells, rows, curves = {}, [], []
+    for _, fit in decay.fits.iterrows():
+        sub = table[table["cell"] == fit["cell"]]
+        r = sub["r_um"].to_numpy(float) / a
+        if not r.min() <= r_ref <= r.max():
+            raise InputError(f"r_ref = {r_ref} a lies outside cell {fit['cell']}'s "
+                             f"measured range {r.min():.3g}–{r.max():.3g} a")
+        u = sub["u_um"].to_numpy(float) / (fit["A"] * (r_ref * a) ** -fit["n"])
+        cells[str(fit["cell"])] = (r, u, float(fit["n"]))
+        rows.append({"source": "cell", "label": str(fit["cell"]), "n": float(fit["n"]),
+                     "n_sd": float(fit["n_stderr"]), "rho": np.nan, "connectivity": np.nan,
+                     "runs": 1})
+    out_dir = Path(out_dir)
+    model_dir = out_dir / "models"
+    todo = model_runs(config)
+    done = set() if overwrite else _stored(model_dir, dict(todo))
+    computed = run_tasks([Task(key, _sphere_task, (params,)) for key, params in todo],
+                         is_done=lambda key: key in done,
+                         on_result=lambda key, res: res.save(model_dir / key),
+                         scheduler=scheduler, workers=workers, progress=progress,
+                         desc="compare: sphere models")
+    results = {key: SceneResult.load(model_dir / key) for key, _ in todo}
+
+    models, unconverged = {}, 0
+    for rho in config.models.rho:
+        for c in config.models.connectivity:
+            group = [res for res in results.values()
+                     if res.params["rho"] == rho and res.params["connectivity"] == c]
+            good = [res for res in group if res.scalars["converged"]]
+            unconverged += len(group) - len(good)
+            if not good:
+                continue
+            r, u = _mean_profile(good)
+            u_ref = float(np.exp(np.interp(np.log(r_ref), np.log(r), np.log(u))))
+            n = np.array([res.scalars["n_power"] for res in good], dtype=np.float64)
+            label = f"sphere C = {c:g}, ρ = {rho:g}" + (" (microbuckling)" if rho < 1 else "")
+            models[label] = (r, u / u_ref, float(n.mean()))
+            rows.append({"source": "model", "label": label, "n": float(n.mean()),
+                         "n_sd": float(n.std(ddof=1)) if n.size > 1 else np.nan,
+                         "rho": rho, "connectivity": c, "runs": len(good)})
+    for p, name in ((2.0, "continuum 3D linear elastic, r^-2"),
+                    (1.0, "continuum 3D without compression stiffness, r^-1")):
+        rows.append({"source": "continuum", "label": name, "n": p, "n_sd": 0.0,
+                     "rho": np.nan, "connectivity": np.nan, "runs": 0})
+    for source, group in (("cell", cells), ("model", models)):
+        for label, (r, u, _) in group.items():
+            curves.extend({"source": source, "label": label, "r_over_a": ri, "u_norm": ui}
+                          for ri, ui in zip(r, u, strict=True))
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {"table": out_dir / "comparison.csv", "profiles": out_dir / "profiles.csv",
+             "figure": out_dir / "model_vs_data.png"}
+    with atomic_path(paths["table"]) as tmp:
+        pd.DataFrame(rows).to_csv(tmp, index=False)
+    with atomic_path(paths["profiles"]) as tmp:
+        pd.DataFrame(curves).to_csv(tmp, index=False)
+    save_figure(plot_model_vs_data(cells, models, r_ref=r_ref), paths["figure"])
+    return {"cells": len(cells), "models": len(models), "computed": len(computed),
+            "unconverged": unconverged, "n_cells_mean": float(decay.fits["n"].mean()),
+            **{k: str(v) for k, v in paths.items()}}
+
+
+def _sphere_task(params: dict):
+    """Worker: one sphere run from plain parameters, without its in-memory network."""
+    from dvcpipe.network.scenes import sphere
+    from dvcpipe.pipelines.config import from_mapping
+
+    return sphere.simulate(from_mapping(sphere.Params, params)).stripped()
+
+
+def _stored(model_dir: Path, plain: dict[str, dict]) -> set[str]:
+    """Keys stored with identical parameters; InputError for one stored with others."""
+    done = set()
+    for key, params in plain.items():
+        path = model_dir / f"{key}.json"
+        if not (path.exists() and (model_dir / f"{key}.npz").exists()):
+            continue
+        stored = json.loads(path.read_text())["params"]
+        if stored != params:
+            raise InputError(f"{path} was computed with other parameters; pass "
+                             "--overwrite or use another output directory")
+        done.add(key)
+    return done
+
+
+def _mean_profile(results: list) -> tuple[np.ndarray, np.ndarray]:
+    """Geometric mean of the runs' ring profiles on the first run's radii."""
+    r = np.asarray(results[0].arrays["r"], dtype=np.float64)
+    logs = [np.interp(np.log(r), np.log(res.arrays["r"]),
+                      np.log(np.clip(res.arrays["u"], 1e-300, None))) for res in results]
+    return r, np.exp(np.mean(logs, axis=0))

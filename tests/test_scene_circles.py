@@ -1,0 +1,64 @@
+"""Fixed-boundary circle, ellipse and two-cell scenes: physics checks at reduced size."""
+
+import numpy as np
+import pytest
+
+from dvcpipe.network.scenes import ellipse, fixed_circle, two_cells
+
+
+def test_fixed_circle_matches_the_fixed_annulus():
+    # Plane elasticity of an annulus with u(a) = u_a and u(b) = 0: u = A r + B / r with
+    # A = -B / b², whatever the (isotropic) moduli. The held ring is r >= b - h, one to two
+    # nodes thick, so the effective fixed radius is b - h/2. Allowed: 5 % — the lattice's
+    # cubic anisotropy (averaged out by the rings to second order), the 1 % contraction's
+    # geometric nonlinearity and the discreteness of both edges (h/b = 5 %).
+    p = fixed_circle.Params(rho=1.0, connectivity=8.0, contraction=0.01, resolution=2.0,
+                            outer_ratio=10.0, fit_range=(2.0, 6.0),
+                            finite_fit_range=(2.0, 8.0))
+    res = fixed_circle.simulate(p)
+    assert res.scalars["converged"]
+    # The prescribed ring |r - a| <= h/2 is centred on a = 1; the held ring r >= b - h on
+    # b - h/2.
+    a, b = 1.0, 10.0 - 0.25
+    big_b = -0.01 / (1.0 / a - a / b**2)
+    r, u = res.arrays["r"], res.arrays["u"]
+    sel = (r >= 2.0) & (r <= 8.0)
+    expected = np.abs(-big_b / b**2 * r[sel] + big_b / r[sel])
+    np.testing.assert_allclose(u[sel], expected, rtol=0.05)
+
+
+def test_two_cells_tether_only_with_microbuckling():
+    # ρ = 1: tension radially symmetric about the cell, so the band towards the other cell
+    # holds no more tension than the band at 90° (ratio about 1; the neighbour's own field
+    # and the mirror lower it to about 0.75 here, seeds spread by ±0.05). ρ = 0.1: the
+    # tension concentrates between the cells (ratio about 2.5–2.8 here).
+    out = {}
+    for rho in (1.0, 0.1):
+        res = two_cells.simulate(two_cells.Params(
+            rho=rho, resolution=3.0, size=16.0, height=4.0, fit_range=(1.5, 6.0),
+            finite_fit_range=(1.5, 8.0), seed=1))
+        assert res.scalars["converged"]
+        out[rho] = res.scalars
+    assert 0.5 < out[1.0]["tether_ratio"] < 1.2
+    assert out[0.1]["tether_ratio"] > 2.0
+    assert out[0.1]["tether_ratio"] > 2.5 * out[1.0]["tether_ratio"]
+    assert out[0.1]["compression_ratio"] > out[1.0]["compression_ratio"]
+
+
+def test_results_do_not_depend_on_weak_stiffness():
+    # Above rigidity percolation the weak elements carry forces of order weak × strain, so
+    # making them 10x weaker changes the strong network's response by a relative amount of
+    # the order of 1e-6 times the strong/weak compliance contrast. Nodes on floppy
+    # (weak-only) directions are resolved only to the force tolerance over their stiffness,
+    # tol / weak = 1e-10 / 1e-7 = 1e-3 relative; ring averages dilute that. Allowed: 5e-3 on
+    # the profile, 2e-3 on the decay power (measured: 1.8e-3 and below 1e-3).
+    prof = {}
+    for weak in (1e-6, 1e-7):
+        res = ellipse.simulate(ellipse.Params(
+            rho=0.1, connectivity=5.0, weak=weak, resolution=2.0, outer_ratio=16.0,
+            fit_range=(5.0, 12.0), finite_fit_range=(5.0, 15.0), tol=1e-10, seed=4))
+        assert res.scalars["converged"]
+        prof[weak] = res
+    np.testing.assert_allclose(prof[1e-6].arrays["u"], prof[1e-7].arrays["u"], rtol=5e-3)
+    assert prof[1e-6].scalars["n_power"] == pytest.approx(prof[1e-7].scalars["n_power"],
+                                                         abs=2e-3)
