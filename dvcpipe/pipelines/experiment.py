@@ -169,8 +169,15 @@ def _open(spec: dict[str, Any], channel: int | None):
                        axes=spec["axes"])
 
 
+def _limit_threads(threads: int | None) -> None:
+    if threads is not None:
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+
+
 def correlate_time_point(spec: dict[str, Any], t: int, mask: np.ndarray | None,
-                         settings: dict[str, Any]):
+                         settings: dict[str, Any], threads: int | None = None):
     """Correlate stack `t` against stack 0 (a batch task; reads both in the worker).
 
     Parameters
@@ -183,20 +190,24 @@ def correlate_time_point(spec: dict[str, Any], t: int, mask: np.ndarray | None,
         Voxels excluded from subsets (the cells).
     settings : dict
         Keyword arguments of `dvcpipe.dvc.correlate` (None values are dropped).
+    threads : int, optional
+        numba threads in this worker (local workers share the machine's cores).
     """
     from dvcpipe.dvc import correlate
 
+    _limit_threads(threads)
     stack = _open(spec, spec["channel"])
     return correlate(stack.data[0], stack.data[t], voxel_size=stack.voxel_size, mask=mask,
                      **settings)
 
 
 def correlate_repeat(spec: dict[str, Any], repeat: str, mask: np.ndarray | None,
-                     settings: dict[str, Any]):
+                     settings: dict[str, Any], threads: int | None = None):
     """Correlate the repeat scan of the reference against stack 0 (a batch task)."""
     from dvcpipe.dvc import correlate
     from dvcpipe.io.stacks import read_stacks
 
+    _limit_threads(threads)
     stack = _open(spec, spec["channel"])
     rep = read_stacks([repeat], channel=spec["channel"], voxel_size=stack.voxel_size,
                       axes=spec["axes"])
@@ -407,12 +418,23 @@ def run(
 
     store = DisplacementStore(out_dir / STORE, plan.n_stacks - 1,
                               attrs=_store_attrs(config, plan), overwrite=overwrite)
-    tasks = [Task(f"t{t}", correlate_time_point, (plan.spec, t, plan.mask, plan.settings))
+    threads = None
+    if scheduler is None:
+        # Local worker processes split the cores between them instead of each running as
+        # many numba threads as there are cores.
+        from dvcpipe.batch import default_workers
+
+        n_tasks = plan.n_stacks - 1 + (config.noise.method == "repeat")
+        local = min(workers or default_workers(), n_tasks)
+        threads = max(1, default_workers() // max(local, 1)) if local > 1 else None
+    tasks = [Task(f"t{t}", correlate_time_point,
+                  (plan.spec, t, plan.mask, plan.settings, threads))
              for t in range(1, plan.n_stacks)]
     repeat_path = out_dir / REPEAT_STORE
     if config.noise.method == "repeat":
         tasks.append(Task("repeat", correlate_repeat,
-                          (plan.spec, str(config.input.repeat), plan.mask, plan.settings)))
+                          (plan.spec, str(config.input.repeat), plan.mask, plan.settings,
+                           threads)))
 
     def is_done(key: str) -> bool:
         return repeat_path.exists() if key == "repeat" else store.is_done(int(key[1:]) - 1)
