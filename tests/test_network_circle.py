@@ -156,3 +156,21 @@ def test_scene_registry_and_result_round_trip(tmp_path):
     for k, v in res.arrays.items():
         np.testing.assert_array_equal(back.arrays[k], v)
     assert back.params == res.params
+
+
+def test_far_field_frame_removes_only_the_rigid_rotation():
+    # The frame changes |u| but not the radial part; in the far-field frame the outer half
+    # has no rigid rotation left, in the cell frame it keeps the solved one.
+    p = small(connectivity=5.0, rho=1.0, outer_ratio=8.0, seed=3)
+    far = simulate(p)
+    cell = simulate(Params(**{**p.__dict__, "frame": "cell"}))
+    np.testing.assert_allclose(far.arrays["u_radial"], cell.arrays["u_radial"], rtol=1e-12)
+    assert far.scalars["rotation_outer"] == cell.scalars["rotation_outer"] != 0.0
+    from dvcpipe.network.analysis import rigid_rotation, rotate_frame
+
+    net, u = far.network, far.solution.u
+    v = rotate_frame(net.nodes, u, far.scalars["rotation_outer"], centre=(0, 0))
+    assert rigid_rotation(net.nodes, v, centre=(0, 0), r_min=4.0, r_max=8.0) == \
+        pytest.approx(0.0, abs=1e-15)
+    # With the rotation removed the outer |u| is smaller.
+    assert far.arrays["u"][-5:].mean() < cell.arrays["u"][-5:].mean()

@@ -189,3 +189,21 @@ def test_ring_edges_and_strain_summary():
     assert s["mean_compression"] == pytest.approx(-0.15)
     assert s["max_tension"] == pytest.approx(0.3)
     assert s["max_compression"] == pytest.approx(-0.2)
+
+
+def test_rigid_rotation_is_recovered_and_removed():
+    # u = radial contraction + rigid rotation ω about the centre: the least-squares fit
+    # recovers ω exactly (the radial part has no r u_θ), and the rotated frame has none left.
+    from dvcpipe.network.analysis import rigid_rotation, rotate_frame
+
+    net = jitter(square_lattice_2d(31, 1.0), 0.3, seed=2)
+    centre = np.array([15.0, 15.0])
+    d = net.nodes - centre
+    omega = 3e-3
+    u = -0.02 * d + omega * np.stack([-d[:, 1], d[:, 0]], axis=1)
+    assert rigid_rotation(net.nodes, u, centre=centre, r_min=5, r_max=14) == pytest.approx(
+        omega, rel=1e-12)
+    v = rotate_frame(net.nodes, u, omega, centre=centre)
+    np.testing.assert_allclose(v, -0.02 * d, atol=1e-15)
+    with pytest.raises(InputError, match="annulus"):
+        rigid_rotation(net.nodes, u, centre=centre, r_min=100, r_max=200)

@@ -10,6 +10,10 @@ ring_edges(r_min, r_max, width)
     Bin edges of equal width covering [r_min, r_max] (the last partial ring dropped).
 strain_summary(strain, *, strong=None)
     Fractions, means and quantiles of tensile and compressive element strains → dict.
+rigid_rotation(positions, u, *, centre, r_min, r_max)
+    Least-squares rigid rotation angle (2D) of the nodes in an annulus.
+rotate_frame(positions, u, angle, *, centre)
+    Displacements seen from a frame turned by a small rigid rotation `angle` (2D).
 
 Arrays follow the network convention: positions (N, d) with columns (x, y[, z]), u (N, d)
 in the same length unit.
@@ -23,7 +27,8 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["RingProfile", "ring_average", "ring_edges", "strain_summary"]
+__all__ = ["RingProfile", "rigid_rotation", "ring_average", "ring_edges", "rotate_frame",
+           "strain_summary"]
 
 
 @dataclass(frozen=True)
@@ -153,3 +158,43 @@ def strain_summary(strain: np.ndarray, *, strong: np.ndarray | None = None) -> d
         "q50": float(q50),
         "q99": float(q99),
     }
+
+
+def rigid_rotation(positions: np.ndarray, u: np.ndarray, *, centre: np.ndarray | tuple,
+                   r_min: float, r_max: float) -> float:
+    """Small rigid rotation about `centre` that best explains the tangential displacement.
+
+    The least-squares ω of ``u_θ = ω r`` over the nodes with ``r_min <= r < r_max``:
+    ``ω = Σ r u_θ / Σ r²`` (radians, counter-clockwise positive). 2D only.
+
+    Parameters
+    ----------
+    positions, u : ndarray, shape (N, 2)
+        Reference positions and displacements.
+    centre : array_like, shape (2,)
+    r_min, r_max : float
+        The annulus used.
+    """
+    positions = np.asarray(positions, dtype=np.float64)
+    u = np.asarray(u, dtype=np.float64)
+    if positions.ndim != 2 or positions.shape[1] != 2 or u.shape != positions.shape:
+        raise InputError("rigid_rotation needs 2D positions and u of shape (N, 2)")
+    d = positions - np.asarray(centre, dtype=np.float64)
+    r2 = np.einsum("ij,ij->i", d, d)
+    sel = (r2 >= r_min * r_min) & (r2 < r_max * r_max)
+    if not np.any(sel):
+        raise InputError(f"no node in the annulus [{r_min}, {r_max})")
+    # r u_θ = x u_y - y u_x (the z component of d × u).
+    cross = d[sel, 0] * u[sel, 1] - d[sel, 1] * u[sel, 0]
+    return float(cross.sum() / r2[sel].sum())
+
+
+def rotate_frame(positions: np.ndarray, u: np.ndarray, angle: float, *,
+                 centre: np.ndarray | tuple) -> np.ndarray:
+    """``u - ω ẑ × (x - centre)``: the displacement relative to a frame rotated by ω (2D).
+
+    Linear in ω, which is exact to first order; `rigid_rotation` of the result over the same
+    annulus is zero.
+    """
+    d = np.asarray(positions, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
+    return np.asarray(u, dtype=np.float64) - angle * np.stack([-d[:, 1], d[:, 0]], axis=1)

@@ -29,6 +29,19 @@ carry nothing and are removed. The outer boundary is free.
 Dilution to the target connectivity (see `dvcpipe.network.lattice`) then acts on the
 remaining elements, matrix-to-cell elements included.
 
+Rotation
+--------
+The cell nodes are held in both components, so the problem has no rigid-body mode. Still,
+the free matrix can turn rigidly relative to the cell: a jittered, diluted network is
+chiral, its response to the radial pull near the cell includes a small twist, and with a
+traction-free outer edge nothing resists the resulting rigid rotation ω of everything
+further out. Its displacement ω r grows with r and, far out, exceeds the decaying radial
+part (at C = 5 by a factor of ~50 at r = 48a), which would turn the fitted n negative. An
+experiment sees the gel held far away and the cell turning instead, so by default
+(``frame = "far-field"``) the least-squares rigid rotation of the outer half of the disc,
+``rotation_outer``, is subtracted before ring averaging. The radial part, and with it
+``n_radial``, does not depend on the frame.
+
 Outputs
 -------
 |u| averaged over rings of width h from r = a to the last full ring inside b
@@ -51,7 +64,14 @@ from typing import Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
-from dvcpipe.network.analysis import RingProfile, ring_average, ring_edges, strain_summary
+from dvcpipe.network.analysis import (
+    RingProfile,
+    rigid_rotation,
+    ring_average,
+    ring_edges,
+    rotate_frame,
+    strain_summary,
+)
 from dvcpipe.network.lattice import (
     Network,
     dilute,
@@ -108,6 +128,10 @@ class Params:
         Solver limits; None takes the solver's defaults.
     linear_solver : str
         Passed to the solver ("auto" picks the fastest available).
+    frame : {"far-field", "cell"}
+        Frame of the ring-averaged |u|: "far-field" (default) subtracts the rigid rotation of
+        the outer half of the disc, as an experiment whose gel is held far away sees it;
+        "cell" keeps the solved displacement, relative to the non-rotating cell.
     store_fields : bool
         Also store nodes, elements, u and element strains with the result (large).
     """
@@ -129,6 +153,7 @@ class Params:
     max_iterations: int | None = None
     load_steps: int | None = None
     linear_solver: str = "auto"
+    frame: Literal["far-field", "cell"] = "far-field"
     store_fields: bool = False
 
     def __post_init__(self) -> None:
@@ -152,6 +177,8 @@ class Params:
             raise InputError(f"weak must be in (0, 1), got {self.weak}")
         if not self.tol > 0:
             raise InputError(f"tol must be > 0, got {self.tol}")
+        if self.frame not in ("far-field", "cell"):
+            raise InputError(f"frame must be 'far-field' or 'cell', got {self.frame!r}")
         for name in ("fit_range", "finite_fit_range"):
             lo, hi = getattr(self, name)
             if not 1.0 <= lo < hi <= self.outer_ratio:
@@ -236,15 +263,16 @@ def simulate(params: Params) -> SceneResult:
     SceneResult
         ``scalars``: ``converged``, ``iterations``, ``residual``, ``solve_s``, ``n_nodes``,
         ``n_elements``, ``dof``, ``connectivity_actual``, ``cell_radius`` (mean radius of the
-        cell nodes), the fits ``n_power``, ``n_power_stderr``, ``A_power``, ``rms_power``,
+        cell nodes), ``rotation_outer`` (rigid rotation of r > b/2, rad), the fits
+        ``n_power``, ``n_power_stderr``, ``A_power``, ``rms_power``,
         ``n_finite``, ``n_finite_stderr``, ``A_finite``, ``B_finite``, ``rms_finite`` (NaN when
         the solve did not converge), ``n_radial`` (power fitted to the inward radial
         component over ``fit_range``; NaN where it is not positive throughout) and the strain
         summary prefixed ``strain_``.
         ``arrays``: the ring profile ``r``, ``u``, ``u_sd``, ``u_radial``, ``count`` (units
         of a), ``strain_bins`` and ``strain_counts`` (strong elements), and with
-        ``store_fields`` also ``nodes``, ``elements``, ``strong``, ``displacement``,
-        ``strain``. ``network`` and ``solution`` are attached in memory.
+        ``store_fields`` also ``nodes``, ``elements``, ``strong``, ``displacement`` (as
+        solved, cell frame), ``strain``. ``network`` and ``solution`` are attached in memory.
     """
     from dvcpipe.network.solver import solve
 
@@ -262,8 +290,14 @@ def simulate(params: Params) -> SceneResult:
                 prescribed=model.prescribed, **options)
     solve_s = time.perf_counter() - t0
 
+    # The free matrix may turn rigidly relative to the cell (see the module docstring).
+    omega = rigid_rotation(net.nodes, sol.u, centre=(0.0, 0.0), r_min=model.b / 2,
+                           r_max=model.b)
+    u = sol.u
+    if params.frame == "far-field":
+        u = rotate_frame(net.nodes, sol.u, omega, centre=(0.0, 0.0))
     edges = ring_edges(model.a, model.b, model.h)
-    profile = ring_average(net.nodes, sol.u, centre=(0.0, 0.0), edges=edges)
+    profile = ring_average(net.nodes, u, centre=(0.0, 0.0), edges=edges)
     scalars = {
         "converged": bool(sol.converged),
         "iterations": int(sol.iterations),
@@ -274,6 +308,7 @@ def simulate(params: Params) -> SceneResult:
         "dof": int(np.count_nonzero(np.isnan(model.prescribed))),
         "connectivity_actual": net.connectivity,
         "cell_radius": float(np.mean(np.linalg.norm(net.nodes[model.cell], axis=1))),
+        "rotation_outer": omega,
     }
     scalars.update(fit_profile(profile, params.fit_range, params.finite_fit_range,
                                valid=bool(sol.converged)))
