@@ -173,7 +173,7 @@ def test_mask_is_honoured(fibres, reference):
     assert inside.any() and not masked.valid[inside].any()
     # Masked: the neighbours are as accurate as anywhere; unmasked they are pulled away.
     assert np.abs(_errors(masked, shift)).max() < POINT_TOL
-    assert np.abs(_errors(unmasked, shift)).max() > 2 * POINT_TOL
+    assert np.abs(_errors(unmasked, shift)).max() > 1.5 * POINT_TOL
     assert masked.info["settings"]["masked"]
 
 

@@ -406,6 +406,8 @@ def correlate(
             prev_grid = grid
             final = p == len(grids) - 1
             starts = grid.all_starts()
+            smoothing = [max(1, round(w / sp))
+                         for w, sp in zip(grid.window, grid.spacing, strict=True)]
             n_window = float(np.prod(grid.window))
             for it in range(cap):
                 first = p == 0 and it == 0 and initial is None
@@ -417,9 +419,11 @@ def correlate(
                 ti = time.perf_counter()
                 # The warp uses a filtered predictor: overlapping subsets cannot see a
                 # grid-Nyquist error, which would otherwise random-walk from iteration to
-                # iteration (Schrijer & Scarano 2008). The measurement stays unfiltered:
-                # predictor plus the increment measured against it.
-                predictor = _outliers.smooth(u)
+                # iteration (Schrijer & Scarano 2008), and noise varying inside one window
+                # would distort the subset. Smoothing over about one window keeps the warp
+                # of each subset close to its mean translation and gradient. The
+                # measurement stays unfiltered: predictor plus the increment against it.
+                predictor = _outliers.smooth(u, smoothing)
                 dense = _dense(predictor, grid, ref.shape)
                 tw = time.perf_counter()
                 a = _warp.warp(src_ref, dense, -0.5, interpolation=settings.interpolation)

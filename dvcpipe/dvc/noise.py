@@ -41,7 +41,7 @@ def estimate_noise(volume: np.ndarray) -> float:
     return float(1.4826 * mad / np.sqrt(6.0))
 
 
-def cramer_rao_bound(volume: np.ndarray, noise_sd: float, starts: np.ndarray,
+def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: np.ndarray,
                      window: Sequence[int], *, noisy: bool = True) -> np.ndarray:
     """Lower bound on the random displacement error of subset correlation, per axis.
 
@@ -53,8 +53,9 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float, starts: np.ndarray,
     ----------
     volume : ndarray, shape (nz, ny, nx)
         The reference volume.
-    noise_sd : float
-        Noise standard deviation of the volumes, same units as `volume`.
+    noise_sd : float or ndarray, shape (nz, ny, nx)
+        Noise standard deviation of the volumes, same units as `volume`; per voxel (e.g.
+        Poisson noise), sigma is the RMS over each subset.
     starts : ndarray, int, shape (nb, 3)
         First voxel of each subset (subsets must lie inside the volume).
     window : (wz, wy, wx)
@@ -71,10 +72,12 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float, starts: np.ndarray,
     grads = np.gradient(v)
     window = tuple(int(w) for w in window)
     n = float(np.prod(window))
+    var = np.broadcast_to(np.asarray(noise_sd, dtype=np.float64) ** 2, v.shape)
     out = np.empty((len(starts), 3))
     for k, s in enumerate(np.asarray(starts, dtype=np.int64)):
         sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
+        sigma2 = float(np.mean(var[sl]))
         for a in range(3):
-            g2 = np.mean(grads[a][sl] ** 2) - (0.5 * noise_sd ** 2 if noisy else 0.0)
-            out[k, a] = np.sqrt(2.0) * noise_sd / np.sqrt(n * g2) if g2 > 0 else np.inf
+            g2 = np.mean(grads[a][sl] ** 2) - (0.5 * sigma2 if noisy else 0.0)
+            out[k, a] = np.sqrt(2.0 * sigma2 / (n * g2)) if g2 > 0 else np.inf
     return out

@@ -7,10 +7,12 @@ median_test(u, valid, *, eps, threshold) -> (outlier, neighbour_median)
     26-neighbourhood in 3D, with the neighbours carried to the point by the local gradient.
 fill_invalid(u, valid, *, max_sweeps) -> u with invalid points replaced by the mean of their
     valid (or already filled) neighbours, sweep after sweep.
-smooth(u) -> u filtered by a 3-point binomial kernel per axis (keeps linear fields exactly).
+smooth(u, passes) -> u filtered by a 3-point binomial kernel per axis (keeps linear fields).
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 from numba import njit, prange
@@ -194,16 +196,19 @@ def fill_invalid(u: np.ndarray, valid: np.ndarray, *, max_sweeps: int = 1000) ->
     return out
 
 
-def smooth(u: np.ndarray) -> np.ndarray:
-    """Binomial (1/4, 1/2, 1/4) filter along each grid axis.
+def smooth(u: np.ndarray, passes: Sequence[int] = (1, 1, 1)) -> np.ndarray:
+    """Binomial (1/4, 1/2, 1/4) filter along each grid axis, repeated `passes` times.
 
     Beyond the ends the field is extended linearly, so a linear field passes unchanged
-    everywhere; the grid-Nyquist component (alternating signs) is removed. Axes with fewer
-    than three points are left as they are.
+    everywhere; the grid-Nyquist component (alternating signs) is removed. Each pass adds a
+    variance of half a grid step squared. Axes with fewer than three points are left as
+    they are.
 
     Parameters
     ----------
     u : ndarray, shape (nc, nz, ny, nx)
+    passes : (3,) int
+        Filter passes along z, y, x.
 
     Returns
     -------
@@ -214,13 +219,19 @@ def smooth(u: np.ndarray) -> np.ndarray:
         n = out.shape[axis]
         if n < 3:
             continue
-        first = np.take(out, [0], axis=axis)
-        last = np.take(out, [n - 1], axis=axis)
-        before = 2 * first - np.take(out, [1], axis=axis)
-        after = 2 * last - np.take(out, [n - 2], axis=axis)
-        padded = np.concatenate([before, out, after], axis=axis)
-        lo = np.take(padded, np.arange(0, n), axis=axis)
-        mid = np.take(padded, np.arange(1, n + 1), axis=axis)
-        hi = np.take(padded, np.arange(2, n + 2), axis=axis)
-        out = 0.25 * lo + 0.5 * mid + 0.25 * hi
+        for _ in range(int(passes[axis - 1])):
+            out = _binomial(out, axis)
     return out
+
+
+def _binomial(out: np.ndarray, axis: int) -> np.ndarray:
+    n = out.shape[axis]
+    first = np.take(out, [0], axis=axis)
+    last = np.take(out, [n - 1], axis=axis)
+    before = 2 * first - np.take(out, [1], axis=axis)
+    after = 2 * last - np.take(out, [n - 2], axis=axis)
+    padded = np.concatenate([before, out, after], axis=axis)
+    lo = np.take(padded, np.arange(0, n), axis=axis)
+    mid = np.take(padded, np.arange(1, n + 1), axis=axis)
+    hi = np.take(padded, np.arange(2, n + 2), axis=axis)
+    return 0.25 * lo + 0.5 * mid + 0.25 * hi

@@ -53,7 +53,8 @@ def _bspline3(t, w):
     # Cubic B-spline weights of the taps floor(x)-1 .. floor(x)+2, t = x - floor(x).
     t2 = t * t
     t3 = t2 * t
-    w[0] = (1.0 - t) ** 3 / 6.0
+    s = 1.0 - t
+    w[0] = s * s * s / 6.0
     w[1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0
     w[2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0
     w[3] = t3 / 6.0
@@ -71,7 +72,8 @@ def _bspline5(t, w):
             v = x + 3.0 - k
             if v > 0:
                 sign = 1.0 if k % 2 == 0 else -1.0
-                acc += sign * binom[k] * v ** 5
+                v2 = v * v
+                acc += sign * binom[k] * v2 * v2 * v
         w[m] = acc / 120.0
 
 
@@ -103,6 +105,18 @@ def _warp_quintic(coeffs, field, factor):  # pragma: no cover - compiled
                 z0 = int(fz) - 2
                 y0 = int(fy) - 2
                 x0 = int(fx) - 2
+                if (z0 >= 0 and z0 + 6 <= nz and y0 >= 0 and y0 + 6 <= ny and x0 >= 0
+                        and x0 + 6 <= nx):
+                    # Interior: all taps inside, contiguous rows, no reflection.
+                    acc = 0.0
+                    for a in range(6):
+                        for b in range(6):
+                            row = 0.0
+                            for c in range(6):
+                                row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
+                            acc += wz[a] * wy[b] * row
+                    out[iz, iy, ix] = acc
+                    continue
                 for k in range(6):
                     iy_tap[k] = _mirror(y0 + k, ny)
                     ix_tap[k] = _mirror(x0 + k, nx)
@@ -147,6 +161,18 @@ def _warp_cubic(coeffs, field, factor):  # pragma: no cover - compiled
                 z0 = int(fz) - 1
                 y0 = int(fy) - 1
                 x0 = int(fx) - 1
+                if (z0 >= 0 and z0 + 4 <= nz and y0 >= 0 and y0 + 4 <= ny and x0 >= 0
+                        and x0 + 4 <= nx):
+                    # Interior: all taps inside, contiguous rows, no reflection.
+                    acc = 0.0
+                    for a in range(4):
+                        for b in range(4):
+                            row = 0.0
+                            for c in range(4):
+                                row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
+                            acc += wz[a] * wy[b] * row
+                    out[iz, iy, ix] = acc
+                    continue
                 for k in range(4):
                     iy_tap[k] = _mirror(y0 + k, ny)
                     ix_tap[k] = _mirror(x0 + k, nx)

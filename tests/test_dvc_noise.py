@@ -1,0 +1,31 @@
+"""Noise estimate and Cramér–Rao bound against analytic cases."""
+
+import numpy as np
+import pytest
+from scipy.ndimage import gaussian_filter
+
+from dvcpipe.dvc import cramer_rao_bound, estimate_noise
+
+
+def test_noise_estimate_ignores_a_smooth_signal():
+    rng = np.random.default_rng(0)
+    signal = 50 * gaussian_filter(rng.normal(size=(24, 32, 32)), 2.0)
+    noisy = signal + rng.normal(scale=1.5, size=signal.shape)
+    # The signal alone (std 3, blurred by 2 voxels) leaves a residual second difference
+    # below 0.3; it adds in quadrature (sqrt(1.5^2 + 0.3^2) = 1.53), and the MAD over 24k
+    # voxels scatters by ~1 %: 4 % covers both.
+    assert estimate_noise(signal) < 0.3
+    assert estimate_noise(noisy) == pytest.approx(1.5, rel=0.04)
+
+
+def test_bound_of_a_ramp_is_analytic():
+    x = np.arange(16, dtype=np.float64)
+    ramp = np.broadcast_to(3.0 * x, (16, 16, 16)).copy()
+    starts = np.array([[2, 2, 2]])
+    bound = cramer_rao_bound(ramp, 0.5, starts, (8, 8, 8), noisy=False)
+    # g = 3 along x only: sqrt(2) * 0.5 / (sqrt(512) * 3); no gradient along z, y.
+    assert bound[0, 2] == pytest.approx(np.sqrt(2) * 0.5 / (np.sqrt(512) * 3.0))
+    assert np.isinf(bound[0, :2]).all()
+    # A per-voxel noise map of the same level gives the same bound.
+    same = cramer_rao_bound(ramp, np.full(ramp.shape, 0.5), starts, (8, 8, 8), noisy=False)
+    np.testing.assert_allclose(same, bound)
