@@ -101,13 +101,14 @@ def _differing_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = ""
     return out
 
 
-def _store_format(path: Path) -> str:
+def _store_format(path: Path, *, any_dir: bool = False) -> str:
+    """"zarr" or "npz" from the suffix (or, with `any_dir`, any directory is zarr)."""
     suffix = path.suffix.lower()
-    if suffix == ".zarr":
+    if suffix == ".zarr" or (any_dir and path.is_dir()):
         try:
             import zarr  # noqa: F401
         except ImportError:
-            raise InputError(f"{path}: writing .zarr needs zarr >= 3: pip install "
+            raise InputError(f"{path}: .zarr stores need zarr >= 3: pip install "
                              "'dvcpipe[zarr]', or use an .npz output") from None
         return "zarr"
     if suffix == ".npz":
@@ -313,7 +314,7 @@ def read_displacements(path: str | os.PathLike, *,
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or directory")
-    fmt = "zarr" if path.is_dir() else _store_format(path)
+    fmt = _store_format(path, any_dir=True)
     meta = _read_meta(path, fmt)
     done = sorted(meta["done"])
     if len(done) < meta["n_times"] and not partial:
