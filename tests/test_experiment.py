@@ -67,6 +67,25 @@ def test_end_to_end_recovers_decay_power(tmp_path):
     assert Path(resolved["input"]["stacks"][0]).is_absolute()
 
 
+def test_local_process_pool_matches_in_process(tmp_path):
+    # Real engine, tiny series: two spawned worker processes against this process.
+    truth = write_synthetic_experiment(tmp_path / "data", shape=(24, 48, 48), u0_um=(0.5, 1.0),
+                                       repeat=False, seed=2)
+    sections = demo_sections(truth)
+    sections["dvc"] = {"preset": "fast", "window": [8, 16, 16], "spacing": [4, 8, 8]}
+    sections["paths"] = {"n_paths": 2, "length_um": 12.0, "r_min_um": 6.0, "step_um": 2.0}
+    sections["fit"]["n_boot"] = 20
+    toml = tmp_path / "data" / "small.toml"
+    toml.write_text(experiment_toml(sections))
+    run_pipeline(toml, tmp_path / "one", workers=1, progress=False)
+    run_pipeline(toml, tmp_path / "pool", workers=2, progress=False)
+    a = pd.read_csv(tmp_path / "one" / "profiles.csv")
+    b = pd.read_csv(tmp_path / "pool" / "profiles.csv")
+    # Same inputs, same code; only the numba thread count differs (2 in-process, 1 per
+    # worker), which may reorder float32 sums: agreement to 1e-4 relative.
+    pd.testing.assert_frame_equal(a, b, rtol=1e-4)
+
+
 # ----------------------------------------------------------------------------- plumbing
 
 STORE = "displacements.zarr"
