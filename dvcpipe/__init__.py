@@ -30,6 +30,7 @@ _PUBLIC = {
     "centre_from_channel": "dvcpipe.paths",
     "centre_from_mask": "dvcpipe.paths",
     "centre_from_coordinates": "dvcpipe.paths",
+    "run_pipeline": "dvcpipe.pipelines",
 }
 
 __all__ = ["__version__", *_PUBLIC]
