@@ -11,6 +11,10 @@ read_stacks(paths, *, channel=None, voxel_size=None, axes=None) -> Stack
     One file per time point (or several multi-time files), concatenated along T.
 read_mask(path, shape) -> ndarray of bool
     A ZYX mask TIFF (nonzero = excluded), checked against the stack's volume shape.
+StackData
+    The (T, Z, Y, X) array-like behind ``Stack.data``.
+unit_to_um(unit, where) -> float
+    Length-unit names (µm, um, micron, nm, mm, ...) to a factor to µm.
 
 Axes come from the file (OME-XML or ImageJ hyperstack metadata, or a tifffile ``axes``
 description); a bare 3D TIFF is ZYX; anything else without axis metadata needs `axes`.
@@ -39,7 +43,7 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["Stack", "StackData", "read_mask", "read_stack", "read_stacks"]
+__all__ = ["Stack", "StackData", "read_mask", "read_stack", "read_stacks", "unit_to_um"]
 
 # Length units as written by OME, ImageJ and microscope software, in µm. Keys are lower case.
 _UNIT_UM = {
