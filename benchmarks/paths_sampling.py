@@ -56,8 +56,9 @@ def bench_averaging(demo: Path) -> pd.DataFrame | None:
     from dvcpipe.fit import fit_cells
     from dvcpipe.io import read_displacements
     from dvcpipe.paths import radial_profile
+    from dvcpipe.pipelines.experiment import store_names
 
-    store = demo / "results" / "displacements.zarr"
+    store = demo / "results" / store_names()[0]
     if not store.exists():
         return None
     truth = json.loads((demo / "truth.json").read_text())

@@ -14,7 +14,12 @@ from dvcpipe.errors import InputError
 from dvcpipe.io.results import read_displacements
 from dvcpipe.paths import RadialPaths, sample_paths
 from dvcpipe.pipelines import run_pipeline
-from dvcpipe.pipelines.experiment import demo_sections, experiment_toml, write_synthetic_experiment
+from dvcpipe.pipelines.experiment import (
+    demo_sections,
+    experiment_toml,
+    store_names,
+    write_synthetic_experiment,
+)
 
 # ----------------------------------------------------------------------------- e2e
 
@@ -88,7 +93,7 @@ def test_local_process_pool_matches_in_process(tmp_path):
 
 # ----------------------------------------------------------------------------- plumbing
 
-STORE = "displacements.zarr"
+STORE = store_names()[0]
 SHAPE = (12, 20, 20)
 CENTRE = (6.0, 10.0, 10.0)
 
@@ -401,3 +406,22 @@ def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_
                  "3"]) == 2
     assert "--centre apply only to a correlate output" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_without_zarr_the_store_is_npz(tmp_path, fake_correlate, monkeypatch):
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a: None if name == "zarr" else real(name, *a))
+    names = _write_stacks(tmp_path / "data", 4)
+    toml = _toml(tmp_path / "data", names)
+    out = tmp_path / "run"
+    fake_correlate["fail_at"] = 2
+    with pytest.raises(KeyboardInterrupt):
+        run_pipeline(toml, out, workers=1, progress=False)
+    assert (out / "displacements.npz").is_file() and not (out / "displacements.zarr").exists()
+    fake_correlate["fail_at"] = None
+    fake_correlate["calls"].clear()
+    run_pipeline(toml, out, workers=1, progress=False)
+    assert fake_correlate["calls"] == [2, 3]

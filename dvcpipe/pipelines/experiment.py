@@ -6,7 +6,8 @@ one). Stages:
 1. **correlate** every time point t = 1..T-1 against stack 0 (cumulative series). Time
    points are independent tasks run through `dvcpipe.batch.run_tasks` (local processes, or
    dask.distributed with a scheduler address); each is stored in ``displacements.zarr`` the
-   moment it finishes, so an interrupted run resumes without redoing finished time points.
+   moment it finishes (``.npz`` without zarr installed), so an interrupted run resumes
+   without redoing finished time points.
    Cell bodies, where segmented or given as masks, are excluded from the correlation
    subsets (they carry no matrix texture).
 2. **sample** |u| along radial paths from each cell's centre and average over paths and the
@@ -23,7 +24,7 @@ Public surface
 --------------
 Config (and its sections InputConfig, DVCConfig, CellConfig, PathsConfig, NoiseConfig,
 FitSettings), run(config, out_dir, *, overwrite, scheduler, workers, progress) -> dict,
-OUTPUTS, STORE
+OUTPUTS, store_names()
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ from dvcpipe.pipelines.config import to_plain
 
 __all__ = [
     "OUTPUTS",
-    "STORE",
+    "store_names",
     "CellConfig",
     "Config",
     "DVCConfig",
@@ -52,8 +53,6 @@ __all__ = [
     "run",
 ]
 
-STORE = "displacements.zarr"
-REPEAT_STORE = "repeat.zarr"
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay",
            "config.resolved.json")
 
@@ -158,6 +157,18 @@ class Config:
     paths: PathsConfig = field(default_factory=PathsConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     fit: FitSettings = field(default_factory=FitSettings)
+
+
+def store_names() -> tuple[str, str]:
+    """File names of the displacement store and the repeat-scan field in the output.
+
+    zarr directories (``displacements.zarr``, ``repeat.zarr``) when zarr is installed (the
+    ``zarr`` extra), else ``.npz`` files, which resume the same way.
+    """
+    import importlib.util
+
+    ext = ".zarr" if importlib.util.find_spec("zarr") is not None else ".npz"
+    return f"displacements{ext}", f"repeat{ext}"
 
 
 # ----------------------------------------------------------------------------- tasks
@@ -386,8 +397,8 @@ def run(
     ----------
     config : Config
     out_dir : Path
-        Receives ``displacements.zarr`` (resumable), `OUTPUTS` and ``repeat.zarr`` (with a
-        repeat scan).
+        Receives the resumable store ``displacements.zarr`` (``.npz`` without zarr), the
+        repeat-scan field ``repeat.zarr`` (with noise.method "repeat"), and `OUTPUTS`.
     overwrite : bool
         Replace earlier outputs and recompute every time point. Without it, finished
         outputs are never replaced and an interrupted run's time points are reused.
@@ -411,12 +422,17 @@ def run(
     out_dir = Path(out_dir)
     plan = _prepare(config)
     check_outputs_free([out_dir / name for name in OUTPUTS], overwrite)
-    if overwrite and (out_dir / REPEAT_STORE).exists():
+    store_name, repeat_name = store_names()
+    repeat_path = out_dir / repeat_name
+    if overwrite and repeat_path.exists():
         import shutil
 
-        shutil.rmtree(out_dir / REPEAT_STORE)
+        if repeat_path.is_dir():
+            shutil.rmtree(repeat_path)
+        else:
+            repeat_path.unlink()
 
-    store = DisplacementStore(out_dir / STORE, plan.n_stacks - 1,
+    store = DisplacementStore(out_dir / store_name, plan.n_stacks - 1,
                               attrs=_store_attrs(config, plan), overwrite=overwrite)
     threads = None
     if scheduler is None:
@@ -430,7 +446,6 @@ def run(
     tasks = [Task(f"t{t}", correlate_time_point,
                   (plan.spec, t, plan.mask, plan.settings, threads))
              for t in range(1, plan.n_stacks)]
-    repeat_path = out_dir / REPEAT_STORE
     if config.noise.method == "repeat":
         tasks.append(Task("repeat", correlate_repeat,
                           (plan.spec, str(config.input.repeat), plan.mask, plan.settings,
