@@ -22,11 +22,13 @@ With ``geometric=False`` the kinematics are linearised instead (small strain and
 Algorithm
 ---------
 Load stepping: the prescribed displacements are applied as λ·ū with λ going 0 → 1 in
-``load_steps`` equal steps to start with; a step whose Newton iteration fails is halved (at
-most ``max_step_cuts`` times in a row), and the step doubles again after a step that
-converged in few iterations. Each step begins with a tangent predictor (the free DOFs follow
-the prescribed increment through the tangent at the last equilibrium), then Newton
-corrections, each followed by a line search on the stored energy along the Newton direction:
+``load_steps`` equal steps to start with; a step whose Newton iteration fails (iteration
+cap, or its best residual has not halved in 30 iterations) is halved (at most
+``max_step_cuts`` times in a row), and the step doubles again after a step that converged in
+at most 12 iterations. Each step begins with a tangent predictor (the free DOFs follow the
+prescribed increment through the tangent at the last equilibrium, with the same line search
+as below), then Newton corrections, each followed by a line search on the stored energy
+along the Newton direction:
 the directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by
 safeguarded regula falsi (Illinois), with halving of α while the trial state is outside the
 law's domain (an inverted element, a worm-like chain past its contour length). The energy
@@ -78,6 +80,8 @@ __all__ = ["NetworkSolution", "solve"]
 _LINE_SEARCH_ETA = 0.5
 _LINE_SEARCH_MAX = 12
 _MIN_STRETCH = 1e-6
+# A load step fails when its best residual has not halved within this many iterations.
+_STALL_WINDOW = 30
 
 
 @dataclass(frozen=True)
@@ -595,6 +599,20 @@ class _Newton:
                 side = -1
         return best
 
+    def _admissible(
+        self, base: NDArray[np.float64], du_full: NDArray[np.float64]
+    ) -> tuple[NDArray[np.float64], dict, NDArray[np.float64]] | None:
+        """base + α du_full with the largest α = 2^-k (k <= 10) inside the law's domain."""
+        t = self.truss
+        alpha = 1.0
+        for _ in range(11):
+            v = base + alpha * du_full
+            st = t.state(v)
+            if st is not None:
+                return v, st, t.internal_force(st)
+            alpha *= 0.5
+        return None
+
     def step(
         self, u: NDArray[np.float64], dp: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], dict, NDArray[np.float64], bool]:
@@ -613,24 +631,35 @@ class _Newton:
             # step cannot help, so this failure is final.
             self.failure, self.fatal = f"tangent at the last equilibrium: {exc}", True
             return u, st, f, False
-        trial_u = u + dp
-        trial_u[t.free_dofs] += duf
-        alpha = 1.0
-        st_new = t.state(trial_u)
-        while st_new is None and alpha > 1e-3:
-            alpha *= 0.5
-            trial_u = u + dp
-            trial_u[t.free_dofs] += alpha * duf
-            st_new = t.state(trial_u)
-        if st_new is None:
+        base = u + dp
+        du_full = np.zeros_like(u)
+        du_full[t.free_dofs] = duf
+        st_base = t.state(base)
+        found = None
+        if st_base is not None:
+            # The predictor is a Newton-like step from the state with only the prescribed
+            # DOFs moved; the energy line search keeps it from overshooting where the
+            # linear response is large (floppy mechanisms held by weak elements).
+            f_base = t.internal_force(st_base)
+            g0 = float(f_base @ du_full)
+            if g0 < 0.0:
+                found = self.line_search(base, du_full, g0)
+        if found is None:
+            found = self._admissible(base, du_full)
+        if found is None:
             self.failure = "the load step collapses or overstretches an element"
             return u, st, f, False
-        u, st = trial_u, st_new
-        f = t.internal_force(st)
+        u, st, f = found
         self.count.history.append(self.norms(f)[0])
+        progress = [self.norms(f)[0]]
         for _ in range(self.max_iterations):
             if self.is_converged(f):
                 return u, st, f, True
+            if len(progress) > _STALL_WINDOW and (
+                min(progress[-_STALL_WINDOW:]) > 0.5 * min(progress[:-_STALL_WINDOW])
+            ):
+                self.failure = f"no progress in {_STALL_WINDOW} Newton iterations"
+                return u, st, f, False
             rhs = -f[t.free_dofs]
             self.count.iterations += 1
             try:
@@ -650,6 +679,7 @@ class _Newton:
                 return u, st, f, False
             u, st, f = found
             self.count.history.append(self.norms(f)[0])
+            progress.append(self.count.history[-1])
         if self.is_converged(f):
             return u, st, f, True
         self.failure = f"{self.max_iterations} Newton iterations"
@@ -665,7 +695,7 @@ def solve(
     prescribed: ArrayLike,
     tol: float = 1e-8,
     atol: float | None = None,
-    max_iterations: int = 50,
+    max_iterations: int = 200,
     load_steps: int = 1,
     max_step_cuts: int = 8,
     geometric: bool = True,
@@ -693,7 +723,8 @@ def solve(
     atol : float, optional
         Absolute force tolerance added to ``tol`` × reaction; default: the round-off level.
     max_iterations : int, optional
-        Newton iterations allowed per load step before the step is cut.
+        Newton iterations allowed per load step before the step is cut. A step is also cut
+        as soon as its smallest out-of-balance force has not halved over 30 iterations.
     load_steps : int, optional
         Initial number of equal load steps (adaptively cut and regrown).
     max_step_cuts : int, optional
@@ -784,7 +815,7 @@ def solve(
             if lam >= 1.0:
                 converged = True
                 break
-            if newton.count.iterations - before <= max(3, int(max_iterations) // 4):
+            if newton.count.iterations - before <= 12:
                 dlam = min(2.0 * dlam, 1.0 - lam)
             else:
                 dlam = min(dlam, 1.0 - lam)
