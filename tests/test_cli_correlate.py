@@ -207,6 +207,16 @@ def test_one_file_per_time_point_and_user_voxel_size(tmp_path, series):
         assert field.info["attrs"]["voxel_size_source"] == "user"
 
 
+def test_incremental_mode_is_passed_through(tmp_path, multi_time):
+    out = tmp_path / "out.npz"
+    assert run_cli(multi_time, "--out", out, "--mode", "incremental", *SMALL) == 0
+    for field, shift in zip(read_displacements(out), SHIFTS_VOX, strict=True):
+        assert field.info["mode"] == "incremental"
+        assert field.info["attrs"]["settings"]["mode"] == "incremental"
+        # increments summed along trajectories: same translation, same tolerance as above
+        np.testing.assert_allclose(median_shift_vox(field), shift, atol=0.05)
+
+
 def test_mask_excludes_its_subsets(tmp_path, multi_time):
     mask = np.zeros(SHAPE, np.uint8)
     mask[:, :, :24] = 1  # x < 24 voxels excluded
