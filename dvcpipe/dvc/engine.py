@@ -7,17 +7,21 @@ correlate(reference, deformed, *, voxel_size, preset, ...) -> DisplacementField
 
 The method (one pass per window size, coarse to fine):
 
-1. interpolate the grid field to every voxel (trilinear, linear beyond the outer points);
-2. warp both volumes symmetrically, reference at x - u/2 and deformed at x + u/2 (cubic
-   B-spline or trilinear), so each pair of subsets is centred on the same material;
+1. interpolate the (smoothed) grid field to every voxel (trilinear, linear beyond the outer
+   points);
+2. warp both volumes symmetrically, reference at x - u/2 and deformed at x + u/2 (quintic or
+   cubic B-spline, or trilinear; trilinear in the coarse passes, which only seed the final
+   one), so each pair of subsets is centred on the same material;
 3. batched FFT ZNCC of every subset pair; the integer peak plus a sub-voxel estimate is the
    increment of u;
 4. subsets without texture (standard deviation below `texture` times the image noise),
    saturated, mostly masked or outside the volume, or with a peak below `min_quality` are
    invalid; valid points pass a normalised median test, outliers are replaced by their
    neighbours' median; invalid points are filled from their neighbours for the next warp;
-5. repeat until the RMS increment over valid points is below `tolerance` voxels (converged)
-   or `max_iterations` is reached (not converged).
+5. repeat until the RMS change of the field over valid points is below `tolerance` voxels
+   (converged) or `max_iterations` is reached (not converged). The predictor that warps the
+   volumes is smoothed over about one window (binomial passes; linear fields pass
+   unchanged), the reported field is predictor plus measured increment.
 
 Because both volumes are warped, the field found is the displacement of the material point
 that sits halfway, x - u/2; at the end it is mapped to the reference configuration,
@@ -86,7 +90,7 @@ PRESETS: dict[str, dict[str, Any]] = {
                  "max_iterations": 8, "tolerance": 0.005, "interpolation": "cubic",
                  "subpixel": "gaussian"},
     "accurate": {**_COMMON, "window": 32, "spacing": 8, "passes": (4, 2, 1),
-                 "max_iterations": 15, "tolerance": 0.001, "interpolation": "cubic",
+                 "max_iterations": 15, "tolerance": 0.001, "interpolation": "quintic",
                  "subpixel": "quadratic"},
 }
 
@@ -305,7 +309,8 @@ def correlate(
     max_iterations : int, optional
         Iteration cap of the final pass.
     tolerance : float, optional
-        Convergence threshold on the RMS increment over valid points, in voxels.
+        Convergence threshold on the RMS change of the field between iterations over valid
+        points, in voxels.
     mask : array_like of bool, shape (nz, ny, nx), optional
         True marks voxels of the reference (e.g. the cell) left out of every subset; grid
         points inside the mask are invalid.
@@ -426,8 +431,13 @@ def correlate(
                 predictor = _outliers.smooth(u, smoothing)
                 dense = _dense(predictor, grid, ref.shape)
                 tw = time.perf_counter()
-                a = _warp.warp(src_ref, dense, -0.5, interpolation=settings.interpolation)
-                b = _warp.warp(src_dfm, dense, 0.5, interpolation=settings.interpolation)
+                # Coarse passes only seed the final one: trilinear warping is enough there.
+                if final:
+                    interp, pair = settings.interpolation, (src_ref, src_dfm)
+                else:
+                    interp, pair = "linear", (ref, dfm)
+                a = _warp.warp(pair[0], dense, -0.5, interpolation=interp)
+                b = _warp.warp(pair[1], dense, 0.5, interpolation=interp)
                 centre_masked = np.zeros(grid.shape, dtype=bool)
                 if maskf is not None:
                     mw = _warp.warp(maskf, dense, -0.5, interpolation="linear")
