@@ -425,3 +425,29 @@ def test_without_zarr_the_store_is_npz(tmp_path, fake_correlate, monkeypatch):
     fake_correlate["calls"].clear()
     run_pipeline(toml, out, workers=1, progress=False)
     assert fake_correlate["calls"] == [2, 3]
+
+
+def test_path_leaving_the_grid_keeps_the_correlation(tmp_path, fake_correlate):
+    names = _write_stacks(tmp_path / "data", 3)
+    out = tmp_path / "run"
+    # Inside the volume (y up to 19 µm) but beyond the displacement grid (y up to 18 µm).
+    toml = _toml(tmp_path / "data", names, paths__length_um=8.5)
+    with pytest.raises(InputError, match=r"^cell-c1: path 1 .* leaves the displacement "
+                                         r"grid at r = 8\.0"):
+        run_pipeline(toml, out, workers=1, progress=False)
+    assert not (out / "profiles.csv").exists() and not (out / "decay").exists()
+    fake_correlate["calls"].clear()
+    run_pipeline(_toml(tmp_path / "data", names, paths__length_um=8.0), out, workers=1,
+                 progress=False)
+    assert fake_correlate["calls"] == []  # the stored correlation is reused
+
+
+def test_bad_input_inside_a_task_is_an_input_error(tmp_path, monkeypatch):
+    def refuse(reference, deformed, **kw):
+        raise InputError("window (64, 64, 64) exceeds the volume (12, 20, 20)")
+
+    monkeypatch.setattr(dvcpipe.dvc, "correlate", refuse)
+    names = _write_stacks(tmp_path / "data", 3)
+    with pytest.raises(InputError, match=r"^t1: window .* exceeds the volume .*\(and 1 more\)"):
+        run_pipeline(_toml(tmp_path / "data", names), tmp_path / "run", workers=1,
+                     progress=False)

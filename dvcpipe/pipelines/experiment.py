@@ -369,6 +369,24 @@ def _check_paths_in_volume(centre, p: PathsConfig, shape, vs, where: str) -> Non
 
 # ----------------------------------------------------------------------------- run
 
+def _run_batch(tasks, **kwargs) -> dict[str, Any]:
+    """`run_tasks`, with bad input found inside the tasks raised as one `InputError`.
+
+    Every other task has finished (and been stored) by then, as `run_tasks` promises.
+    """
+    from dvcpipe.batch import BatchError, run_tasks
+
+    try:
+        return run_tasks(tasks, **kwargs)
+    except BatchError as exc:
+        bad = [(k, e) for k, e in exc.failures.items() if isinstance(e, InputError)]
+        if len(bad) == len(exc.failures):
+            key, err = bad[0]
+            more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+            raise InputError(f"{key}: {err}{more}") from exc
+        raise
+
+
 def _store_attrs(config: Config, plan: _Plan) -> dict[str, Any]:
     """What a stored time point depends on: resuming needs all of it unchanged."""
     return {
@@ -416,7 +434,7 @@ def run(
     dict
         The summary written to ``summary.json``.
     """
-    from dvcpipe.batch import Task, run_tasks
+    from dvcpipe.batch import Task
     from dvcpipe.io.results import DisplacementStore, write_displacements
 
     out_dir = Path(out_dir)
@@ -460,8 +478,8 @@ def run(
         else:
             store.write(int(key[1:]) - 1, fld)
 
-    run_tasks(tasks, is_done=is_done, on_result=on_result, scheduler=scheduler,
-              workers=workers, progress=progress, desc="time points")
+    _run_batch(tasks, is_done=is_done, on_result=on_result, scheduler=scheduler,
+               workers=workers, progress=progress, desc="time points")
     finished = store.finished()
     fields = [finished[k] for k in range(plan.n_stacks - 1)]
     return _analyse(config, plan, fields, repeat_path, out_dir, overwrite=overwrite,
@@ -477,14 +495,10 @@ def sample_cell(fields, body, paths: PathsConfig, times: list[int], voxel_size, 
     """
     from dvcpipe.paths import radial_profile
 
-    try:
-        return radial_profile(fields, body, directions=paths.directions,
-                              n_paths=paths.n_paths, length_um=paths.length_um,
-                              step_um=paths.step_um, r_min_um=paths.r_min_um,
-                              times=[t - 1 for t in times], truncate=paths.truncate,
-                              voxel_size=voxel_size, cell=label)
-    except InputError as exc:
-        raise InputError(f"cell {label}: {exc}") from None
+    return radial_profile(fields, body, directions=paths.directions, n_paths=paths.n_paths,
+                          length_um=paths.length_um, step_um=paths.step_um,
+                          r_min_um=paths.r_min_um, times=[t - 1 for t in times],
+                          truncate=paths.truncate, voxel_size=voxel_size, cell=label)
 
 
 def _noise(config: Config, plan: _Plan, fields, repeat_path: Path, profiles) -> dict[str, Any]:
@@ -639,7 +653,7 @@ def _analyse(config, plan, fields, repeat_path, out_dir, *, overwrite, scheduler
              echo) -> dict[str, Any]:
     import pandas as pd
 
-    from dvcpipe.batch import Task, run_tasks
+    from dvcpipe.batch import Task
     from dvcpipe.pipelines import decay
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.field import plot_field_slice
@@ -650,8 +664,8 @@ def _analyse(config, plan, fields, repeat_path, out_dir, *, overwrite, scheduler
     tasks = [Task(f"cell-{c.label}", sample_cell,
                   (fields, body, config.paths, plan.times, plan.voxel_size, c.label))
              for c, body in zip(config.cells, plan.bodies, strict=True)]
-    profiles = run_tasks(tasks, scheduler=scheduler, workers=1, progress=progress,
-                         desc="cells")
+    profiles = _run_batch(tasks, scheduler=scheduler, workers=1, progress=progress,
+                          desc="cells")
     profiles = [profiles[t.key] for t in tasks]
     tables = [p.table for p in profiles]
     noise = _noise(config, plan, fields, repeat_path, profiles)
