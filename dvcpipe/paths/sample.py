@@ -577,4 +577,4 @@ def profile_noise(point_sd: float, table: pd.DataFrame) -> float:
     n = float(np.median(np.asarray(table["n_samples"], dtype=np.float64)))
     if not n >= 1:
         raise InputError("table has no samples")
-    return float(point_sd) / np.sqrt(n)
+    return float(float(point_sd) / np.sqrt(n))
