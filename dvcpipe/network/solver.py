@@ -22,13 +22,13 @@ With ``geometric=False`` the kinematics are linearised instead (small strain and
 Algorithm
 ---------
 Load stepping: the prescribed displacements are applied as λ·ū with λ going 0 → 1 in
-``load_steps`` equal steps to start with; a step whose Newton iteration fails (iteration
-cap, or its best residual has not halved in 30 iterations) is halved (at most
-``max_step_cuts`` times in a row), and the step doubles again after a step that converged in
-at most 12 iterations. Each step begins with a tangent predictor (the free DOFs follow the
-prescribed increment through the tangent at the last equilibrium, with the same line search
-as below), then Newton corrections, each followed by a line search on the stored energy
-along the Newton direction:
+``load_steps`` equal steps to start with. A step whose Newton iteration fails (iteration
+cap, or neither its best residual nor its smallest step has halved in 30 iterations) is
+halved, at most ``max_step_cuts`` times in a row; the step doubles again after a step that
+converged in at most 12 iterations. Each step begins with a tangent predictor (the free DOFs
+follow the prescribed increment through the tangent at the last equilibrium), then Newton
+corrections; the predictor and every correction are followed by a line search on the stored
+energy along the step:
 the directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by
 safeguarded regula falsi (Illinois), with halving of α while the trial state is outside the
 law's domain (an inverted element, a worm-like chain past its contour length). The energy
@@ -80,7 +80,8 @@ __all__ = ["NetworkSolution", "solve"]
 _LINE_SEARCH_ETA = 0.5
 _LINE_SEARCH_MAX = 12
 _MIN_STRETCH = 1e-6
-# A load step fails when its best residual has not halved within this many iterations.
+# A load step fails when neither its best residual nor its smallest Newton step (the
+# mechanism motion still under way) has halved within this many iterations.
 _STALL_WINDOW = 30
 
 
@@ -476,6 +477,13 @@ def _assemble_kernel(position, c1, c2, e, nnz):
 # --------------------------------------------------------------------------- Newton
 
 
+def _stalled(values: list[float]) -> bool:
+    """True when the last `_STALL_WINDOW` values did not halve the best earlier one."""
+    if len(values) <= _STALL_WINDOW:
+        return False
+    return min(values[-_STALL_WINDOW:]) > 0.5 * min(values[:-_STALL_WINDOW])
+
+
 @dataclass
 class _Counters:
     iterations: int = 0
@@ -652,12 +660,11 @@ class _Newton:
         u, st, f = found
         self.count.history.append(self.norms(f)[0])
         progress = [self.norms(f)[0]]
+        steps = [float(np.abs(duf).max())]
         for _ in range(self.max_iterations):
             if self.is_converged(f):
                 return u, st, f, True
-            if len(progress) > _STALL_WINDOW and (
-                min(progress[-_STALL_WINDOW:]) > 0.5 * min(progress[:-_STALL_WINDOW])
-            ):
+            if _stalled(progress) and _stalled(steps):
                 self.failure = f"no progress in {_STALL_WINDOW} Newton iterations"
                 return u, st, f, False
             rhs = -f[t.free_dofs]
@@ -677,6 +684,7 @@ class _Newton:
             if found is None:
                 self.failure = "line search found no admissible state"
                 return u, st, f, False
+            steps.append(float(np.abs(found[0] - u).max()))
             u, st, f = found
             self.count.history.append(self.norms(f)[0])
             progress.append(self.count.history[-1])
@@ -724,7 +732,8 @@ def solve(
         Absolute force tolerance added to ``tol`` × reaction; default: the round-off level.
     max_iterations : int, optional
         Newton iterations allowed per load step before the step is cut. A step is also cut
-        as soon as its smallest out-of-balance force has not halved over 30 iterations.
+        as soon as neither its smallest out-of-balance force nor its smallest Newton step
+        has halved over 30 iterations.
     load_steps : int, optional
         Initial number of equal load steps (adaptively cut and regrown).
     max_step_cuts : int, optional
