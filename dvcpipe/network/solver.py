@@ -47,8 +47,9 @@ Newton.
 
 Convergence: ``‖f_free‖∞ ≤ tol · ‖f_prescribed‖∞ + atol`` — the largest out-of-balance force
 component at a free DOF against the largest reaction component. ``atol`` defaults to the
-round-off level of the force sums, ``2·ε_mach·k_max·max|x|/L_min`` (so that unloaded and
-rigidly moved networks, whose reactions are round-off themselves, converge). A solve that
+round-off level of the force sums, ``16·ε_mach·k_max·(1 + max|ū|/L_min)`` (so that unloaded
+and rigidly moved networks, whose reactions are round-off themselves, converge; in floppy
+networks, whose reactions are ~1e-7 k, it can be the binding term). A solve that
 does not converge is returned with ``converged=False`` and a `RuntimeWarning`, or raises
 `RuntimeError` when ``strict=True``.
 """
@@ -794,8 +795,10 @@ def solve(
 
     ubar = np.where(fixed, P, 0.0).reshape(-1)
     if atol is None:
-        scale = float(np.abs(X).max() + np.abs(ubar).max())
-        atol = 2.0 * np.finfo(np.float64).eps * float(k.max()) * scale / float(truss.L.min())
+        # Element vectors are formed as (X_j - X_i) + (u_j - u_i), so round-off in a strain
+        # is ~ε_mach (1 + |u|/L), whatever the size of the coordinates.
+        scale = 1.0 + float(np.abs(ubar).max()) / float(truss.L.min())
+        atol = 16.0 * np.finfo(np.float64).eps * float(k.max()) * scale
     newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations))
 
     u = np.zeros(truss.n * truss.d)
