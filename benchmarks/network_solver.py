@@ -2,9 +2,9 @@
 
 For each resolution a/h the 2D circle (b/a = 50, inward 0.1 a, outer boundary free) is built
 with `dvcpipe.network.scenes.circle.build` and solved with each installed backend. Reported
-per run: degrees of freedom, wall time of the whole nonlinear solve, Newton iterations, time
-in assembly and in linear solves, and the baseline *one linear solve*: a fresh backend
-(ordering + factorisation + solve) on the tangent at the converged state, so that
+per run: degrees of freedom, wall and CPU time of the whole nonlinear solve, Newton
+iterations, time in assembly and in linear solves, and the baseline *one linear solve*: a
+fresh backend (ordering + factorisation + solve) on the tangent at the converged state, so that
 ``solve_time / one_linear_solve`` says how many linear solves the nonlinear solve costs.
 A second table times one linear solve per backend on the same matrix, with scipy's default
 ``spsolve`` (SuperLU, COLAMD ordering, partial pivoting) as the named baseline.
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import os
 import time
 from pathlib import Path
 
@@ -113,29 +114,33 @@ def main() -> int:
           law=law, prescribed=warm.prescribed, linear_solver="superlu")
 
     solves, linear = [], []
-    header = (f"{'a/h':>4} {'backend':>8} {'DOF':>8} {'solve[s]':>9} {'iter':>5} "
+    header = (f"{'a/h':>4} {'backend':>8} {'DOF':>8} {'solve[s]':>9} {'cpu[s]':>7} {'iter':>5} "
               f"{'assem[s]':>9} {'lin[s]':>8} {'1 lin[s]':>9} {'ratio':>6} conv")
+    print(f"load average before the runs: {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs "
+          "(wall times on a busy machine overstate the quiet-machine times; cpu[s] is the "
+          "process CPU time)")
     print(header)
     for res in args.resolutions:
         model = build(res, args.connectivity, args.seed)
         net = model.network
         for backend in backends:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             sol = solve(net.nodes, net.elements, stiffness=net.stiffness, law=law,
                         prescribed=model.prescribed, linear_solver=backend)
-            seconds = time.perf_counter() - t0
+            seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
             K, rhs = converged_tangent(model, law, sol.u)
             one, _ = time_linear(backend, K, rhs)
             row = {
                 "resolution": res, "backend": backend, "dof": sol.info["n_free"],
-                "solve_s": round(seconds, 3), "iterations": sol.iterations,
+                "solve_s": round(seconds, 3), "cpu_s": round(cpu, 3),
+                "iterations": sol.iterations,
                 "assembly_s": round(sol.info["timings"]["assembly"], 3),
                 "linear_s": round(sol.info["timings"]["linear"], 3),
                 "one_linear_s": round(one, 3), "ratio": round(seconds / one, 2),
                 "converged": bool(sol.converged), "residual": f"{sol.residual:.2e}",
             }
             solves.append(row)
-            print(f"{res:>4g} {backend:>8} {row['dof']:>8d} {row['solve_s']:>9.2f} "
+            print(f"{res:>4g} {backend:>8} {row['dof']:>8d} {row['solve_s']:>9.2f} {cpu:>7.2f} "
                   f"{row['iterations']:>5d} {row['assembly_s']:>9.2f} {row['linear_s']:>8.2f} "
                   f"{row['one_linear_s']:>9.2f} {row['ratio']:>6.1f} {row['converged']}",
                   flush=True)

@@ -52,6 +52,11 @@ and rigidly moved networks, whose reactions are round-off themselves, converge; 
 networks, whose reactions are ~1e-7 k, it can be the binding term). A solve that
 does not converge is returned with ``converged=False`` and a `RuntimeWarning`, or raises
 `RuntimeError` when ``strict=True``.
+
+Cost: a rigid network (the C = 8 lattice) converges in about 6 tangent solves. Floppy
+networks (C below rigidity percolation, 4 in 2D), whose mechanisms are held only by weak
+elements, need tens to about a hundred: a straight Newton step stretches rotating strong
+elements to second order, so mechanism motions converge only as the steps shrink.
 """
 
 from __future__ import annotations
