@@ -71,8 +71,8 @@ def bench_averaging(demo: Path) -> pd.DataFrame | None:
     for times in ([len(fields) - 1], list(range(len(fields) - 2, len(fields))),
                   list(range(len(fields)))):
         for n_paths in (1, 3, 6, 10):
-            prof = radial_profile(fields, centre, n_paths=n_paths, length_um=38.0,
-                                  r_min_um=20.0, times=times, voxel_size=vs)
+            prof = radial_profile(fields, centre, n_paths=n_paths, length_um=54.0,
+                                  r_min_um=24.0, times=times, voxel_size=vs)
             t = prof.table
             expect = u0[times].mean() * (a / t["r_um"]) ** n_true
             fit = fit_cells(t, method="log", n_boot=10).fits.iloc[0]
@@ -102,7 +102,7 @@ def main() -> None:
               "for the averaging table")
         return
     avg.to_csv(args.out / "averaging.csv", index=False)
-    print(f"\naveraging on {args.demo} (truth n = 0.5; paths from 20 to 38 µm):")
+    print(f"\naveraging on {args.demo} (truth n = 0.5; paths from 24 to 54 µm):")
     print(avg.to_string(index=False, float_format="%.4f"))
 
 

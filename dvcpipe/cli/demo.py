@@ -11,7 +11,7 @@ HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → de
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "demo", help=HELP,
-        description="Write a synthetic confocal time series (4 stacks, 48x96x96 voxels of "
+        description="Write a synthetic confocal time series (4 stacks, 48x128x128 voxels of "
         "2x1x1 µm: a cell contracting with u = u0 (a/r)^0.5, u0 growing over 3 time points, "
         "in a fibre network; plus a repeat scan of the reference) and the experiment.toml "
         "that analyses it, run that pipeline, and print the recovered decay power n next to "

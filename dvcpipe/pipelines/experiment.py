@@ -758,7 +758,7 @@ def experiment_toml(sections: dict[str, Any], comment: str = "") -> str:
 def write_synthetic_experiment(
     directory: str | Path,
     *,
-    shape: tuple[int, int, int] = (48, 96, 96),
+    shape: tuple[int, int, int] = (48, 128, 128),
     voxel_size: tuple[float, float, float] = (2.0, 1.0, 1.0),
     cell_radius_um: float = 5.0,
     u0_um: tuple[float, ...] = (0.8, 1.6, 2.4),
@@ -838,21 +838,21 @@ def write_synthetic_experiment(
 
 
 def demo_sections(truth: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Experiment-file sections for a `write_synthetic_experiment` directory.
+    """Experiment-file sections for a `write_synthetic_experiment` directory (its defaults).
 
-    DVC windows of 16 µm (8 z-voxels of 2 µm, 16 x-y voxels of 1 µm) on a 4 µm grid; six
-    paths from 20 µm (four cell radii, clear of the steep near field that a 16 µm window
-    smooths) to 38 µm (the grid's edge); noise from the repeat scan. `prefix` is put before
-    every file name (e.g. ``"../out/demo/"``).
+    DVC windows of 12 µm (6 z-voxels of 2 µm, 12 x-y voxels of 1 µm) on a 4 µm grid;
+    eight paths from 24 µm (two windows, clear of the near field that the window smooths)
+    to 54 µm (inside the grid of the 128 µm wide volume); noise from the repeat scan.
+    `prefix` is put before every file name (e.g. ``"../out/demo/"``).
     """
     return {
         "kind": "experiment",
         "input": {"stacks": [prefix + s for s in truth["stacks"]], "channel": 0,
                   "cell_channel": 1,
                   "repeat": prefix + truth["repeat"] if "repeat" in truth else None},
-        "dvc": {"preset": "balanced", "window": [8, 16, 16], "spacing": [2, 4, 4]},
+        "dvc": {"preset": "balanced", "window": [6, 12, 12], "spacing": [2, 4, 4]},
         "cells": [{"label": "demo"}],
-        "paths": {"n_paths": 6, "length_um": 38.0, "r_min_um": 20.0},
+        "paths": {"n_paths": 8, "length_um": 54.0, "r_min_um": 24.0},
         "noise": {"method": "repeat" if "repeat" in truth else "roughness"},
         "fit": {"method": "log", "n_boot": 1000, "seed": 0},
     }
