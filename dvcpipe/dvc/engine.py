@@ -4,6 +4,7 @@ Public surface
 --------------
 PRESETS : dict name -> settings ("fast", "balanced", "accurate")
 correlate(reference, deformed, *, voxel_size, preset, ...) -> DisplacementField
+make_grid(shape, window, spacing) -> Grid, the subset layout correlate uses (voxels)
 
 The method (one pass per window size, coarse to fine):
 
@@ -46,7 +47,7 @@ from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.noise import estimate_noise
 from dvcpipe.errors import InputError
 
-__all__ = ["PRESETS", "correlate"]
+__all__ = ["PRESETS", "Grid", "correlate", "make_grid"]
 
 
 @dataclass(frozen=True)
