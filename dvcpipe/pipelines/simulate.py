@@ -29,8 +29,9 @@ Outputs in ``out_dir``:
 ``runs.csv``
     One row per run: swept parameters, convergence, exponents, strain summary.
 ``summary.csv``
-    Mean, SD and count over seeds (converged runs only) of ``n_power`` and ``n_finite`` for
-    each combination of the other swept parameters, with the number of unconverged runs.
+    Mean, SD and count over seeds (converged runs only) of ``n_power``, ``n_finite`` and
+    ``n_radial`` for each combination of the other swept parameters, with the number of
+    unconverged runs.
 ``n_vs_<x>.png``
     The exponents against `plot.x` (mean ± SD over seeds) beside the ring-averaged u(r)
     curves (`dvcpipe.plots.network.plot_sweep`).
@@ -57,7 +58,7 @@ from dvcpipe.pipelines.config import from_mapping, to_plain
 __all__ = ["Config", "PlotConfig", "run", "runs"]
 
 # Exponents aggregated over seeds in summary.csv.
-_EXPONENTS = ("n_power", "n_finite")
+_EXPONENTS = ("n_power", "n_finite", "n_radial")
 
 
 @dataclass(frozen=True)
@@ -236,7 +237,7 @@ def _summary_table(table, swept: list[str]):
         row = dict(zip(groups, combo, strict=True))
         row["runs"] = len(sub)
         row["unconverged"] = len(sub) - len(good)
-        for name in _EXPONENTS:
+        for name in (e for e in _EXPONENTS if e in table.columns):
             row[f"{name}_mean"] = good[name].mean()
             row[f"{name}_sd"] = good[name].std(ddof=1) if len(good) > 1 else float("nan")
         rows.append(row)

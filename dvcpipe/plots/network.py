@@ -17,8 +17,9 @@ from matplotlib.figure import Figure
 
 __all__ = ["plot_sweep", "plot_strain_map"]
 
-_EXPONENT_STYLE = {"n_power": ("o", "-", "A r$^{-n}$"), "n_finite": ("s", "--",
-                                                                    "A r$^{-n}$ + B r$^{n}$")}
+_EXPONENT_STYLE = {"n_power": ("o", "-", "A r$^{-n}$"),
+                   "n_finite": ("s", "--", "A r$^{-n}$ + B r$^{n}$"),
+                   "n_radial": ("^", ":", "radial part")}
 
 
 def plot_sweep(table, profiles: dict[str, tuple[np.ndarray, np.ndarray]], *,
@@ -40,8 +41,9 @@ def plot_sweep(table, profiles: dict[str, tuple[np.ndarray, np.ndarray]], *,
     -------
     Figure
         Left: n (mean ± SD over seeds) against `x`, solid for ``A r^-n``, dashed for
-        ``A r^-n + B r^n``. Right: one panel per ρ with the seed-averaged |u|(r) of each `x`
-        value (first law in the table), on log–log axes with r^-1 and r^-√ρ guides.
+        ``A r^-n + B r^n``, dotted for ``A r^-n`` fitted to the radial part (where
+        present). Right: one panel per ρ with the seed-averaged |u|(r) of each `x` value
+        (first law in the table), on log–log axes with r^-1 and r^-√ρ guides.
     """
     ok = table[table["converged"].astype(bool)]
     groups = [c for c in ("rho", "law") if c in ok.columns and c != x]
@@ -59,7 +61,7 @@ def plot_sweep(table, profiles: dict[str, tuple[np.ndarray, np.ndarray]], *,
             mean, sd = stats[name].mean(), stats[name].std(ddof=1)
             ax.errorbar(mean.index, mean.to_numpy(), yerr=sd.fillna(0.0).to_numpy(),
                         marker=marker, linestyle=line, color=colours[combo], capsize=2,
-                        mfc="white" if name == "n_finite" else colours[combo],
+                        mfc="white" if name != "n_power" else colours[combo],
                         label=f"{label} ({fit_label})")
     ax.axhline(1.0, color="0.6", lw=0.8, ls=":")
     ax.set_xlabel(x)
