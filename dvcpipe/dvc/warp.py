@@ -77,16 +77,27 @@ def _bspline5(t, w):
         w[m] = acc / 120.0
 
 
+@njit(cache=True, inline="always")
+def _bspline(t, w, order):
+    if order == 3:
+        _bspline3(t, w)
+    else:
+        _bspline5(t, w)
+
+
 @njit(cache=True, parallel=True)
-def _warp_quintic(coeffs, field, factor):  # pragma: no cover - compiled
+def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
+    # B-spline of `order` 3 or 5: taps floor(x) - (order - 1) / 2 .. + (order + 1) / 2.
     nz, ny, nx = coeffs.shape
+    k = order + 1
+    base = (order - 1) // 2
     out = np.empty((nz, ny, nx), dtype=np.float32)
     for iz in prange(nz):
-        wz = np.empty(6)
-        wy = np.empty(6)
-        wx = np.empty(6)
-        iy_tap = np.empty(6, dtype=np.int64)
-        ix_tap = np.empty(6, dtype=np.int64)
+        wz = np.empty(k)
+        wy = np.empty(k)
+        wx = np.empty(k)
+        iy_tap = np.empty(k, dtype=np.int64)
+        ix_tap = np.empty(k, dtype=np.int64)
         for iy in range(ny):
             for ix in range(nx):
                 pz = iz + factor * field[0, iz, iy, ix]
@@ -99,90 +110,33 @@ def _warp_quintic(coeffs, field, factor):  # pragma: no cover - compiled
                 fz = np.floor(pz)
                 fy = np.floor(py)
                 fx = np.floor(px)
-                _bspline5(pz - fz, wz)
-                _bspline5(py - fy, wy)
-                _bspline5(px - fx, wx)
-                z0 = int(fz) - 2
-                y0 = int(fy) - 2
-                x0 = int(fx) - 2
-                if (z0 >= 0 and z0 + 6 <= nz and y0 >= 0 and y0 + 6 <= ny and x0 >= 0
-                        and x0 + 6 <= nx):
+                _bspline(pz - fz, wz, order)
+                _bspline(py - fy, wy, order)
+                _bspline(px - fx, wx, order)
+                z0 = int(fz) - base
+                y0 = int(fy) - base
+                x0 = int(fx) - base
+                acc = 0.0
+                if (z0 >= 0 and z0 + k <= nz and y0 >= 0 and y0 + k <= ny and x0 >= 0
+                        and x0 + k <= nx):
                     # Interior: all taps inside, contiguous rows, no reflection.
-                    acc = 0.0
-                    for a in range(6):
-                        for b in range(6):
+                    for a in range(k):
+                        for b in range(k):
                             row = 0.0
-                            for c in range(6):
+                            for c in range(k):
                                 row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
                             acc += wz[a] * wy[b] * row
                     out[iz, iy, ix] = acc
                     continue
-                for k in range(6):
-                    iy_tap[k] = _mirror(y0 + k, ny)
-                    ix_tap[k] = _mirror(x0 + k, nx)
-                acc = 0.0
-                for a in range(6):
+                for m in range(k):
+                    iy_tap[m] = _mirror(y0 + m, ny)
+                    ix_tap[m] = _mirror(x0 + m, nx)
+                for a in range(k):
                     jz = _mirror(z0 + a, nz)
-                    for b in range(6):
+                    for b in range(k):
                         row = 0.0
                         jy = iy_tap[b]
-                        for c in range(6):
-                            row += wx[c] * coeffs[jz, jy, ix_tap[c]]
-                        acc += wz[a] * wy[b] * row
-                out[iz, iy, ix] = acc
-    return out
-
-
-@njit(cache=True, parallel=True)
-def _warp_cubic(coeffs, field, factor):  # pragma: no cover - compiled
-    nz, ny, nx = coeffs.shape
-    out = np.empty((nz, ny, nx), dtype=np.float32)
-    for iz in prange(nz):
-        wz = np.empty(4)
-        wy = np.empty(4)
-        wx = np.empty(4)
-        iy_tap = np.empty(4, dtype=np.int64)
-        ix_tap = np.empty(4, dtype=np.int64)
-        for iy in range(ny):
-            for ix in range(nx):
-                pz = iz + factor * field[0, iz, iy, ix]
-                py = iy + factor * field[1, iz, iy, ix]
-                px = ix + factor * field[2, iz, iy, ix]
-                if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
-                        or px < 0.0 or px > nx - 1.0):
-                    out[iz, iy, ix] = np.nan
-                    continue
-                fz = np.floor(pz)
-                fy = np.floor(py)
-                fx = np.floor(px)
-                _bspline3(pz - fz, wz)
-                _bspline3(py - fy, wy)
-                _bspline3(px - fx, wx)
-                z0 = int(fz) - 1
-                y0 = int(fy) - 1
-                x0 = int(fx) - 1
-                if (z0 >= 0 and z0 + 4 <= nz and y0 >= 0 and y0 + 4 <= ny and x0 >= 0
-                        and x0 + 4 <= nx):
-                    # Interior: all taps inside, contiguous rows, no reflection.
-                    acc = 0.0
-                    for a in range(4):
-                        for b in range(4):
-                            row = 0.0
-                            for c in range(4):
-                                row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
-                            acc += wz[a] * wy[b] * row
-                    out[iz, iy, ix] = acc
-                    continue
-                for k in range(4):
-                    iy_tap[k] = _mirror(y0 + k, ny)
-                    ix_tap[k] = _mirror(x0 + k, nx)
-                acc = 0.0
-                for a in range(4):
-                    jz = _mirror(z0 + a, nz)
-                    for b in range(4):
-                        row = 0.0
-                        jy = iy_tap[b]
-                        for c in range(4):
+                        for c in range(k):
                             row += wx[c] * coeffs[jz, jy, ix_tap[c]]
                         acc += wz[a] * wy[b] * row
                 out[iz, iy, ix] = acc
@@ -246,10 +200,8 @@ def warp(image: np.ndarray, field: np.ndarray, factor: float, *,
     field = np.ascontiguousarray(field, dtype=np.float32)
     if field.shape != (3, *image.shape):
         raise ValueError(f"field shape {field.shape} does not match image {image.shape}")
-    if interpolation == "quintic":
-        return _warp_quintic(image, field, float(factor))
-    if interpolation == "cubic":
-        return _warp_cubic(image, field, float(factor))
+    if interpolation in ("quintic", "cubic"):
+        return _warp_spline(image, field, float(factor), INTERPOLATIONS[interpolation])
     if interpolation == "linear":
         return _warp_linear(image, field, float(factor))
     raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, "
