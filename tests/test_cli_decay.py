@@ -1,6 +1,7 @@
 """`dvcpipe decay` end to end: outputs, terminal table, and bad input (exit 2, nothing written)."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -30,6 +31,9 @@ def test_decay_writes_outputs(bundled_table_path, tmp_path, capsys):
     png = (out / "decay.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     assert not [p for p in out.iterdir() if p.name.startswith(".")]  # no temp files left
+    umask = os.umask(0)
+    os.umask(umask)
+    assert (out / "fits.csv").stat().st_mode & 0o777 == 0o666 & ~umask
 
 
 def test_existing_output_needs_overwrite(bundled_table_path, tmp_path, capsys):

@@ -57,7 +57,7 @@ def plot_decay(
         rr = np.geomspace(r[0], r[-1], 50)
         ax.plot(rr, cell.power(rr), "-", color=colour, linewidth=1.2)
     if sigma > 0:
-        ax.axhspan(u_all.min() * 0.05, sigma, color="0.85", zorder=0,
+        ax.axhspan(sigma * 1e-3, sigma, color="0.85", zorder=0,
                    label=f"noise floor ({sigma:g} µm)")
     r0 = r_all.min()
     u0 = u_all[r_all == r0].max()
@@ -66,7 +66,8 @@ def plot_decay(
                 label=f"$r^{{-{m:g}}}$")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_ylim(max(min(u_all.min() * 0.5, sigma * 0.5), u_all.min() * 0.05),
+    # Show the noise floor even when it lies far below the data.
+    ax.set_ylim(min(u_all.min() * 0.5, sigma * 0.5) if sigma > 0 else u_all.min() * 0.5,
                 u_all.max() * 1.6)
     ax.set_xlabel("distance from cell centre r (µm)")
     ax.set_ylabel("displacement |u| (µm)")
