@@ -122,16 +122,22 @@ def format_table(fits: pd.DataFrame, summary: dict[str, Any]) -> str:
         "n (A r^-n + B r^n)": fits["fd_n"].map("{:.3f}".format),
         "ok": fits["converged"].map({True: "yes", False: "NO"}),
     })
+    ref = f"RMS(r^-n) / RMS(r^-{summary['reference_power']:g})"
     lines = [
         f"decay fits ({summary['method']} least squares, reference power "
         f"{summary['reference_power']:g}, noise SD {summary['noise_sd_um']:g} µm)",
         view.to_string(index=False),
         "",
-        f"n      = {summary['n_mean']:.3f} ± {summary['n_sd']:.3f}   "
-        f"(mean ± SD over {summary['n_cells']} cells)",
-        f"ratio  = {summary['ratio_mean']:.3f} ± {summary['ratio_sd']:.3f}   "
-        f"(RMS(r^-n) / RMS(r^-{summary['reference_power']:g}))",
     ]
+    if summary["n_cells"] > 1:
+        lines += [
+            f"n      = {summary['n_mean']:.3f} ± {summary['n_sd']:.3f}   "
+            f"(mean ± SD over {summary['n_cells']} cells)",
+            f"ratio  = {summary['ratio_mean']:.3f} ± {summary['ratio_sd']:.3f}   ({ref})",
+        ]
+    else:
+        lines += [f"n      = {summary['n_mean']:.3f}   (one cell: no spread over cells)",
+                  f"ratio  = {summary['ratio_mean']:.3f}   ({ref})"]
     if not summary["all_converged"]:
         lines.append("WARNING: some fits did not converge (column 'ok'); do not use them.")
     return "\n".join(lines)
