@@ -78,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
              for sym, sizes in (("quarter", args.sizes), ("full", args.full_sizes))
              for n in sizes]
     rows = []
+    args.out.mkdir(parents=True, exist_ok=True)
     for case in cases:
         t0 = time.perf_counter()
         try:
@@ -95,6 +96,8 @@ def main(argv: list[str] | None = None) -> int:
                 row = {**case, "converged": False, "status": f"failed: {tail}"}
         rows.append(row)
         print(json.dumps(row), flush=True)
+        # Kept as it grows, so an interrupted scan keeps its finished cases.
+        pd.DataFrame(rows).to_csv(args.out / "results.csv", index=False)
     table = pd.DataFrame(rows)
     full = table[table["symmetry"] == "full"].set_index(["nodes", "connectivity", "rho"])
     for col in ("solve_s", "maxrss_gib"):
@@ -104,7 +107,6 @@ def main(argv: list[str] | None = None) -> int:
                     key, "status"] and r["symmetry"] == "quarter" else float("nan")
                 for key, r in ((tuple(r[["nodes", "connectivity", "rho"]]), r)
                                for _, r in table.iterrows())]
-    args.out.mkdir(parents=True, exist_ok=True)
     table.to_csv(args.out / "results.csv", index=False)
     cols = [c for c in ("symmetry", "nodes", "connectivity", "rho", "dof", "converged",
                         "iterations", "solve_s", "maxrss_gib", "tracemalloc_peak_gib",

@@ -68,6 +68,12 @@ def test_compare_table_figure_and_resume(tmp_path):
     assert near["u_norm"].between(0.85, 1.15).all()
     assert (out / "model_vs_data.png").stat().st_size > 10_000
     assert run_pipeline(path, out, workers=1, progress=False)["computed"] == 0
+    # Another comparison reusing the stored runs computes nothing.
+    again = _compare_toml(tmp_path, "")
+    again.write_text(again.read_text().replace(
+        "seeds = [0]", f'seeds = [0]\nreuse = ["{(out / "models").as_posix()}"]'))
+    second = run_pipeline(again, tmp_path / "out2", workers=1, progress=False)
+    assert second["computed"] == 0 and second["reused"] == 2
 
 
 def test_compare_rejects_r_ref_outside_the_data(tmp_path):

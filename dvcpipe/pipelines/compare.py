@@ -27,9 +27,11 @@ mean ± SD over seeds of the sphere's ``n_power``. The continuum references are 
 Public surface: `Config`, `FitConfig`, `ModelConfig`, `run` (the protocol of ``dvcpipe run``).
 
 Outputs in ``out_dir``: ``models/<key>.json|.npz`` (one sphere run each, kept: a rerun only
-computes missing ones), ``comparison.csv`` (one row per cell, model and continuum line:
-source, label, n, n_sd, rho, connectivity, runs), ``profiles.csv`` (the normalised curves:
-source, label, r_over_a, u_norm), ``model_vs_data.png`` and ``config.resolved.json``.
+computes missing ones; ``models.reuse`` lists directories whose identical runs are copied
+instead of recomputed, e.g. those of ``pipelines/fig_sphere.toml``), ``comparison.csv``
+(one row per cell, model and continuum line: source, label, n, n_sd, rho, connectivity,
+runs), ``profiles.csv`` (the normalised curves: source, label, r_over_a, u_norm),
+``model_vs_data.png`` and ``config.resolved.json``.
 """
 
 from __future__ import annotations
@@ -67,12 +69,17 @@ class ModelConfig:
     seeds : list of int
     params : dict
         Other `dvcpipe.network.scenes.sphere.Params` fields, shared by all runs.
+    reuse : list of Path
+        Directories of stored sphere runs (e.g. the ``runs/`` of a ``simulate`` pipeline of
+        scene ``sphere``): a run stored there with exactly the same parameters is copied
+        instead of recomputed. Directories that do not exist are skipped.
     """
 
     rho: list[float] = field(default_factory=lambda: [0.1, 1.0])
     connectivity: list[float] = field(default_factory=lambda: [3.5])
     seeds: list[int] = field(default_factory=lambda: [0])
     params: dict[str, Any] = field(default_factory=dict)
+    reuse: list[Path] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -140,7 +147,8 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     Returns
     -------
     dict
-        ``cells``, ``models``, ``computed``, ``unconverged``, ``n_cells_mean`` and the paths
+        ``cells``, ``models``, ``computed``, ``reused``, ``unconverged``, ``n_cells_mean``
+        and the paths
         ``table``, ``profiles``, ``figure``.
     """
     import pandas as pd
@@ -173,6 +181,9 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     model_dir = out_dir / "models"
     todo = model_runs(config)
     done = set() if overwrite else _stored(model_dir, dict(todo))
+    reused = _reuse(config.models.reuse, {k: p for k, p in todo if k not in done},
+                    model_dir)
+    done |= reused
     computed = run_tasks([Task(key, _sphere_task, (params,)) for key, params in todo],
                          is_done=lambda key: key in done,
                          on_result=lambda key, res: res.save(model_dir / key),
@@ -215,6 +226,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         pd.DataFrame(curves).to_csv(tmp, index=False)
     save_figure(plot_model_vs_data(cells, models, r_ref=r_ref), paths["figure"])
     return {"cells": len(cells), "models": len(models), "computed": len(computed),
+            "reused": len(reused),
             "unconverged": unconverged, "n_cells_mean": float(decay.fits["n"].mean()),
             **{k: str(v) for k, v in paths.items()}}
 
@@ -240,6 +252,27 @@ def _stored(model_dir: Path, plain: dict[str, dict]) -> set[str]:
                              "--overwrite or use another output directory")
         done.add(key)
     return done
+
+
+def _reuse(dirs: list[Path], wanted: dict[str, dict], model_dir: Path) -> set[str]:
+    """Copy runs with identical parameters from `dirs` into `model_dir`; their keys."""
+    from dvcpipe.network.scenes import SceneResult
+
+    found = set()
+    for d in dirs:
+        for path in sorted(Path(d).glob("*.json")) if Path(d).is_dir() else []:
+            if not path.with_suffix(".npz").exists():
+                continue
+            try:
+                doc = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            for key, params in wanted.items():
+                if key not in found and doc.get("scene") == "sphere" and \
+                        doc.get("params") == params:
+                    SceneResult.load(path.with_suffix("")).save(model_dir / key)
+                    found.add(key)
+    return found
 
 
 def _mean_profile(results: list) -> tuple[np.ndarray, np.ndarray]:
