@@ -31,7 +31,8 @@ corrections; the predictor and every correction are followed by a line search on
 energy along the step:
 the directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by
 safeguarded regula falsi (Illinois), with halving of α while the trial state is outside the
-law's domain (an inverted element, a worm-like chain past its contour length). The energy
+law's domain (an inverted element, a worm-like chain past its contour length) and doubling
+(up to α = 64) while the energy still falls steeply at the end of the step. The energy
 line search is what makes the kink of the bilinear law at ε = 0 harmless: where Newton would
 cycle between the two tangents of an element near zero strain, the step is shortened to the
 energy minimum along the line instead of overshooting, and the law is solved exactly (no
@@ -85,6 +86,7 @@ __all__ = ["NetworkSolution", "solve"]
 
 _LINE_SEARCH_ETA = 0.5
 _LINE_SEARCH_MAX = 12
+_LINE_SEARCH_EXPAND = 6
 _MIN_STRETCH = 1e-6
 # A load step fails when neither its best residual nor its smallest Newton step (the
 # mechanism motion still under way) has halved within this many iterations.
@@ -586,10 +588,30 @@ class _Newton:
             alpha *= 0.5
             hit = trial(alpha)
         v, st, f, g = hit
-        if g <= 0.0 or abs(g) <= _LINE_SEARCH_ETA * abs(g0) or self.is_converged(f):
+        if abs(g) <= _LINE_SEARCH_ETA * abs(g0) or self.is_converged(f):
             return v, st, f
-        # Minimum of the energy is bracketed by (0, g0 < 0) and (alpha, g > 0): Illinois.
-        lo, g_lo, hi, g_hi = 0.0, g0, alpha, g
+        lo, g_lo = 0.0, g0
+        if g < 0.0:
+            # Still descending steeply at the full step (a modified tangent that is too stiff
+            # along a soft or negative-curvature direction, e.g. a buckling mode): expand the
+            # step until the energy turns up, so the iteration does not creep.
+            if halvings:
+                return v, st, f
+            best = (v, st, f)
+            for _ in range(_LINE_SEARCH_EXPAND):
+                lo, g_lo = alpha, g
+                hit = trial(2.0 * alpha)
+                if hit is None:
+                    return best
+                alpha = 2.0 * alpha
+                v, st, f, g = hit
+                best = (v, st, f)
+                if g >= 0.0 or abs(g) <= _LINE_SEARCH_ETA * abs(g0):
+                    break
+            if g <= 0.0:
+                return best
+        # Minimum of the energy is bracketed by (lo, g_lo < 0) and (alpha, g > 0): Illinois.
+        hi, g_hi = alpha, g
         side = 0
         best = (v, st, f)
         for _ in range(_LINE_SEARCH_MAX):
