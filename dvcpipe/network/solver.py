@@ -112,7 +112,9 @@ class NetworkSolution:
         failed attempts included.
     residual : float
         Final ‖f_free‖∞ / ‖f_prescribed‖∞ (relative out-of-balance force; ``inf`` when the
-        reactions vanish but the residual does not).
+        reactions vanish but the residual does not). A converged solve can exceed ``tol``
+        here where the round-off term ``atol`` of the test was the larger one (floppy
+        networks with reactions near round-off); ``info["atol"]`` says how large it was.
     info : dict
         ``load_steps`` (accepted), ``step_cuts``, ``load_factor`` (λ reached),
         ``linear_solver``, ``fallbacks`` (iterations that used the descent-safe tangent or
