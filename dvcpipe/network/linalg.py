@@ -21,8 +21,11 @@ Backends (installed ones only):
 
 The Cholesky-type backends (pardiso, cholmod, amg) raise `NotPositiveDefiniteError` when
 the matrix is not positive definite, so the caller can switch to a descent-safe tangent or to
-SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — the order the
-benchmark ``benchmarks/network_solver.py`` measured as fastest on 2D lattices.
+SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — the order in
+which ``benchmarks/network_solver.py`` ranks them on the 2D circle from about 60 000 unknowns
+up (PARDISO 2-3x faster per solve than CHOLMOD at 250 000) — and for systems under 30 000
+unknowns, where PARDISO's setup dominates (about 2x slower than CHOLMOD or SuperLU there),
+the order cholmod, superlu, pardiso.
 
 Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSolver`,
 `LinearSolverError`, `NotPositiveDefiniteError`.
@@ -52,6 +55,8 @@ __all__ = [
 ]
 
 _AUTO_ORDER = ("pardiso", "cholmod", "superlu")
+_AUTO_ORDER_SMALL = ("cholmod", "superlu", "pardiso")
+_SMALL = 30_000
 _ALL = ("pardiso", "cholmod", "superlu", "amg")
 _MODULE = {"pardiso": "pypardiso", "cholmod": "scikit-sparse", "superlu": "scipy", "amg": "pyamg"}
 _IMPORT = {
@@ -100,8 +105,15 @@ def available_solvers() -> tuple[str, ...]:
     return tuple(name for name in _ALL if _installed(name))
 
 
-def resolve_solver(name: str) -> str:
+def resolve_solver(name: str, size: int | None = None) -> str:
     """Map ``"auto"`` to the best installed backend and check an explicit name.
+
+    Parameters
+    ----------
+    name : str
+        ``"auto"`` or a backend name.
+    size : int, optional
+        Number of unknowns, for ``"auto"`` (None: large).
 
     Raises
     ------
@@ -109,7 +121,8 @@ def resolve_solver(name: str) -> str:
         If the name is unknown or the backend's package is not installed.
     """
     if name == "auto":
-        return next(n for n in _AUTO_ORDER if _installed(n))
+        order = _AUTO_ORDER_SMALL if size is not None and size < _SMALL else _AUTO_ORDER
+        return next(n for n in order if _installed(n))
     if name not in _ALL:
         raise InputError(f"linear_solver must be 'auto' or one of {_ALL}, got {name!r}")
     if not _installed(name):
@@ -280,13 +293,15 @@ class _AMG:
         return x
 
 
-def make_solver(name: str) -> SparseSolver:
+def make_solver(name: str, size: int | None = None) -> SparseSolver:
     """A fresh backend instance (it caches the symbolic analysis of the first matrix's pattern).
 
     Parameters
     ----------
     name : str
         ``"auto"`` or a backend name (see module docstring).
+    size : int, optional
+        Number of unknowns, used by ``"auto"``.
 
     Returns
     -------
@@ -294,7 +309,7 @@ def make_solver(name: str) -> SparseSolver:
         Object with ``name``, ``requires_spd`` and ``solve(K, b)``; use one instance per
         sparsity pattern.
     """
-    resolved = resolve_solver(name)
+    resolved = resolve_solver(name, size)
     if resolved == "pardiso":
         return _Pardiso()
     if resolved == "cholmod":

@@ -820,7 +820,7 @@ def solve(
     fixed = ~np.isnan(P)
     _check_supported(E, fixed, X.shape[0])
     truss = _Truss(X, E, k, law, ~fixed, bool(geometric))
-    solver = make_solver(linear_solver)
+    solver = make_solver(linear_solver, truss.n_free)
 
     ubar = np.where(fixed, P, 0.0).reshape(-1)
     if atol is None:
