@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dvcpipe.errors import InputError
 from dvcpipe.network.analysis import RingProfile
 from dvcpipe.network.scenes import SceneResult
 from dvcpipe.network.scenes.circle import fit_profile
@@ -93,7 +94,10 @@ def fit_range_study(out: Path) -> pd.DataFrame:
         prof = RingProfile(r=a["r"], u=a["u"], u_sd=a["u_sd"], u_radial=a["u_radial"],
                            count=a["count"], edges=np.array([]))
         for lo, hi in ranges:
-            fits = fit_profile(prof, (lo, hi), (lo, min(hi, 45.0)))
+            try:
+                fits = fit_profile(prof, (lo, hi), (lo, min(hi, 45.0)))
+            except InputError:  # too few rings at a/h = 1
+                continue
             rows.append({"resolution": res.params["resolution"],
                          "connectivity": res.params["connectivity"],
                          "rho": res.params["rho"], "seed": res.params["seed"],
