@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+from matplotlib.ticker import NullFormatter
 
 __all__ = ["plot_sweep", "plot_strain_map"]
 
@@ -88,6 +89,8 @@ def plot_sweep(table, profiles: dict[str, tuple[np.ndarray, np.ndarray]], *,
         _guides(ax_r, rho)
         title = f"ρ = {rho}" if rho is not None else ""
         ax_r.set_title(f"{title} {first_law or ''}".strip(), fontsize=9)
+        # Minor-tick labels of a log axis spanning ~1.5 decades overlap; keep the decades.
+        ax_r.xaxis.set_minor_formatter(NullFormatter())
         ax_r.set_xlabel("r / a")
         ax_r.set_ylabel("|u| / a (ring average)")
         ax_r.legend(fontsize=6, loc="lower left")
