@@ -13,6 +13,10 @@ simulate(params) -> SceneResult
 lame_annulus(r, *, a, b, u_a, lam, mu)
     The plane-elastic reference: radial displacement of an isotropic annulus a < r < b with
     u_r(a) = u_a and a traction-free outer edge.
+fit_profile(profile, fit_range, finite_fit_range, *, valid=True)
+    The decay fits of a ring profile (shared with the other circle-type scenes).
+make_law(name, rho, options)
+    ``"bilinear"`` / ``"wlc"`` → the law object of `dvcpipe.network.laws`.
 
 Geometry
 --------
@@ -82,7 +86,8 @@ from dvcpipe.network.lattice import (
 )
 from dvcpipe.network.scenes import SceneResult
 
-__all__ = ["NAME", "CircleModel", "Params", "build", "lame_annulus", "make_law", "simulate"]
+__all__ = ["NAME", "CircleModel", "Params", "build", "fit_profile", "lame_annulus", "make_law",
+           "simulate"]
 
 NAME = "circle"
 
@@ -105,7 +110,9 @@ class Params:
     law_options : dict
         Extra keyword arguments of the law (e.g. its stiffening parameter).
     resolution : float
-        a / h, cell radius over lattice spacing, >= 1.
+        a / h, cell radius over lattice spacing, >= 1. The default 2 comes from the
+        convergence study in docs/network.md (n converged at C = 8; below C ≈ 6 a/h is a
+        physical parameter, the cell size in units of the network's heterogeneity).
     outer_ratio : float
         b / a, outer radius over cell radius, > 2 + fit ranges.
     contraction : float
