@@ -232,6 +232,11 @@ class _Pardiso:
             if not self._analysed:
                 solver.set_phase(11)
                 solver._call_pardiso(A, rhs)
+                # Phase 11 filled iparm with MKL's defaults (iparm[0] = 1 now). Iterative
+                # refinement (iparm(8) = 2 steps) doubles the solve phase and buys nothing for
+                # a Cholesky factor of an SPD matrix (relative residual ~1e-11 either way),
+                # and Newton only needs a modest linear accuracy.
+                solver.iparm[7] = 0
                 self._analysed = True
             solver.set_phase(22)
             solver._call_pardiso(A, rhs)
