@@ -105,10 +105,20 @@ def plot_profiles(results: dict) -> Figure:
     for p, ls in ((1, ":"), (2, "--")):
         ax.loglog(rr, 0.05 * (rr / 2.0) ** -p, color="0.5", lw=0.8, ls=ls,
                   label=f"r$^{{-{p}}}$")
+    _plain_ticks(ax)
     ax.set_xlabel("r / a")
     ax.set_ylabel("|u| / a")
     ax.legend(fontsize=6)
     return fig
+
+
+def _plain_ticks(ax) -> None:
+    """Radius ticks 1, 2, 5, 10, ... as plain numbers on a log axis (no crowded minors)."""
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax.xaxis.set_major_formatter(ScalarFormatter())
+    ax.xaxis.set_minor_formatter(NullFormatter())
 
 
 def _colour(i: int) -> str:
@@ -194,6 +204,7 @@ def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
     for p, ls in ((1, ":"), (2, "--")):
         ax.loglog(rr, (rr / r_ref) ** -p, color="0.5", ls=ls, lw=0.9,
                   label=f"continuum r$^{{-{p}}}$")
+    _plain_ticks(ax)
     ax.set_xlabel("r / a (cell radius)")
     ax.set_ylabel(f"|u| / |u|(r = {r_ref:g} a)")
     ax.legend(fontsize=6, ncol=2)
