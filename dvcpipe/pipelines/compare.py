@@ -31,7 +31,9 @@ computes missing ones; ``models.reuse`` lists directories whose identical runs a
 instead of recomputed, e.g. those of ``pipelines/fig_sphere.toml``), ``comparison.csv``
 (one row per cell, model and continuum line: source, label, n, n_sd, rho, connectivity,
 runs), ``profiles.csv`` (the normalised curves: source, label, r_over_a, u_norm),
-``model_vs_data.png`` and ``config.resolved.json``.
+``model_vs_data.png`` and ``config.resolved.json``. As in the ``simulate`` kind, the
+derived table, curves and figure are rebuilt from the stored runs on every invocation; the
+runs themselves are only replaced with ``overwrite``.
 """
 
 from __future__ import annotations
