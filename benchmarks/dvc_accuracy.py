@@ -7,11 +7,13 @@ noise at 200 photons per fibre peak plus read noise 2, optional bleaching of the
 
 Fields: sub-voxel translations sweeping the fractional part on every axis, a large
 translation (> 10 voxels), a uniform strain of 2-5 %, and a contracting cell u0 (a/r)^n.
-For each preset and a grid of settings (window, spacing, iterations, interpolation,
+For each preset (also with the Gauss-Newton refinement, ``refine="gauss-newton"`` and
+``"hybrid"``) and a grid of settings (window, spacing, iterations, interpolation,
 sub-voxel estimator, and a one-pass FFT baseline without warping) it reports bias and RMS
 error per axis in voxels, the random error against the Cramér–Rao bound computed from the
 images (noise-free rendering for the gradient, noise variance photons * expected + read^2),
-run time (numba compile excluded), and the warp / FFT time per iteration. Around the cell,
+run time (numba compile excluded), and the warp time per iteration against the FFT time
+and against all the time spent measuring increments (``warp/measure``). Around the cell,
 ``rms_3d_clear`` is the error at points whose subset stays clear of the cell (elsewhere a
 subset averages a field that turns around across the cell), and ``rms_3d_window_mean`` the
 error against the true field averaged over the fibres inside each window (what a subset of
@@ -48,6 +50,9 @@ PRESET_RUNS = [
     ("balanced", {"preset": "balanced"}),
     ("accurate", {"preset": "accurate"}),
     ("one-pass FFT, no warp", {"preset": "balanced", "passes": (1,), "max_iterations": 1}),
+    ("balanced + gauss-newton", {"preset": "balanced", "refine": "gauss-newton"}),
+    ("accurate + hybrid", {"preset": "accurate", "refine": "hybrid"}),
+    ("accurate + gauss-newton", {"preset": "accurate", "refine": "gauss-newton"}),
 ]
 GRID_RUNS = [
     ("window 16", {"window": 16, "spacing": 8}),
@@ -100,10 +105,16 @@ def evaluate(res, truth, crb_ctx, label, case, kind, cell=None, fibres=None):
            "time_s": t["total_s"], "compile_s": t["compile_s"],
            "time_per_point_ms": 1e3 * t["total_s"] / res.valid.size,
            "warp_per_iter_s": t["warp_s"] / len(hist), "fft_per_iter_s": t["fft_s"] / len(hist),
+           # Everything an iteration spends measuring the increment (FFT path: extraction,
+           # FFTs and peaks; Gauss-Newton path: its sums and solves).
+           "measure_per_iter_s": sum(t.get(k, 0.0) for k in ("extract_s", "fft_s", "peak_s",
+                                                             "gn_s")) / len(hist),
+           "gn_iterations": sum(h.get("method") == "gauss-newton" for h in hist),
            "window": "x".join(map(str, res.info["settings"]["window"])),
            "spacing": "x".join(map(str, res.info["settings"]["spacing"])),
            "interpolation": res.info["settings"]["interpolation"],
-           "subpixel": res.info["settings"]["subpixel"]}
+           "subpixel": res.info["settings"]["subpixel"],
+           "refine": res.info["settings"]["refine"]}
     clean, var = crb_ctx
     w = np.array(res.info["settings"]["window"])
     centres = [np.round(g / v - (wa - 1) / 2).astype(np.int64)
@@ -228,10 +239,12 @@ def main(argv=None) -> int:
         rms_3d=("rms_3d", "mean"),
         random_over_crb=("random_over_crb", "mean"), time_s=("time_s", "mean"),
         ms_per_point=("time_per_point_ms", "mean"), warp_iter_s=("warp_per_iter_s", "mean"),
-        fft_iter_s=("fft_per_iter_s", "mean"), valid=("valid_fraction", "mean"))
+        fft_iter_s=("fft_per_iter_s", "mean"), measure_iter_s=("measure_per_iter_s", "mean"),
+        valid=("valid_fraction", "mean"))
     worst_bias = sub.assign(b=sub[["bias_z", "bias_y", "bias_x"]].abs().max(axis=1))
     summary.insert(0, "bias_max", worst_bias.groupby("setting", sort=False)["b"].max())
     summary["warp/fft"] = summary.warp_iter_s / summary.fft_iter_s
+    summary["warp/measure"] = summary.warp_iter_s / summary.measure_iter_s
     print("\nSub-voxel translations (mean over fractions; bias_max = worst |mean error| of any "
           "axis and fraction, voxels):")
     print(summary.round(4).to_string())

@@ -15,7 +15,8 @@ Volumes: 64x128x128 voxels of (1.0, 0.5, 0.5) µm, PSF sd (1.5, 0.5, 0.5) µm, 2
 read noise 2 (as in ``dvc_accuracy.py``), a sub-voxel translation. Window half-size
 (10, 15, 15) voxels (a 21 x 31 x 31-voxel window, 21 x 15.5 x 15.5 µm), node spacing 8 voxels by
 default. Reports RMS error and bias (voxels), time per node, and the ratios of each peer to
-dvcpipe (accurate preset) measured in this run. dvcpipe's cost is mostly per volume
+dvcpipe (accurate preset, default FFT refinement) measured in this run; dvcpipe also runs
+with ``refine="gauss-newton"`` and ``"hybrid"``. dvcpipe's cost is mostly per volume
 (warping) and spam's per node, so the time ratio depends on the node spacing: pass
 ``--spacing`` to see it. Writes ``results.csv`` to ``--out`` (default
 benchmarks/results/dvc_vs_peers/).
@@ -47,6 +48,9 @@ VOXEL = (1.0, 0.5, 0.5)
 PSF = (1.5, 0.5, 0.5)
 PHOTONS = 200.0
 READ_NOISE = 2.0
+# (preset, refine): the default FFT refinement and the Gauss-Newton ones (dvcpipe.dvc.refine).
+DVCPIPE_RUNS = [("balanced", "fft"), ("accurate", "fft"), ("balanced", "gauss-newton"),
+                ("accurate", "hybrid"), ("accurate", "gauss-newton")]
 
 SPAM_RUNNER = textwrap.dedent("""
     import json, sys, time
@@ -156,12 +160,12 @@ def main(argv=None) -> int:
                             read_noise=READ_NOISE, seed=2,
                             displacement=sy.translation(true_vox * vs))
             results = {}
-            for preset in ("balanced", "accurate"):
+            for preset, refine in DVCPIPE_RUNS:
                 res = correlate(ref, dfm, voxel_size=VOXEL, preset=preset, window=window,
-                                spacing=args.spacing)
+                                spacing=args.spacing, refine=refine)
                 u = (res.u / vs[:, None, None, None]).reshape(3, -1).T
-                results[f"dvcpipe {preset}"] = (u, res.valid.ravel(),
-                                                res.info["timings"]["total_s"])
+                name = f"dvcpipe {preset}" + ("" if refine == "fft" else f" + {refine}")
+                results[name] = (u, res.valid.ravel(), res.info["timings"]["total_s"])
             if spam_missing is None:
                 results["spam ldic"] = run_spam(args.spam_python, ref, dfm, nodes, args.hws,
                                                 args.processes, Path(tmp))

@@ -3,6 +3,8 @@
 Public surface
 --------------
 PRESETS : dict name -> settings ("fast", "balanced", "accurate")
+REFINEMENTS : the increment estimators after the first iterations ("fft", "hybrid",
+    "gauss-newton"; the `refine` option)
 correlate(reference, deformed, *, voxel_size, preset, ...) -> DisplacementField
 make_grid(shape, window, spacing) -> Grid, the subset layout correlate uses (voxels)
 
@@ -14,7 +16,9 @@ The method (one pass per window size, coarse to fine):
    cubic B-spline, or trilinear; trilinear in the coarse passes, which only seed the final
    one), so each pair of subsets is centred on the same material;
 3. batched FFT ZNCC of every subset pair; the integer peak plus a sub-voxel estimate is the
-   increment of u;
+   increment of u (with ``refine="gauss-newton"`` or ``"hybrid"``, once the last increment
+   was below half a voxel everywhere, a Gauss-Newton step of the zero-lag ZNCC per subset
+   instead, `dvcpipe.dvc.refine`: no FFT);
 4. subsets without texture (standard deviation below `texture` times the image noise),
    saturated, mostly masked or outside the volume, or with a peak below `min_quality` are
    invalid; valid points pass a normalised median test, outliers are replaced by their
@@ -41,13 +45,14 @@ from tqdm.auto import tqdm
 
 from dvcpipe.dvc import fft as _fft
 from dvcpipe.dvc import outliers as _outliers
+from dvcpipe.dvc import refine as _refine
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.noise import estimate_noise
 from dvcpipe.errors import InputError
 
-__all__ = ["PRESETS", "Grid", "correlate", "make_grid"]
+__all__ = ["PRESETS", "REFINEMENTS", "Grid", "correlate", "make_grid"]
 
 
 @dataclass(frozen=True)
@@ -69,6 +74,8 @@ class Settings:
     median_eps: float
     median_threshold: float
     memory_mb: float
+    refine: str
+    presmooth: tuple[float, float, float]
 
 
 _COMMON: dict[str, Any] = {
@@ -80,7 +87,24 @@ _COMMON: dict[str, Any] = {
     "median_eps": 0.1,
     "median_threshold": 2.0,
     "memory_mb": 256.0,
+    "refine": "fft",
+    "presmooth": 0.0,
 }
+
+#: Increment estimators once the warp is within `_GN_CAPTURE` voxels: "gauss-newton", a step
+#: of the zero-lag ZNCC per subset from image gradients (no FFT, `dvcpipe.dvc.refine`);
+#: "fft" (the default), the FFT correlation in every iteration; "hybrid", Gauss-Newton until
+#: converged, then one FFT iteration. The FFT's sub-voxel fit undershoots (about 0.7 of the
+#: residual), so its result leans towards the smoothed predictor: that lowers the random
+#: error of a smooth field (Gauss-Newton's is 1.2x higher on 32^3 subsets, 1.7x on 16^3,
+#: measured) at the price of some spatial smoothing; Gauss-Newton costs a fraction of an
+#: FFT iteration, so the iterations after the first cost about one warp.
+REFINEMENTS = ("gauss-newton", "hybrid", "fft")
+
+# Largest increment (voxels, any axis, any valid point) of an iteration after which the
+# next one may use the Gauss-Newton step: its linearisation holds well within one voxel
+# for confocal images blurred over a voxel or more.
+_GN_CAPTURE = 0.5
 
 #: Named settings. Windows and spacings in voxels; `passes` are the window multiples of
 #: the coarse-to-fine passes (the last is 1, the final window); `tolerance` in voxels.
@@ -148,6 +172,13 @@ def resolve_settings(shape: Sequence[int], preset: str, overrides: Mapping[str, 
         raise InputError(f"tolerance must be > 0 voxels, got {merged['tolerance']}")
     if not -1.0 <= float(merged["min_quality"]) <= 1.0:
         raise InputError(f"min_quality must be in [-1, 1], got {merged['min_quality']}")
+    if merged["refine"] not in REFINEMENTS:
+        raise InputError(f"refine must be one of {REFINEMENTS}, got {merged['refine']!r}")
+    presmooth = np.broadcast_to(np.asarray(merged["presmooth"], dtype=float), (3,)) if (
+        np.ndim(merged["presmooth"]) <= 1 and np.size(merged["presmooth"]) in (1, 3)) else None
+    if presmooth is None or not np.all(np.isfinite(presmooth)) or np.any(presmooth < 0):
+        raise InputError(f"presmooth must be one or three Gaussian sds >= 0 (voxels, z, y, x), "
+                         f"got {merged['presmooth']!r}")
     passes = tuple(int(p) for p in merged["passes"])
     if not passes or min(passes) < 1 or passes[-1] != 1:
         raise InputError(f"passes must be window multiples ending with 1, got {passes}")
@@ -160,7 +191,8 @@ def resolve_settings(shape: Sequence[int], preset: str, overrides: Mapping[str, 
         min_coverage=float(merged["min_coverage"]),
         max_saturated=float(merged["max_saturated"]), median_eps=float(merged["median_eps"]),
         median_threshold=float(merged["median_threshold"]),
-        memory_mb=float(merged["memory_mb"]))
+        memory_mb=float(merged["memory_mb"]), refine=str(merged["refine"]),
+        presmooth=tuple(float(v) for v in presmooth))
 
 
 @dataclass(frozen=True)
@@ -250,6 +282,7 @@ def _warm_up() -> float:
     _warp.grid_to_points(np.zeros((3, 1, 1, 1)), [0, 0, 0], [1, 1, 1],
                          [np.zeros(2)] * 3)
     _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
+    _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
     _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
     return time.perf_counter() - t0
 
@@ -323,7 +356,10 @@ def correlate(
         Show a progress bar over iterations.
     **options
         Advanced settings of `PRESETS` entries: passes, coarse_iterations, texture,
-        min_coverage, max_saturated, median_eps, median_threshold, memory_mb.
+        min_coverage, max_saturated, median_eps, median_threshold, memory_mb, refine
+        (one of `REFINEMENTS`: "fft", the default, "hybrid" or "gauss-newton"), and
+        presmooth (Gaussian sd in voxels, one or (z, y, x), applied to both volumes before
+        correlating; for images sampled more coarsely than about one voxel per PSF sd).
 
     Returns
     -------
@@ -331,8 +367,8 @@ def correlate(
         `grid` in µm (grid_z = iz * dz, subset centres), `u` (3, nz, ny, nx) in µm (position
         in `deformed` minus position in `reference`; NaN where invalid), `quality` (ZNCC
         peak), `valid`, and `info` with "converged", "iterations", "history" (one dict per
-        iteration), "settings", "noise", "timings" (seconds; "compile_s" is numba's load or
-        compile time, kept apart from "total_s").
+        iteration, with the increment "method" it used), "settings", "noise", "timings"
+        (seconds; "compile_s" is numba's load or compile time, kept apart from "total_s").
 
     Raises
     ------
@@ -382,7 +418,17 @@ def correlate(
     compile_s = _warm_up()
     t0 = time.perf_counter()
     timings = dict.fromkeys(("prefilter_s", "field_s", "warp_s", "extract_s", "fft_s",
-                             "peak_s", "validate_s"), 0.0)
+                             "peak_s", "gn_s", "validate_s"), 0.0)
+    if any(settings.presmooth):
+        # Undersampled images (PSF sd below about one voxel) alias: a sub-voxel shift of the
+        # fibres is not a shift of the sampled image, and interpolating it biases sub-voxel
+        # displacements (the demo's 0.6-voxel PSF: 5 % high at 0.25 voxel). A Gaussian
+        # low-pass of both volumes moves the weight of the match to well-sampled
+        # frequencies, at some cost in random error. New arrays: the inputs stay untouched.
+        from scipy.ndimage import gaussian_filter
+
+        ref = gaussian_filter(ref, settings.presmooth, output=np.float32, mode="nearest")
+        dfm = gaussian_filter(dfm, settings.presmooth, output=np.float32, mode="nearest")
     noise = (estimate_noise(ref), estimate_noise(dfm))
     lo, hi = float(min(ref.min(), dfm.min())), float(max(ref.max(), dfm.max()))
     floor = 1e-6 * (hi - lo)
@@ -405,6 +451,10 @@ def correlate(
     bar = tqdm(total=sum(caps), desc="correlate", unit="it", disable=not progress)
     prev_grid = grids[0]
     quality = valid = None
+    # The Gauss-Newton step needs the warp within its capture range: an FFT iteration first,
+    # and again after any iteration that moved a point by more than that.
+    gn_possible = settings.refine != "fft"
+    use_gn = polish = False
     try:
         for p, (grid, cap) in enumerate(zip(grids, caps, strict=True)):
             if grid is not prev_grid:
@@ -450,24 +500,34 @@ def correlate(
                                    for c, n in zip(grid.centres, ref.shape, strict=True)])
                     centre_masked = excluded[idx]
                 tc = time.perf_counter()
-                res = _fft.zncc_peaks(a, b, starts, grid.window, max_lag=max_lag,
-                                      saturation=saturation, memory_mb=settings.memory_mb)
+                method = "gauss-newton" if use_gn else "fft"
+                if use_gn:
+                    res = _refine.gauss_newton(a, b, grid.starts, grid.window,
+                                               saturation=saturation, max_step=1.0)
+                    measured, sub_ok, peak = res.du, res.ok, res.peak
+                    at_edge = np.zeros(len(starts), dtype=bool)
+                else:
+                    res = _fft.zncc_peaks(a, b, starts, grid.window, max_lag=max_lag,
+                                          saturation=saturation,
+                                          memory_mb=settings.memory_mb)
+                    offset, sub_ok = _subpixel.subvoxel(res.neighbourhood, settings.subpixel)
+                    measured, peak = res.lag + offset, res.peak
+                    at_edge = np.any(np.abs(res.lag) >= np.asarray(max_lag), axis=1)
                 tv = time.perf_counter()
                 del a, b, dense
-                offset, sub_ok = _subpixel.subvoxel(res.neighbourhood, settings.subpixel)
                 st = res.stats
                 n_used = st[:, _fft.N_USED]
                 with np.errstate(invalid="ignore", divide="ignore"):
                     sat_frac = st[:, _fft.N_SATURATED] / np.maximum(n_used, 1)
                 textured = ((st[:, _fft.STD_A] > max(settings.texture * noise[0], floor))
                             & (st[:, _fft.STD_B] > max(settings.texture * noise[1], floor)))
-                at_edge = np.any(np.abs(res.lag) >= np.asarray(max_lag), axis=1)
                 ok = (textured & sub_ok & ~at_edge
                       & (n_used >= settings.min_coverage * n_window)
                       & (sat_frac <= settings.max_saturated)
-                      & (res.peak >= settings.min_quality))
+                      & (peak >= settings.min_quality))
                 ok = ok.reshape(grid.shape) & ~centre_masked
-                du = np.where(ok[None], (res.lag + offset).T.reshape(3, *grid.shape), 0.0)
+                du = np.where(ok[None], np.nan_to_num(measured).T.reshape(3, *grid.shape),
+                              0.0)
                 u_new = predictor + du
                 # Far from convergence the measurements scatter more (peaks of partly
                 # overlapping subsets): the accepted fluctuation grows with the increment.
@@ -480,7 +540,14 @@ def correlate(
                 u_new = _outliers.fill_invalid(u_new, valid)
                 change = u_new - u
                 u = u_new
-                quality = np.where(n_used > 0, res.peak, np.nan).reshape(grid.shape)
+                quality = np.where(n_used > 0, peak, np.nan).reshape(grid.shape)
+                # A subset the Gauss-Newton step could not serve (ill-posed, or a step beyond
+                # its range) while textured asks for the FFT again.
+                lost = (use_gn and bool(np.any(
+                    (~sub_ok & textured & (n_used >= settings.min_coverage * n_window))
+                    .reshape(grid.shape) & ~centre_masked)))
+                use_gn = (gn_possible and not lost and bool(ok.any())
+                          and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE)
                 n_valid = int(valid.sum())
                 rms = (float(np.sqrt(np.mean(np.sum(change[:, valid] ** 2, axis=0))))
                        if n_valid else float("nan"))
@@ -489,21 +556,32 @@ def correlate(
                 te = time.perf_counter()
                 timings["field_s"] += tw - ti
                 timings["warp_s"] += tc - tw
-                for key in ("extract_s", "fft_s", "peak_s"):
-                    timings[key] += res.timings[key]
+                for key, value in res.timings.items():
+                    timings[key] += value
                 timings["validate_s"] += te - tv
                 history.append({
                     "pass": p, "iteration": it, "window": list(grid.window),
                     "spacing": list(grid.spacing), "rms_change_vox": rms,
                     "residual": residual, "n_valid": n_valid,
                     "n_outliers": int(outlier.sum()), "n_points": int(ok.size),
-                    "warp_s": tc - tw, "fft_s": res.timings["fft_s"],
+                    "method": method, "warp_s": tc - tw,
+                    "fft_s": res.timings.get("fft_s", 0.0),
+                    "gn_s": res.timings.get("gn_s", 0.0),
                 })
                 bar.update(1)
                 if n_valid == 0:
                     break
                 if rms < (settings.tolerance if final else 10 * settings.tolerance):
+                    if final and method == "gauss-newton" and settings.refine == "hybrid":
+                        # One FFT measurement against the converged warp to finish (see
+                        # REFINEMENTS); its change is not held to the tolerance.
+                        use_gn, polish = False, True
+                        if it + 1 < cap:
+                            continue
                     converged = final
+                    break
+                if polish:
+                    converged = True
                     break
     finally:
         bar.close()
