@@ -14,10 +14,6 @@ finished runs (the kinds ``simulate`` and ``compare`` store each run as it compl
 only what is missing is computed. A member that fails does not stop the others; the failures are
 raised together (`dvcpipe.batch.BatchError`) after ``collection.csv`` is written.
 
-For members of kind ``simulate``, the scene's own figures (`dvcpipe.plots.scenes.
-scene_figures`: strain maps, ν versus strain, ...) are drawn from the stored runs into the
-member's directory as ``<name>.png``, also when the member's tables failed.
-
 Public surface: `Config` and `run` (the protocol of ``dvcpipe run``).
 
 Outputs in ``out_dir``: one directory per member, ``collection.csv`` (member, kind, status —
@@ -109,8 +105,6 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             except (InputError, BatchError, RuntimeError, KeyError, ValueError) as exc:
                 failures[path.stem] = exc
                 error, status = f"{type(exc).__name__}: {exc}".splitlines()[0], "failed"
-            if kind == "simulate":
-                _scene_figures(member.scene, target)
         rows.append({"member": path.stem, "kind": kind, "file": str(path), "status": status,
                      "seconds": round(time.perf_counter() - t0, 3), "error": error})
     table_path = out_dir / "collection.csv"
@@ -138,16 +132,3 @@ def _finished(resolved: Path, plain: dict) -> bool:
     except (OSError, ValueError):
         return False
 
-
-def _scene_figures(scene: str, target: Path) -> None:
-    """Draw the scene's own figures from the runs stored under ``target/runs``."""
-    from dvcpipe.network.scenes import SceneResult
-    from dvcpipe.plots.decay import save_figure
-    from dvcpipe.plots.scenes import scene_figures
-
-    run_dir = target / "runs"
-    stems = sorted(p.with_suffix("") for p in run_dir.glob("*.json")
-                   if p.with_suffix(".npz").exists())
-    results = {s.name: SceneResult.load(s) for s in stems}
-    for name, fig in scene_figures(scene, results).items():
-        save_figure(fig, target / f"{name}.png", dpi=150)

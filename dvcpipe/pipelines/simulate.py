@@ -33,8 +33,11 @@ Outputs in ``out_dir``:
     ``n_radial`` for each combination of the other swept parameters, with the number of
     unconverged runs.
 ``n_vs_<x>.png``
-    The exponents against `plot.x` (mean ± SD over seeds) beside the ring-averaged u(r)
-    curves (`dvcpipe.plots.network.plot_sweep`).
+    For scenes with a u(r) profile: the exponents against `plot.x` (mean ± SD over seeds)
+    beside the ring-averaged u(r) curves (`dvcpipe.plots.network.plot_sweep`).
+``<figure>.png``
+    The scene's own figures (`dvcpipe.plots.scenes.scene_figures`: strain maps, ν versus
+    strain, ...).
 ``config.resolved.json``
     The validated configuration.
 
@@ -167,21 +170,36 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     results = {key: SceneResult.load(run_dir / key) for key, _ in todo}
     table = _runs_table(results, list(config.sweep))
     summary = _summary_table(table, list(config.sweep))
-    paths = {"runs_csv": out_dir / "runs.csv", "summary_csv": out_dir / "summary.csv",
-             "figure": out_dir / f"n_vs_{config.plot.x}.png"}
+    paths = {"runs_csv": out_dir / "runs.csv", "summary_csv": out_dir / "summary.csv"}
     with atomic_path(paths["runs_csv"]) as tmp:
         table.to_csv(tmp, index=False)
     with atomic_path(paths["summary_csv"]) as tmp:
         summary.to_csv(tmp, index=False)
-    from dvcpipe.plots.network import plot_sweep
-
-    fig = plot_sweep(table, {k: (r.arrays["r"], r.arrays["u"]) for k, r in results.items()},
-                     x=config.plot.x)
-    with atomic_path(paths["figure"]) as tmp:
-        fig.savefig(tmp, dpi=150, format="png")
+    paths.update(_figures(config, table, results, out_dir))
     return {"runs": len(todo), "computed": len(computed), "resumed": len(todo) - len(computed),
             "unconverged": int((~table["converged"].astype(bool)).sum()),
             **{k: str(v) for k, v in paths.items()}}
+
+
+def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, Path]:
+    """Draw the sweep's decay-power figure (scenes with a u(r) profile) and the scene's own
+    figures (`dvcpipe.plots.scenes.scene_figures`); return their paths by name."""
+    from dvcpipe.plots.decay import save_figure
+    from dvcpipe.plots.network import plot_sweep
+    from dvcpipe.plots.scenes import scene_figures
+
+    figures = {}
+    profiles = {k: (r.arrays["r"], r.arrays["u"]) for k, r in results.items()
+                if "r" in r.arrays and "u" in r.arrays}
+    if profiles:
+        figures["figure"] = plot_sweep(table, profiles, x=config.plot.x)
+    figures.update(scene_figures(config.scene, results))
+    paths = {}
+    for name, fig in figures.items():
+        stem = f"n_vs_{config.plot.x}" if name == "figure" else name
+        paths[name] = out_dir / f"{stem}.png"
+        save_figure(fig, paths[name], dpi=150)
+    return paths
 
 
 def _simulate_task(scene: str, params: dict):
