@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dvcpipe.cli._options import add_batch_options
+
 HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → decay, truth vs fit"
 
 
@@ -22,11 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="where the stacks, experiment.toml and results/ go")
     p.add_argument("--seed", type=int, default=0, help="seed of the fibre network and noise")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo in DIR")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="dask.distributed scheduler for the time points; else local")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes; without it, the usable CPUs")
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_batch_options(p, "the time points")
     return p
 
 
@@ -40,8 +38,6 @@ def run(args: argparse.Namespace) -> int:
     from dvcpipe.pipelines import run_pipeline
     from dvcpipe.pipelines.experiment import write_synthetic_experiment
 
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
     out = args.out
     if out.exists() and not out.is_dir():
         raise InputError(f"--out {out} exists and is not a directory")

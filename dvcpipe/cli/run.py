@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from dvcpipe.cli._options import add_batch_options
+
 HELP = "run a pipeline file (kind = decay, experiment, simulate, ...)"
 
 
@@ -21,20 +23,13 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="output directory; without it, results/<file name without .toml>")
     p.add_argument("--overwrite", action="store_true",
                    help="replace existing outputs instead of refusing (or resuming)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="dask.distributed scheduler, e.g. tcp://host:8786; else local")
-    p.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="local worker processes; without it, the usable CPUs")
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_batch_options(p, "the pipeline's runs")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from dvcpipe.errors import InputError
     from dvcpipe.pipelines import run_pipeline
 
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
     out = args.out if args.out is not None else Path("results") / args.pipeline.stem
     summary = run_pipeline(args.pipeline, out, overwrite=args.overwrite,
                            scheduler=args.scheduler, workers=args.workers,

@@ -8,6 +8,8 @@ import argparse
 import json
 from pathlib import Path
 
+from dvcpipe.cli._options import add_batch_options
+
 __all__ = ["add_parser", "run"]
 
 
@@ -21,15 +23,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     )
     p.add_argument("pipeline", type=Path, help="TOML file with kind = \"simulate\"")
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--scheduler", default=None,
-                   help="dask.distributed scheduler address (tcp://host:8786); "
-                   "default: local processes")
-    p.add_argument("--workers", type=int, default=None,
-                   help="local worker processes (default: usable CPUs; 1 = in this process)")
     p.add_argument("--overwrite", action="store_true",
                    help="recompute runs already stored in DIR")
-    p.add_argument("--no-progress", dest="progress", action="store_false",
-                   help="no progress bar")
+    add_batch_options(p, "the model runs")
     return p
 
 
@@ -39,8 +35,6 @@ def run(args: argparse.Namespace) -> int:
     from dvcpipe.pipelines import simulate
     from dvcpipe.pipelines.config import from_mapping, read_toml
 
-    if args.workers is not None and args.workers < 1:
-        raise InputError(f"--workers must be >= 1, got {args.workers}")
     data = read_toml(args.pipeline)
     if data.get("kind") != "simulate":
         raise InputError(f"{args.pipeline}: kind must be \"simulate\", got {data.get('kind')!r}")
@@ -48,7 +42,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         summary = simulate.run(config, args.out, overwrite=args.overwrite,
                                scheduler=args.scheduler, workers=args.workers,
-                               progress=args.progress)
+                               progress=not args.no_progress)
     except BatchError as exc:
         print(f"dvcpipe simulate: {exc}")
         return 1
