@@ -33,6 +33,7 @@ import logging
 import math
 import os
 import re
+import threading
 import xml.etree.ElementTree as ET
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -391,25 +392,29 @@ def _tifffile_log() -> Iterator[list[str]]:
 
     A damaged file makes tifffile log a warning and then fail; the caller puts the message
     into its one-line error. If the block succeeds, the messages are logged as usual.
+    Only records from the calling thread are held back, so concurrent readers in other
+    threads (dask or thread-pool workers) keep their own logging.
     """
     logger = logging.getLogger("tifffile")
+    thread = threading.get_ident()
     records: list[logging.LogRecord] = []
     messages: list[str] = []
 
-    class Collect(logging.Handler):
-        def emit(self, record: logging.LogRecord) -> None:
-            records.append(record)
-            # tifffile prefixes the object's repr, e.g. "<tifffile.TiffPages @8> ..."
-            messages.append(re.sub(r"^<[^>]*>\s*", "", record.getMessage()))
+    def hold(record: logging.LogRecord) -> bool:
+        if record.thread != thread or record.levelno < logging.WARNING:
+            return True
+        records.append(record)
+        # tifffile prefixes the object's repr, e.g. "<tifffile.TiffPages @8> ..."
+        messages.append(re.sub(r"^<[^>]*>\s*", "", record.getMessage()))
+        return False
 
-    handler = Collect(logging.WARNING)
-    logger.addHandler(handler)
-    propagate, logger.propagate = logger.propagate, False
+    # A logger-level filter stops the record before any handler, on this logger or above,
+    # sees it; toggling ``propagate`` instead would race with other threads.
+    logger.addFilter(hold)
     try:
         yield messages
     finally:
-        logger.removeHandler(handler)
-        logger.propagate = propagate
+        logger.removeFilter(hold)
     for record in records:
         logger.handle(record)
 
