@@ -429,3 +429,47 @@ def test_inputs_are_not_modified():
     assert solve(**kwargs).converged
     for key, value in copies.items():
         np.testing.assert_array_equal(kwargs[key], value)
+
+
+# --------------------------------------------------------------------------- starting guess
+
+
+def test_initial_at_the_solution_needs_no_load_stepping():
+    nodes, elements, k, prescribed = diluted_annulus()
+    law = Bilinear(0.1)
+    ref = solve(nodes, elements, stiffness=k, law=law, prescribed=prescribed)
+    again = solve(nodes, elements, stiffness=k, law=law, prescribed=prescribed,
+                  initial=ref.u)
+    assert ref.converged and again.converged and again.info["initial"] == "used"
+    assert again.iterations <= 2 < ref.iterations
+    # Nodes held only by weak elements (k = 1e-6) are resolved to the force tolerance over
+    # their stiffness: 1e-8 × reaction / 1e-6 ~ 1e-7 (measured 1.2e-7).
+    np.testing.assert_allclose(again.u, ref.u, atol=1e-6)
+
+
+def test_inadmissible_initial_falls_back_to_the_solve_from_zero():
+    nodes, elements, k, prescribed = diluted_annulus()
+    law = Bilinear(0.1)
+    ref = solve(nodes, elements, stiffness=k, law=law, prescribed=prescribed)
+    # Every node to one point: all elements collapse, so Newton cannot start there.
+    collapse = nodes.mean(axis=0) - nodes
+    sol = solve(nodes, elements, stiffness=k, law=law, prescribed=prescribed,
+                initial=collapse)
+    assert sol.converged and sol.info["initial"] == "rejected"
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-6)
+
+
+def test_initial_of_the_wrong_shape_is_input_error():
+    with pytest.raises(InputError, match="initial must be a finite array of shape"):
+        solve(**_good(), initial=np.zeros((2, 2)))
+    with pytest.raises(InputError, match="initial"):
+        solve(**_good(), initial=np.full((3, 2), np.nan))
+
+
+def test_auto_solver_prefers_the_large_system_order_in_3d(monkeypatch):
+    from dvcpipe.network import linalg
+
+    monkeypatch.setattr(linalg, "_installed", lambda name: True)
+    assert linalg.resolve_solver("auto", 1000, dim=2) == "cholmod"
+    assert linalg.resolve_solver("auto", 1000, dim=3) == "pardiso"
+    assert linalg.resolve_solver("auto", 10**6, dim=2) == "pardiso"

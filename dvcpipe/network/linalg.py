@@ -25,7 +25,9 @@ SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — t
 which ``benchmarks/network_solver.py`` ranks them on the 2D circle from about 60 000 unknowns
 up (PARDISO 2-3x faster per solve than CHOLMOD at 250 000) — and for systems under 30 000
 unknowns, where PARDISO's setup dominates (about 2x slower than CHOLMOD or SuperLU there),
-the order cholmod, superlu, pardiso.
+the order cholmod, superlu, pardiso. Three-dimensional networks fill in far more: there
+PARDISO comes first at every size (7x faster than SuperLU over a whole solve of the 25³
+quarter sphere, 11 838 unknowns).
 
 Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSolver`,
 `LinearSolverError`, `NotPositiveDefiniteError`.
@@ -105,7 +107,7 @@ def available_solvers() -> tuple[str, ...]:
     return tuple(name for name in _ALL if _installed(name))
 
 
-def resolve_solver(name: str, size: int | None = None) -> str:
+def resolve_solver(name: str, size: int | None = None, dim: int = 2) -> str:
     """Map ``"auto"`` to the best installed backend and check an explicit name.
 
     Parameters
@@ -114,6 +116,9 @@ def resolve_solver(name: str, size: int | None = None) -> str:
         ``"auto"`` or a backend name.
     size : int, optional
         Number of unknowns, for ``"auto"`` (None: large).
+    dim : int, optional
+        Spatial dimension of the network, for ``"auto"`` (3: the large-system order at
+        every size).
 
     Raises
     ------
@@ -121,7 +126,8 @@ def resolve_solver(name: str, size: int | None = None) -> str:
         If the name is unknown or the backend's package is not installed.
     """
     if name == "auto":
-        order = _AUTO_ORDER_SMALL if size is not None and size < _SMALL else _AUTO_ORDER
+        small = size is not None and size < _SMALL and dim < 3
+        order = _AUTO_ORDER_SMALL if small else _AUTO_ORDER
         return next(n for n in order if _installed(n))
     if name not in _ALL:
         raise InputError(f"linear_solver must be 'auto' or one of {_ALL}, got {name!r}")
@@ -298,7 +304,7 @@ class _AMG:
         return x
 
 
-def make_solver(name: str, size: int | None = None) -> SparseSolver:
+def make_solver(name: str, size: int | None = None, dim: int = 2) -> SparseSolver:
     """A fresh backend instance (it caches the symbolic analysis of the first matrix's pattern).
 
     Parameters
@@ -307,6 +313,8 @@ def make_solver(name: str, size: int | None = None) -> SparseSolver:
         ``"auto"`` or a backend name (see module docstring).
     size : int, optional
         Number of unknowns, used by ``"auto"``.
+    dim : int, optional
+        Spatial dimension, used by ``"auto"``.
 
     Returns
     -------
@@ -314,7 +322,7 @@ def make_solver(name: str, size: int | None = None) -> SparseSolver:
         Object with ``name``, ``requires_spd`` and ``solve(K, b)``; use one instance per
         sparsity pattern.
     """
-    resolved = resolve_solver(name, size)
+    resolved = resolve_solver(name, size, dim)
     if resolved == "pardiso":
         return _Pardiso()
     if resolved == "cholmod":

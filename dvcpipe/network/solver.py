@@ -57,7 +57,9 @@ does not converge is returned with ``converged=False`` and a `RuntimeWarning`, o
 Cost: a rigid network (the C = 8 lattice) converges in about 6 tangent solves. Floppy
 networks (C below rigidity percolation, 4 in 2D), whose mechanisms are held only by weak
 elements, need tens to about a hundred: a straight Newton step stretches rotating strong
-elements to second order, so mechanism motions converge only as the steps shrink.
+elements to second order, so mechanism motions converge only as the steps shrink. Started
+(``initial``) from the equilibrium of the same network with stiffer weak elements, they
+need a few; the scenes use that continuation (`dvcpipe.network.scenes`).
 """
 
 from __future__ import annotations
@@ -738,6 +740,7 @@ def solve(
     max_step_cuts: int = 8,
     geometric: bool = True,
     linear_solver: str = "auto",
+    initial: ArrayLike | None = None,
     strict: bool = False,
 ) -> NetworkSolution:
     """Equilibrium of a truss network under prescribed nodal displacements.
@@ -773,6 +776,11 @@ def solve(
     linear_solver : str, optional
         ``"auto"``, ``"pardiso"``, ``"cholmod"``, ``"superlu"`` or ``"amg"``
         (see `dvcpipe.network.linalg`).
+    initial : array_like, shape (N, d), optional
+        Starting displacements, e.g. the solution of a nearby problem (a continuation in a
+        parameter). Its prescribed components are replaced by the prescribed values and
+        Newton starts at the full load; if that fails, the solve starts again from zero with
+        load stepping (``info["initial"]`` says which happened).
     strict : bool, optional
         Raise `RuntimeError` instead of warning when the solve does not converge.
 
@@ -819,8 +827,14 @@ def solve(
         raise InputError("max_iterations and load_steps must be >= 1, max_step_cuts >= 0")
     fixed = ~np.isnan(P)
     _check_supported(E, fixed, X.shape[0])
+    U0 = None
+    if initial is not None:
+        U0 = np.asarray(initial, dtype=np.float64)
+        if U0.shape != X.shape or not np.all(np.isfinite(U0)):
+            raise InputError(f"initial must be a finite array of shape {X.shape}, "
+                             f"got shape {U0.shape}")
     truss = _Truss(X, E, k, law, ~fixed, bool(geometric))
-    solver = make_solver(linear_solver, truss.n_free)
+    solver = make_solver(linear_solver, truss.n_free, truss.d)
 
     ubar = np.where(fixed, P, 0.0).reshape(-1)
     if atol is None:
@@ -845,6 +859,17 @@ def solve(
         if st is None:
             raise InputError("the prescribed displacements collapse or overstretch an element")
         f = truss.internal_force(st)
+    initial_used = "none"
+    if U0 is not None and not converged:
+        u0 = np.where(fixed, P, U0).reshape(-1)
+        initial_used = "rejected"
+        if truss.state(u0) is not None:
+            u_new, st_new, f_new, ok = newton.step(u0, np.zeros_like(u0))
+            if ok:
+                u, st, f, lam, converged = u_new, st_new, f_new, 1.0, True
+                accepted, initial_used = 1, "used"
+            else:
+                newton.failure, newton.fatal = "", False
     while not converged:
         target = min(1.0, lam + dlam)
         before = newton.count.iterations
@@ -886,6 +911,7 @@ def solve(
         "load_factor": lam,
         "linear_solver": solver.name,
         "fallbacks": newton.count.fallbacks,
+        "initial": initial_used,
         "residual_abs": res,
         "reference_force": ref,
         "atol": float(atol),

@@ -61,7 +61,6 @@ jagged discrete outline dominates. Element strains are summarised over the stron
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
@@ -85,6 +84,7 @@ from dvcpipe.network.lattice import (
     square_lattice_2d,
 )
 from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes._common import check_continuation, solve_scene
 
 __all__ = ["NAME", "CircleModel", "Params", "build", "fit_profile", "lame_annulus", "make_law",
            "simulate"]
@@ -139,6 +139,10 @@ class Params:
         Frame of the ring-averaged |u|: "far-field" (default) subtracts the rigid rotation of
         the outer half of the disc, as an experiment whose gel is held far away sees it;
         "cell" keeps the solved displacement, relative to the non-rotating cell.
+    continuation : float
+        Weak-element rigidity a continuation starts from, going down by decades to
+        ``weak`` (see `solve_scene` in the scenes' shared module); 0 solves the problem
+        directly. Default 1e-4.
     store_fields : bool
         Also store nodes, elements, u and element strains with the result (large).
     """
@@ -160,6 +164,7 @@ class Params:
     max_iterations: int | None = None
     load_steps: int | None = None
     linear_solver: str = "auto"
+    continuation: float = 1e-4
     frame: Literal["far-field", "cell"] = "far-field"
     store_fields: bool = False
 
@@ -184,6 +189,7 @@ class Params:
             raise InputError(f"weak must be in (0, 1), got {self.weak}")
         if not self.tol > 0:
             raise InputError(f"tol must be > 0, got {self.tol}")
+        check_continuation(self.continuation, self.weak)
         if self.frame not in ("far-field", "cell"):
             raise InputError(f"frame must be 'far-field' or 'cell', got {self.frame!r}")
         for name in ("fit_range", "finite_fit_range"):
@@ -281,21 +287,9 @@ def simulate(params: Params) -> SceneResult:
         ``store_fields`` also ``nodes``, ``elements``, ``strong``, ``displacement`` (as
         solved, cell frame), ``strain``. ``network`` and ``solution`` are attached in memory.
     """
-    from dvcpipe.network.solver import solve
-
     model = build(params)
     net = model.network
-    law = make_law(params.law, params.rho, params.law_options)
-    options = {"tol": params.tol, "geometric": params.geometric,
-               "linear_solver": params.linear_solver}
-    if params.max_iterations is not None:
-        options["max_iterations"] = params.max_iterations
-    if params.load_steps is not None:
-        options["load_steps"] = params.load_steps
-    t0 = time.perf_counter()
-    sol = solve(net.nodes, net.elements, stiffness=net.stiffness, law=law,
-                prescribed=model.prescribed, **options)
-    solve_s = time.perf_counter() - t0
+    sol, solve_s = solve_scene(net, model.prescribed, params)
 
     # The free matrix may turn rigidly relative to the cell (see the module docstring).
     omega = rigid_rotation(net.nodes, sol.u, centre=(0.0, 0.0), r_min=model.b / 2,
