@@ -6,6 +6,11 @@ a quarter of the cube by default (mirror planes x = 0 and y = 0, see
 `dvcpipe.network.scenes.sphere`); the full cube is the named baseline, and the table gives
 the ratio quarter / full of solve time and peak memory at each size where both ran.
 
+Networks below rigidity percolation (C < 14 here: with weak elements) are solved with the
+scenes' continuation in the weak elements' rigidity (`Params.continuation`, from 1e-4 down to
+1e-6); the direct solve from zero (``continuation = 0``), the named baseline for it, runs at
+``--direct-sizes`` and the table gives the ratio continued / direct there.
+
 Each case runs in its own Python process, so its peak resident memory (``ru_maxrss`` of the
 child, which includes the sparse factorisation's native memory) and its tracemalloc peak
 (numpy and Python allocations only) belong to that case alone. A case that passes
@@ -14,7 +19,8 @@ child, which includes the sparse factorisation's native memory) and its tracemal
 Usage::
 
     python benchmarks/network_sphere.py [--out DIR] [--sizes 17 25 33 41 49]
-        [--full-sizes 17 25 33] [--connectivity 14 3.5] [--rho 0.1] [--timeout 900]
+        [--full-sizes 17 25 33] [--direct-sizes 25 33] [--connectivity 14 3.5] [--rho 0.1]
+        [--timeout 900]
 
 Writes ``results.csv`` and ``time_memory.png`` to ``--out`` (default
 ``benchmarks/results/network_sphere/``) and prints the table.
@@ -40,7 +46,8 @@ def one(case: dict) -> dict:
     tracemalloc.start()
     t0 = time.perf_counter()
     params = sphere.Params(nodes=case["nodes"], symmetry=case["symmetry"],
-                           connectivity=case["connectivity"], rho=case["rho"], seed=0)
+                           connectivity=case["connectivity"], rho=case["rho"], seed=0,
+                           continuation=case["continuation"])
     res = sphere.simulate(params)
     wall = time.perf_counter() - t0
     _, peak = tracemalloc.get_traced_memory()
@@ -62,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/network_sphere"))
     ap.add_argument("--sizes", type=int, nargs="+", default=[17, 25, 33, 41, 49])
     ap.add_argument("--full-sizes", type=int, nargs="*", default=[17, 25, 33])
+    ap.add_argument("--direct-sizes", type=int, nargs="*", default=[25, 33])
     ap.add_argument("--connectivity", type=float, nargs="+", default=[14.0, 3.5])
     ap.add_argument("--rho", type=float, nargs="+", default=[0.1])
     ap.add_argument("--timeout", type=float, default=900.0)
@@ -73,10 +81,14 @@ def main(argv: list[str] | None = None) -> int:
 
     import pandas as pd
 
-    cases = [{"nodes": n, "symmetry": sym, "connectivity": c, "rho": rho}
+    cases = [{"nodes": n, "symmetry": sym, "connectivity": c, "rho": rho, "continuation": 1e-4}
              for c in args.connectivity for rho in args.rho
              for sym, sizes in (("quarter", args.sizes), ("full", args.full_sizes))
              for n in sizes]
+    cases += [{"nodes": n, "symmetry": "quarter", "connectivity": c, "rho": rho,
+               "continuation": 0.0}
+              for c in args.connectivity if c < 14.0 for rho in args.rho
+              for n in args.direct_sizes]
     rows = []
     args.out.mkdir(parents=True, exist_ok=True)
     for case in cases:
@@ -99,23 +111,38 @@ def main(argv: list[str] | None = None) -> int:
         # Kept as it grows, so an interrupted scan keeps its finished cases.
         pd.DataFrame(rows).to_csv(args.out / "results.csv", index=False)
     table = pd.DataFrame(rows)
-    full = table[table["symmetry"] == "full"].set_index(["nodes", "connectivity", "rho"])
+    key = ["nodes", "connectivity", "rho"]
+    ok = table["status"] == "ok"
+    continued = table["continuation"] > 0
+    full = table[ok & (table["symmetry"] == "full")].set_index(key)
+    direct = table[ok & ~continued].set_index(key)
     for col in ("solve_s", "maxrss_gib"):
         if col in table:
-            table[f"{col}_vs_full"] = [
-                r[col] / full.loc[key, col] if key in full.index and "ok" == full.loc[
-                    key, "status"] and r["symmetry"] == "quarter" else float("nan")
-                for key, r in ((tuple(r[["nodes", "connectivity", "rho"]]), r)
-                               for _, r in table.iterrows())]
+            table[f"{col}_vs_full"] = _ratio(table, full, col,
+                                             (table["symmetry"] == "quarter") & continued)
+    if "solve_s" in table:
+        table["solve_s_vs_direct"] = _ratio(table, direct, "solve_s",
+                                            (table["symmetry"] == "quarter") & continued)
     table.to_csv(args.out / "results.csv", index=False)
     cols = [c for c in ("symmetry", "nodes", "connectivity", "rho", "dof", "converged",
                         "iterations", "solve_s", "maxrss_gib", "tracemalloc_peak_gib",
-                        "solve_s_vs_full", "maxrss_gib_vs_full", "n_power", "status")
+                        "continuation", "solve_s_vs_full", "maxrss_gib_vs_full",
+                        "solve_s_vs_direct", "n_power", "status")
             if c in table]
     with pd.option_context("display.width", 200, "display.max_columns", 30):
         print(table[cols].to_string(index=False, float_format=lambda v: f"{v:.3g}"))
     _figure(table, args.out / "time_memory.png")
     return 0
+
+
+def _ratio(table, baseline, col: str, rows):
+    """table[col] / baseline[col] on the same (nodes, connectivity, rho), where ``rows``."""
+    out = []
+    for (_, r), use in zip(table.iterrows(), rows, strict=True):
+        k = (r["nodes"], r["connectivity"], r["rho"])
+        out.append(r[col] / baseline.loc[k, col]
+                   if use and r["status"] == "ok" and k in baseline.index else float("nan"))
+    return out
 
 
 def _figure(table, path: Path) -> None:
@@ -124,8 +151,9 @@ def _figure(table, path: Path) -> None:
     fig = Figure(figsize=(8, 3.5), layout="constrained")
     ax_t, ax_m = fig.subplots(1, 2)
     ok = table[table["status"] == "ok"]
-    for (sym, c, rho), sub in ok.groupby(["symmetry", "connectivity", "rho"]):
-        label = f"{sym}, C = {c:g}, ρ = {rho:g}"
+    for (sym, c, rho, cont), sub in ok.groupby(["symmetry", "connectivity", "rho",
+                                                "continuation"]):
+        label = f"{sym}, C = {c:g}, ρ = {rho:g}" + ("" if cont or c >= 14 else ", direct")
         ax_t.loglog(sub["dof"], sub["solve_s"], "o-", label=label)
         ax_m.loglog(sub["dof"], sub["maxrss_gib"], "o-", label=label)
     ax_t.axhline(120, color="0.5", ls=":", lw=0.8)
