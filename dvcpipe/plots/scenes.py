@@ -95,7 +95,7 @@ def plot_profiles(results: dict) -> Figure:
     """Ring (or axis) profiles u(r) of decay scenes, seed-averaged per group, log–log."""
     fig = Figure(figsize=(5.0, 3.8), layout="constrained")
     ax = fig.subplots()
-    r_max = 2.0
+    r_max = 2.5  # at least a short segment when every profile ends near 2a
     for i, (group, runs) in enumerate(_groups(results).items()):
         r = np.asarray(runs[0].arrays["r"])
         r_max = max(r_max, float(np.max(r)))
@@ -104,7 +104,7 @@ def plot_profiles(results: dict) -> Figure:
         ax.loglog(r, np.exp(np.mean(logs, axis=0)), color=_colour(i), lw=1.0,
                   label=_label(group))
     # Span the data only: the 2D scenes reach 40-50a, the sphere 10a.
-    rr = np.array([2.0, max(r_max, 2.5)])
+    rr = np.array([2.0, r_max])
     for p, ls in ((1, ":"), (2, "--")):
         ax.loglog(rr, 0.05 * (rr / 2.0) ** -p, color="0.5", lw=0.8, ls=ls,
                   label=f"r$^{{-{p}}}$")
