@@ -6,15 +6,21 @@ A reader never sees a half-written result, and a failure leaves any earlier file
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import json
+import math
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["atomic_path", "atomic_dir", "check_outputs_free"]
+__all__ = ["atomic_dir", "atomic_path", "check_outputs_free", "json_safe", "write_json"]
 
 
 @contextlib.contextmanager
@@ -92,3 +98,43 @@ def check_outputs_free(paths: list[Path], overwrite: bool) -> None:
         raise InputError(
             f"output exists: {', '.join(taken)} (pass --overwrite to replace it)"
         )
+
+
+def json_safe(obj: Any) -> Any:
+    """A JSON-serialisable copy of `obj`.
+
+    numpy values become Python numbers and lists, tuples and sets lists, dataclasses dicts,
+    paths strings, non-finite floats None (JSON ``null``, never the string ``"nan"``), and
+    any other object its ``repr``.
+    """
+    if isinstance(obj, Mapping):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, list | tuple | set | frozenset):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, np.generic):
+        return json_safe(obj.item())
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, bool | int | str):
+        return obj
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return repr(obj)
+
+
+def write_json(path: str | os.PathLike, data: Any, *, indent: int = 2) -> Path:
+    """Write `data` as JSON to `path` atomically (`json_safe` first: NaN becomes null).
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(json_safe(data), indent=indent) + "\n")
+    return path

@@ -35,9 +35,7 @@ the new run's is never extended (InputError unless ``overwrite``).
 
 from __future__ import annotations
 
-import dataclasses
 import json
-import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -47,7 +45,7 @@ import numpy as np
 
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
+from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free, json_safe
 
 __all__ = [
     "DisplacementStore",
@@ -61,32 +59,9 @@ _RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iteratio
 _GRID = ("grid_z", "grid_y", "grid_x")
 
 
-def _json_safe(obj: Any) -> Any:
-    """A JSON-serialisable copy of `obj`: numpy values to Python, tuples to lists,
-    dataclasses to dicts, paths to strings, non-finite floats to None, other objects to repr.
-    """
-    if isinstance(obj, Mapping):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _json_safe(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _json_safe(obj.tolist())
-    if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if obj is None or isinstance(obj, (bool, int, str)):
-        return obj
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    return repr(obj)
-
-
 def _normalise(attrs: Mapping[str, Any]) -> dict[str, Any]:
     # The JSON round trip makes a fresh run's attributes compare equal to stored ones.
-    return json.loads(json.dumps(_json_safe(attrs)))
+    return json.loads(json.dumps(json_safe(attrs)))
 
 
 def _differing_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
@@ -342,7 +317,7 @@ def _new_meta(attrs: dict[str, Any], n_times: int) -> dict[str, Any]:
 
 
 def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[str, Any]:
-    info = _json_safe(field.info)
+    info = json_safe(field.info)
     iterations = info.get("iterations")
     meta = json.loads(json.dumps(meta))
     meta["done"] = sorted(set(meta["done"]) | {k})
