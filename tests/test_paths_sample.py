@@ -8,15 +8,15 @@ from dvcpipe.errors import InputError
 from dvcpipe.paths import (
     CellBody,
     choose_directions,
-    estimate_noise,
     fibonacci_directions,
     interpolate_field,
     interpolate_field_reference,
     make_paths,
-    profile_noise,
     radial_profile,
     sample_paths,
 )
+from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
+from dvcpipe.paths.spec import PathSpec
 
 H = 4.0                      # grid spacing, µm
 SHAPE = (41, 51, 51)
@@ -105,7 +105,7 @@ def test_outside_grid_is_nan():
 
 def test_profile_recovers_analytic_field():
     f = contracting_field()
-    prof = radial_profile(f, CENTRE, length_um=70.0)
+    prof = radial_profile(f, CENTRE, PathSpec(n_paths=3, length_um=70.0))
     t = prof.table
     assert list(t.columns) == ["cell", "r_um", "u_um", "u_sd", "n_samples"]
     assert len(prof.paths.directions) == 3
@@ -124,19 +124,19 @@ def test_profile_recovers_analytic_field():
 
 def test_step_and_radii():
     f = contracting_field()
-    paths = make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=60, step_um=2.5,
-                       r_min_um=10)
+    paths = make_paths(f, CENTRE, PathSpec(directions=[[1, 0, 0]], length_um=60, step_um=2.5,
+                                           start_um=10))
     np.testing.assert_allclose(paths.r_um, 10 + 2.5 * np.arange(21))
     # Default step: the grid spacing; default start: one step, or the body's radius.
-    assert make_paths(f, CENTRE, directions=[[0, 1, 0]], length_um=40).r_um[0] == H
+    assert make_paths(f, CENTRE, PathSpec(directions=[[0, 1, 0]], length_um=40)).r_um[0] == H
     body = CellBody(centre_um=CENTRE, radius_um=12.0, mask=None, method="mask")
-    assert make_paths(f, body, directions=[[0, 1, 0]], length_um=40).r_um[0] == 12.0
+    assert make_paths(f, body, PathSpec(directions=[[0, 1, 0]], length_um=40)).r_um[0] == 12.0
 
 
 def test_averaging_lowers_scatter():
     sd = 0.03
     fields = [contracting_field(noise=sd, seed=s) for s in range(4)]
-    prof = radial_profile(fields, CENTRE, n_paths=3, length_um=70.0, r_min_um=20.0)
+    prof = radial_profile(fields, CENTRE, PathSpec(n_paths=3, length_um=70.0, start_um=20.0))
     true = truth(prof.paths.r_um)
     single = prof.samples[0, 0] - true
     averaged = prof.table.u_um.to_numpy() - true
@@ -154,26 +154,26 @@ def test_averaging_lowers_scatter():
 
 def test_times_select_and_validate():
     fields = [contracting_field(u0=k) for k in (1.0, 2.0, 3.0)]
-    prof = radial_profile(fields, CENTRE, directions=[[0, 0, 1]], length_um=60,
-                          times=[2], r_min_um=40)
+    prof = radial_profile(fields, CENTRE, PathSpec(directions=[[0, 0, 1]], length_um=60,
+                                                   times=[3], start_um=40))
     np.testing.assert_allclose(prof.table.u_um, truth(prof.table.r_um, u0=3.0), rtol=2e-3)
-    both = radial_profile(fields, CENTRE, directions=[[0, 0, 1]], length_um=60,
-                          times=[0, 2], r_min_um=40)
+    both = radial_profile(fields, CENTRE, PathSpec(directions=[[0, 0, 1]], length_um=60,
+                                                   times=[1, 3], start_um=40))
     np.testing.assert_allclose(both.table.u_um, truth(both.table.r_um, u0=2.0), rtol=2e-3)
     with pytest.raises(InputError, match="out of range"):
-        radial_profile(fields, CENTRE, times=[3])
-    with pytest.raises(InputError, match="out of range"):
-        radial_profile(fields, CENTRE, times=[-1])
+        radial_profile(fields, CENTRE, PathSpec(times=[4]))
+    with pytest.raises(InputError, match="0 is the reference"):
+        PathSpec(times=[0])
     with pytest.raises(InputError, match="repeat"):
-        radial_profile(fields, CENTRE, times=[1, 1])
+        PathSpec(times=[1, 1])
 
 
 def test_paths_leaving_grid_error_or_truncate():
     f = contracting_field()  # x spans 0..200 µm, centre at x = 100
     with pytest.raises(InputError, match=r"leaves the displacement grid at r = 100\.0"):
-        make_paths(f, CENTRE, directions=[[0, 0, 1]], length_um=120)
-    p = make_paths(f, CENTRE, directions=[[0, 0, 1], [0, 1, 0]], length_um=120,
-                   truncate=True)
+        make_paths(f, CENTRE, PathSpec(directions=[[0, 0, 1]], length_um=120))
+    p = make_paths(f, CENTRE, PathSpec(directions=[[0, 0, 1], [0, 1, 0]], length_um=120,
+                                       truncate=True))
     np.testing.assert_allclose(p.lengths_um, [100.0, 100.0])
     prof = radial_profile(f, CENTRE, paths=p)
     assert prof.table.r_um.max() == pytest.approx(100.0)
@@ -183,19 +183,18 @@ def test_paths_leaving_grid_error_or_truncate():
 def test_centre_outside_grid():
     f = contracting_field()
     with pytest.raises(InputError, match="outside the displacement grid"):
-        make_paths(f, (80.0, 100.0, 201.0), directions=[[1, 0, 0]], length_um=10)
+        make_paths(f, (80.0, 100.0, 201.0), PathSpec(directions=[[1, 0, 0]], length_um=10))
 
 
 def test_bad_directions_and_lengths():
-    f = contracting_field()
     with pytest.raises(InputError, match="zero vector"):
-        make_paths(f, CENTRE, directions=[[0, 0, 0]])
+        PathSpec(directions=[[0, 0, 0]])
     with pytest.raises(InputError, match="triples"):
-        make_paths(f, CENTRE, directions=[[1, 0]])
+        PathSpec(directions=[[1, 0]])
     with pytest.raises(InputError, match="length"):
-        make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=-5)
+        PathSpec(directions=[[1, 0, 0]], length_um=-5)
     with pytest.raises(InputError, match="step"):
-        make_paths(f, CENTRE, directions=[[1, 0, 0]], length_um=20, step_um=0)
+        PathSpec(directions=[[1, 0, 0]], length_um=20, step_um=0)
 
 
 def test_auto_directions_avoid_bad_matrix():
@@ -204,7 +203,7 @@ def test_auto_directions_avoid_bad_matrix():
     z, y, _ = np.meshgrid(*f.grid, indexing="ij")
     f.valid &= y < CENTRE[1]
     f.quality = np.where(z > CENTRE[0], 0.3, 0.95).astype(np.float32)
-    d = choose_directions(f, CENTRE, n_paths=3, length_um=60)
+    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60))
     assert np.all(d[:, 1] < -0.2), d      # all point into the valid half
     assert np.all(d[:, 0] < 0.2), d       # and away from the poor-quality half
     cos = d @ d.T
@@ -218,14 +217,15 @@ def test_auto_directions_avoid_cell_mask():
     # A long protrusion of the cell along +x: paths through it would sample the cell.
     mask[70:91, 90:111, 100:180] = True
     body = CellBody(centre_um=CENTRE, radius_um=A, mask=mask, method="mask")
-    d = choose_directions(f, CENTRE, n_paths=3, length_um=60, body=body, voxel_size=vs)
+    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60), body=body,
+                          voxel_size=vs)
     assert np.all(d[:, 2] < 0.9), d
 
 
 def test_auto_directions_need_room():
     f = contracting_field()
     with pytest.raises(InputError, match="fit a 170 µm path"):
-        choose_directions(f, CENTRE, length_um=170)
+        choose_directions(f, CENTRE, PathSpec(length_um=170))
 
 
 def test_fibonacci_directions_cover_sphere():
@@ -238,7 +238,7 @@ def test_fibonacci_directions_cover_sphere():
 
 def test_sample_paths_uses_vector_magnitude():
     f = contracting_field()
-    p = make_paths(f, CENTRE, directions=[[0, 0.6, 0.8]], length_um=40, r_min_um=40)
+    p = make_paths(f, CENTRE, PathSpec(directions=[[0, 0.6, 0.8]], length_um=41, start_um=40))
     # At r = 40 along (0, 0.6, 0.8) the point (80, 124, 132) is a grid point: exact value.
     assert sample_paths(f, p)[0, 0] == pytest.approx(truth(40.0), rel=1e-6)
 
@@ -250,7 +250,7 @@ def test_noise_estimates():
     near = (z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 < 30.0 ** 2
     # White noise on a smooth field: the second differences see sd; ~1e5 values give a MAD
     # estimate good to ~1%, the field's curvature adds a little on top of it far out.
-    est = estimate_noise(noisy, exclude=near)
+    est = field_noise(noisy, exclude=near)
     assert est == pytest.approx(sd, rel=0.05)
     # A repeat scan: pure noise about a rigid drift.
     rng = np.random.default_rng(9)
@@ -258,13 +258,13 @@ def test_noise_estimates():
     u = rng.normal(0.0, sd, (3, 10, 12, 12)) + np.array([0.5, -0.2, 0.1])[:, None, None, None]
     rep = DisplacementField(grid=g, u=u, quality=np.ones((10, 12, 12)),
                             valid=np.ones((10, 12, 12), bool))
-    assert estimate_noise(rep, method="repeat") == pytest.approx(sd, rel=0.05)
+    assert field_noise(rep, method="repeat") == pytest.approx(sd, rel=0.05)
     with pytest.raises(InputError, match="method"):
-        estimate_noise(rep, method="guess")
+        field_noise(rep, method="guess")
 
 
 def test_profile_noise():
-    prof = radial_profile([contracting_field()] * 4, CENTRE, length_um=40)
+    prof = radial_profile([contracting_field()] * 4, CENTRE, PathSpec(n_paths=3, length_um=40))
     assert profile_noise(0.06, prof.table) == pytest.approx(0.06 / np.sqrt(12))
 
 
@@ -273,7 +273,79 @@ def test_auto_directions_prefer_fine_axes():
     # Uniform matrix: only the voxel anisotropy (z 3x coarser) distinguishes directions.
     # The weight min(vs)/|vs * d| is 1 in the x-y plane and 1/3 along z, so the three
     # picks must lie close to the plane: |d_z| below 0.3 costs at most 20% of the weight.
-    d = choose_directions(f, CENTRE, n_paths=3, length_um=60, voxel_size=(3.0, 1.0, 1.0))
+    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60),
+                          voxel_size=(3.0, 1.0, 1.0))
     assert np.all(np.abs(d[:, 0]) < 0.3), d
-    d_iso = choose_directions(f, CENTRE, n_paths=3, length_um=60, voxel_size=(1, 1, 1))
+    d_iso = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60),
+                              voxel_size=(1, 1, 1))
     assert np.abs(d_iso[:, 0]).max() > 0.3  # without anisotropy z is not avoided
+
+
+def _with_window(field, window_vox, vs=(1.0, 1.0, 1.0)):
+    field.info["settings"] = {"window": list(window_vox), "voxel_size": list(vs)}
+    return field
+
+
+def test_default_start_clears_the_cell_by_half_a_window():
+    # Window 16 µm, grid 4 µm: a sample's value depends on the image within 8 + 4 = 12 µm
+    # per axis. Along +x from a sphere of radius 10 µm the box clears it from r = 22 µm.
+    f = _with_window(contracting_field(), (16, 16, 16))
+    body = CellBody(centre_um=CENTRE, radius_um=A, mask=None, method="mask")
+    p = make_paths(f, body, PathSpec(directions=[[0, 0, 1]], length_um=60, step_um=1.0))
+    assert p.r_um[0] == pytest.approx(22.0, abs=0.25 + 1e-9)
+    assert p.clear.all()
+    # Along a diagonal in the x-y plane the box's corner leads: |p - c| per axis is r/sqrt2,
+    # the gap sqrt(2) (r/sqrt2 - 12) reaches 10 at r = 12 sqrt2 + 10 = 26.97 µm.
+    p = make_paths(f, body, PathSpec(directions=[[0, 1, 1]], length_um=60, step_um=1.0))
+    assert p.r_um[0] == pytest.approx(26.97, abs=0.26)
+    # A start given inside that region is kept, and the table says where it is not valid.
+    prof = radial_profile(f, body, PathSpec(directions=[[0, 0, 1]], length_um=60,
+                                            start_um=12.0, step_um=2.0))
+    t = prof.table
+    assert list(t.model_valid) == list(t.r_um >= 22.0 - 1e-9)
+
+
+def test_default_start_from_a_mask():
+    f = _with_window(contracting_field(), (8, 8, 8))
+    mask = np.zeros((161, 201, 201), bool)
+    zz, yy, xx = np.ogrid[:161, :201, :201]
+    mask[(zz - 80) ** 2 + (yy - 100) ** 2 + (xx - 100) ** 2 <= A ** 2] = True
+    body = CellBody(centre_um=CENTRE, radius_um=A, mask=mask, method="mask")
+    # Box half-edge 4 + 4 = 8 µm; the mask's last voxel along +x is at 110 µm.
+    p = make_paths(f, body, PathSpec(directions=[[0, 0, 1]], length_um=60, step_um=1.0),
+                   voxel_size=(1.0, 1.0, 1.0))
+    assert p.r_um[0] == pytest.approx(19.0, abs=0.26)
+
+
+def test_default_length_runs_to_the_grid_edge():
+    f = contracting_field()  # x spans 0..200 µm, y 0..200, centre at 100
+    p = make_paths(f, CENTRE, PathSpec(directions=[[0, 0, 1], [0, 1, 0]], start_um=10.0))
+    np.testing.assert_allclose(p.lengths_um, [100.0, 100.0])
+    assert p.r_um[-1] == pytest.approx(98.0)    # 10 + 4 k, the last within 100 µm
+
+
+def test_units_are_time_averaged_paths():
+    fields = [contracting_field(u0=k) for k in (1.0, 3.0)]
+    prof = radial_profile(fields, CENTRE, PathSpec(directions=[[0, 0, 1], [0, 1, 0]],
+                                                   length_um=60, start_um=20))
+    units = prof.units()
+    assert sorted(units.unit.unique()) == [0, 1]
+    one = units[units.unit == 0]
+    np.testing.assert_allclose(one.u_um, truth(one.r_um, u0=2.0), rtol=2e-3)
+    # The table is the mean over units wherever every path has a sample.
+    mean = units.groupby("r_um").u_um.mean().to_numpy()
+    np.testing.assert_allclose(mean, prof.table.u_um, rtol=1e-12)
+
+
+def test_roughness_noise_leaves_out_the_cell():
+    sd = 0.02
+    fields = [contracting_field(noise=sd, seed=s) for s in (1, 2, 3)]
+    assert roughness_noise(fields, [CENTRE], [30.0]) == pytest.approx(sd, rel=0.05)
+
+
+def test_signal_reach():
+    import pandas as pd
+
+    t = pd.DataFrame({"r_um": [10.0, 20.0, 30.0, 40.0], "u_um": [1.0, 0.5, 0.09, 0.2]})
+    assert signal_reach(t, 0.02, snr=5.0) == 20.0      # 0.09 < 0.1 ends the profile
+    assert signal_reach(t, 0.001) == float("inf")

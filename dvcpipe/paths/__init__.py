@@ -1,15 +1,22 @@
-"""Cell centres and radial sampling of displacement fields.
+"""Cell centres, radial paths, sampling of displacement fields, and their noise.
 
 Public surface
 --------------
-CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask, read_mask
-    Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask.
+CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask
+    Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask
+    array (files are read by `dvcpipe.io`; `dvcpipe.workflow.locate_cell` does both).
+PathSpec
+    How paths are placed (number or directions, start, length, step, time points): the one
+    validated specification shared by the API, the CLI and pipeline files.
 RadialPaths, RadialProfile, make_paths, choose_directions, fibonacci_directions,
 sample_paths, radial_profile
     Straight paths from the centre, |u| along them, averaged into a u(r) table with columns
-    ``cell, r_um, u_um, u_sd, n_samples``.
-estimate_noise, profile_noise
-    The noise floor of a field and of an averaged table.
+    ``cell, r_um, u_um, u_sd, n_samples[, model_valid]``.
+window_extent_um, clearance_box_um, clear_of_cell
+    Where a sample's correlation windows miss the cell (its value is the local one).
+field_noise, roughness_noise, profile_noise, signal_reach
+    The noise of a field, of several away from the cells, of an averaged table; how far a
+    profile stays above it.
 interpolate_field, interpolate_field_reference
     Trilinear interpolation over valid grid points only (numba kernel and numpy twin).
 """
@@ -22,35 +29,44 @@ from dvcpipe.paths.centre import (
     centre_from_mask,
     read_mask,
 )
+from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
 from dvcpipe.paths.sample import (
     TABLE_COLUMNS,
     RadialPaths,
     RadialProfile,
     choose_directions,
-    estimate_noise,
+    clear_of_cell,
+    clearance_box_um,
     fibonacci_directions,
     make_paths,
-    profile_noise,
     radial_profile,
     sample_paths,
+    window_extent_um,
 )
+from dvcpipe.paths.spec import PathSpec
 
 __all__ = [
     "TABLE_COLUMNS",
     "CellBody",
+    "PathSpec",
     "RadialPaths",
     "RadialProfile",
     "centre_from_channel",
     "centre_from_coordinates",
     "centre_from_mask",
     "choose_directions",
-    "estimate_noise",
+    "clear_of_cell",
+    "clearance_box_um",
     "fibonacci_directions",
+    "field_noise",
     "interpolate_field",
     "interpolate_field_reference",
     "make_paths",
     "profile_noise",
     "radial_profile",
     "read_mask",
+    "roughness_noise",
     "sample_paths",
+    "signal_reach",
+    "window_extent_um",
 ]

@@ -3,30 +3,37 @@
 Public surface
 --------------
 RadialPaths
-    Centre, unit directions, radii and per-path lengths; ``.points()`` gives positions.
+    Centre, unit directions, radii, per-path lengths and whether each sample is clear of
+    the cell; ``.points()`` gives positions.
 fibonacci_directions(n)
     Nearly uniform unit vectors on the sphere (the candidates of automatic choice).
-choose_directions(fields, centre_um, ...)
+choose_directions(fields, centre_um, spec, ...)
     Directions through well-correlated matrix, spread apart, avoiding the cell body.
-make_paths(fields, centre_um, ...)
-    Validated paths: given or automatic directions, length, step, start radius.
+make_paths(fields, centre, spec, ...)
+    Validated paths from a `PathSpec`: given or automatic directions, start, length, step.
 sample_paths(field, paths)
     |u| along each path, shape (n_paths, n_r).
-radial_profile(fields, centre, ...)
-    The averaged u(r) table (``cell, r_um, u_um, u_sd, n_samples``) of one cell.
-estimate_noise(field, ...), profile_noise(point_sd, table)
-    The measurement noise of one grid point, and of the averaged table.
+radial_profile(fields, centre, spec, ...)
+    The averaged u(r) table (``cell, r_um, u_um, u_sd, n_samples[, model_valid]``) of one
+    cell, with its per-path samples.
+window_extent_um(field), clearance_box_um(field), clear_of_cell(points, body, ...)
+    Where a sample's value is the local displacement: its correlation windows miss the cell.
 
 Conventions: positions and directions are (z, y, x), in µm, measured from the centre of voxel
-(0, 0, 0) like `DisplacementField.grid`. Paths that would leave the displacement grid are an
-error unless ``truncate=True``, which ends each such path at the grid's edge (its samples
-beyond are NaN and the table's ``n_samples`` drops there); an error is the default because a
-silently shortened path changes which radii the fit sees.
+(0, 0, 0) like `DisplacementField.grid`. A path given a length that would leave the
+displacement grid is an error unless ``truncate``, which ends it at the grid's edge (its
+samples beyond are NaN and the table's ``n_samples`` drops there); without a length every path
+runs to the grid's edge.
+
+Why the default start is where the windows clear the cell: a grid point's displacement is
+measured from a whole correlation window, so where the window overlaps the cell (which has no
+matrix texture, and is left out of the subsets) or the steep near field, the value is biased
+low. Beyond half a window and one grid spacing from the cell the iterated, warped correlation
+returns the local displacement (docs/experiment.md gives the measurement).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,17 +43,19 @@ from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.errors import InputError
 from dvcpipe.paths._interp import interpolate_field
 from dvcpipe.paths.centre import CellBody
+from dvcpipe.paths.spec import PathSpec
 
 __all__ = [
     "RadialPaths",
     "RadialProfile",
     "choose_directions",
-    "estimate_noise",
+    "clear_of_cell",
+    "clearance_box_um",
     "fibonacci_directions",
     "make_paths",
-    "profile_noise",
     "radial_profile",
     "sample_paths",
+    "window_extent_um",
 ]
 
 TABLE_COLUMNS = ("cell", "r_um", "u_um", "u_sd", "n_samples")
@@ -66,12 +75,16 @@ class RadialPaths:
         Sampled distances from the centre, µm, shared by all paths.
     lengths_um : ndarray, shape (n_paths,)
         Where each path ends (the requested length, or less where truncated at the grid).
+    clear : ndarray of bool, shape (n_paths, n_r), or None
+        Whether each sample's correlation windows miss the cell (`clear_of_cell`); None when
+        the fields record no window.
     """
 
     centre_um: np.ndarray
     directions: np.ndarray
     r_um: np.ndarray
     lengths_um: np.ndarray
+    clear: np.ndarray | None = None
 
     def points(self) -> np.ndarray:
         """Sample positions (z, y, x) µm, shape (n_paths, n_r, 3)."""
@@ -92,19 +105,45 @@ class RadialProfile:
     table : pandas.DataFrame
         Columns ``cell, r_um, u_um, u_sd, n_samples``: mean |u| (µm) at distance r (µm) over
         every path and time point with a sample there, the standard deviation of those
-        samples (ddof=1; NaN for a single sample), and their number. Radii without any
-        sample are left out.
+        samples (ddof=1; NaN for a single sample), and their number; with a window record
+        also ``model_valid`` (every sampled path is clear of the cell there). Radii without
+        any sample are left out.
     paths : RadialPaths
     samples : ndarray, shape (n_times, n_paths, n_r)
         The individual |u| samples, µm (NaN where none).
     times : tuple of int
-        Indices into the field sequence that were averaged.
+        The time points averaged (stack numbering, 1 = first after the reference).
     """
 
     table: pd.DataFrame
     paths: RadialPaths
     samples: np.ndarray
     times: tuple[int, ...]
+
+    def units(self) -> pd.DataFrame:
+        """u(r) of each path, averaged over the time points: the resampling units.
+
+        All time points of a cumulative series share the reference scan's noise, so the
+        samples of one path at different times are not independent; paths are.
+
+        Returns
+        -------
+        pandas.DataFrame
+            Columns ``cell, unit, r_um, u_um`` (``unit`` = path index), radii of the table
+            only, NaN-free.
+        """
+        cell = self.table["cell"].iloc[0] if len(self.table) else None
+        ok = np.isfinite(self.samples)
+        count = ok.sum(axis=0)
+        total = np.where(ok, self.samples, 0.0).sum(axis=0)
+        keep = np.isin(np.round(self.paths.r_um, 9), np.round(self.table["r_um"], 9))
+        p_idx, r_idx = np.nonzero((count > 0) & keep[None, :])
+        return pd.DataFrame({
+            "cell": [cell] * len(p_idx),
+            "unit": p_idx.astype(np.int64),
+            "r_um": self.paths.r_um[r_idx],
+            "u_um": total[p_idx, r_idx] / count[p_idx, r_idx],
+        })
 
 
 def _grid_geometry(field: DisplacementField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -136,16 +175,12 @@ def fibonacci_directions(n: int) -> np.ndarray:
     return np.column_stack([z, rho * np.sin(phi), rho * np.cos(phi)])
 
 
-def _radii(length_um: float, step_um: float, r_min_um: float) -> np.ndarray:
-    if not (np.isfinite(length_um) and length_um > 0):
-        raise InputError(f"path length must be a positive number of µm, got {length_um}")
-    if not (np.isfinite(step_um) and step_um > 0):
-        raise InputError(f"path step must be a positive number of µm, got {step_um}")
-    if not (np.isfinite(r_min_um) and 0 <= r_min_um <= length_um):
-        raise InputError(f"path start radius must be in [0, length] = [0, {length_um}] µm, "
-                         f"got {r_min_um}")
-    count = int(np.floor((length_um - r_min_um) / step_um + 1e-9)) + 1
-    return r_min_um + step_um * np.arange(count)
+def _radii(start_um: float, stop_um: float, step_um: float) -> np.ndarray:
+    if not (np.isfinite(start_um) and 0 <= start_um <= stop_um):
+        raise InputError(f"path start radius must be in [0, {stop_um:.1f}] µm (the path's "
+                         f"end), got {start_um:.1f} µm; lower --path-start")
+    count = int(np.floor((stop_um - start_um) / step_um + 1e-9)) + 1
+    return start_um + step_um * np.arange(count)
 
 
 def _exit_radius(centre: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> float:
@@ -164,24 +199,6 @@ def _as_fields(fields) -> list[DisplacementField]:
     return fields
 
 
-def _check_times(times, count: int) -> tuple[int, ...]:
-    if times is None:
-        return tuple(range(count))
-    out = []
-    for t in times:
-        if isinstance(t, bool) or not isinstance(t, int | np.integer):
-            raise InputError(f"time index {t!r} is not an integer")
-        if not 0 <= t < count:
-            raise InputError(f"time index {t} is out of range: there are {count} "
-                             f"displacement fields (indices 0..{count - 1})")
-        out.append(int(t))
-    if not out:
-        raise InputError("no time points chosen")
-    if len(set(out)) != len(out):
-        raise InputError(f"time indices repeat: {list(times)}")
-    return tuple(out)
-
-
 def _centre_of(centre) -> tuple[np.ndarray, CellBody | None]:
     if isinstance(centre, CellBody):
         return np.asarray(centre.centre_um, dtype=np.float64), centre
@@ -189,6 +206,75 @@ def _centre_of(centre) -> tuple[np.ndarray, CellBody | None]:
     if c.shape != (3,) or not np.all(np.isfinite(c)):
         raise InputError(f"cell centre must be three numbers (z, y, x) µm, got {centre!r}")
     return c, None
+
+
+def window_extent_um(field: DisplacementField) -> np.ndarray | None:
+    """Edge (z, y, x) in µm of the final correlation window a field was measured with.
+
+    Read from ``field.info["settings"]`` (``window`` in voxels and ``voxel_size``), as
+    `dvcpipe.dvc.correlate` records them; None for a field without that record.
+    """
+    settings = field.info.get("settings") or {}
+    window, vs = settings.get("window"), settings.get("voxel_size")
+    if window is None or vs is None:
+        return None
+    return np.asarray(window, dtype=np.float64) * np.asarray(vs, dtype=np.float64)
+
+
+def clearance_box_um(field: DisplacementField) -> np.ndarray | None:
+    """Half-edges (z, y, x) µm of the box a sample's measured value depends on.
+
+    A sample is interpolated from the 8 grid points around it, and each of those is the
+    displacement of a correlation window: the value depends on the image within half a
+    window plus one grid spacing of the sample. None without a window record.
+    """
+    window = window_extent_um(field)
+    if window is None:
+        return None
+    spacing = np.array([np.diff(g).mean() if len(g) > 1 else 0.0 for g in field.grid])
+    return window / 2.0 + spacing
+
+
+def clear_of_cell(points_um: np.ndarray, body: CellBody | None, centre_um: np.ndarray,
+                  half_um: np.ndarray, voxel_size=None) -> np.ndarray:
+    """Whether the box of half-edges `half_um` around each point misses the cell body.
+
+    Parameters
+    ----------
+    points_um : ndarray, shape (..., 3)
+        Positions (z, y, x) µm.
+    body : CellBody or None
+        With a mask (and `voxel_size`), the box must hold no mask voxel; with only a radius,
+        it must lie outside the sphere of that radius; with neither (a bare centre), it must
+        not contain the centre.
+    centre_um : ndarray, shape (3,)
+    half_um : ndarray, shape (3,)
+        Half-edges of the box (z, y, x), µm.
+    voxel_size : sequence of 3 floats, optional
+        (dz, dy, dx) µm of the mask's voxels.
+
+    Returns
+    -------
+    ndarray of bool, shape ``points_um.shape[:-1]``
+    """
+    pts = np.asarray(points_um, dtype=np.float64)
+    if body is not None and body.mask is not None and voxel_size is not None:
+        from scipy.ndimage import maximum_filter
+
+        vs = np.asarray(voxel_size, dtype=np.float64)
+        reach = np.ceil(half_um / vs).astype(int)
+        grown = maximum_filter(body.mask.astype(np.uint8), size=tuple(2 * reach + 1),
+                               mode="constant", cval=0).astype(bool)
+        idx = np.rint(pts / vs).astype(np.int64)
+        inside = np.all((idx >= 0) & (idx < np.asarray(grown.shape)), axis=-1)
+        hit = np.zeros(pts.shape[:-1], dtype=bool)
+        ii = np.clip(idx, 0, np.asarray(grown.shape) - 1)
+        hit[inside] = grown[ii[inside, 0], ii[inside, 1], ii[inside, 2]]
+        return ~hit
+    radius = body.radius_um if body is not None and body.radius_um else 0.0
+    gap = np.maximum(np.abs(pts - centre_um) - half_um, 0.0)
+    dist = np.sqrt(np.sum(gap * gap, axis=-1))
+    return dist > radius if radius == 0.0 else dist >= radius
 
 
 def _path_scores(fields, centre, dirs, r, lengths, body: CellBody | None,
@@ -217,27 +303,23 @@ def _path_scores(fields, centre, dirs, r, lengths, body: CellBody | None,
 def choose_directions(
     fields,
     centre_um,
+    spec: PathSpec | None = None,
     *,
-    n_paths: int = 3,
-    length_um: float = 100.0,
-    step_um: float | None = None,
-    r_min_um: float | None = None,
     body: CellBody | None = None,
     voxel_size=None,
-    truncate: bool = False,
     n_candidates: int = 256,
     min_angle_deg: float = 60.0,
 ) -> np.ndarray:
-    """Pick path directions through well-correlated matrix, spread apart.
+    """Pick ``spec.n_paths`` path directions through well-correlated matrix, spread apart.
 
     Each of `n_candidates` Fibonacci-sphere directions is scored by the mean, over its
     samples and over `fields`, of ``valid * quality`` at the nearest grid point (0 inside
     the cell body when `body` has a mask). With `voxel_size` the score is also multiplied
     by ``min(voxel_size) / |voxel_size * d|``, the resolution along the direction relative
     to the finest, so paths along a coarse (z) axis are taken only where the in-plane matrix
-    is poor. Directions are then taken greedily by score,
-    skipping any closer than `min_angle_deg` to one already taken; if fewer than `n_paths`
-    remain the angle is relaxed by steps of 0.8.
+    is poor. Directions are then taken greedily by score, skipping any closer than
+    `min_angle_deg` to one already taken; if fewer than `n_paths` remain the angle is
+    relaxed by steps of 0.8.
 
     Parameters
     ----------
@@ -245,8 +327,9 @@ def choose_directions(
         Same grid for all (e.g. the time points to be averaged).
     centre_um : sequence of 3 floats
         Path origin (z, y, x), µm.
-    n_paths, length_um, step_um, r_min_um, truncate
-        As in `make_paths`.
+    spec : PathSpec, optional
+        Number, start, length and step of the paths (its directions are ignored). Without
+        a length, a longer path through valid matrix scores higher.
     body : CellBody, optional
         Its mask (if any) marks samples that lie in the cell.
     voxel_size : sequence of 3 floats, optional
@@ -265,26 +348,33 @@ def choose_directions(
     Raises
     ------
     InputError
-        Fewer than `n_paths` candidates fit inside the grid (without `truncate`), or none
-        meets any valid matrix.
+        Fewer than `n_paths` candidates fit a path of ``spec.length_um`` inside the grid
+        (without ``spec.truncate``), or too few meet any valid matrix.
     """
+    spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
     centre = np.asarray(centre_um, dtype=np.float64)
     origin, spacing, last = _grid_geometry(fields[0])
-    step = float(spacing.min()) if step_um is None else float(step_um)
-    r0 = (body.radius_um if body is not None and body.radius_um else step) \
-        if r_min_um is None else float(r_min_um)
-    r = _radii(length_um, step, r0)
+    step = float(spacing.min()) if spec.step_um is None else float(spec.step_um)
+    r0 = spec.start_um if spec.start_um is not None else (
+        body.radius_um if body is not None and body.radius_um else step)
     cand = fibonacci_directions(n_candidates)
     exits = np.array([_exit_radius(centre, d, origin, last) for d in cand])
-    lengths = np.minimum(exits, length_um)
-    fits = exits >= length_um - 1e-9
-    if not truncate and fits.sum() < n_paths:
+    if spec.length_um is None:
+        lengths = exits
+        reach = float(exits.max())
+    else:
+        lengths = np.minimum(exits, spec.length_um)
+        reach = float(spec.length_um)
+    fits = exits >= reach - 1e-9 if spec.length_um is not None else exits >= r0
+    if spec.length_um is not None and not spec.truncate and fits.sum() < spec.n_paths:
         raise InputError(
-            f"only {int(fits.sum())} of {n_candidates} directions fit a {length_um:g} µm path "
-            f"inside the displacement grid (the longest fits {exits.max():.1f} µm); use "
-            f"shorter paths or allow truncation"
+            f"only {int(fits.sum())} of {n_candidates} directions fit a "
+            f"{spec.length_um:g} µm path inside the displacement grid (the longest fits "
+            f"{exits.max():.1f} µm); shorten --path-length, or leave it out to run each path "
+            f"to the grid's edge"
         )
+    r = _radii(min(float(r0), reach), reach, step)
     score = _path_scores(fields, centre, cand, r, lengths, body, voxel_size)
     if voxel_size is not None:
         # A path along a coarse axis samples a field measured at that axis's resolution
@@ -292,34 +382,44 @@ def choose_directions(
         # voxel extent along the direction, so in-plane paths win unless their matrix is poor.
         vs = np.asarray(voxel_size, dtype=np.float64)
         score = score * vs.min() / np.sqrt(((cand * vs) ** 2).sum(axis=1))
-    if not truncate:
+    if not spec.truncate:
         score = np.where(fits, score, -1.0)
     order = np.argsort(-score, kind="stable")
     order = order[score[order] > 0]
-    if len(order) < n_paths:
+    if len(order) < spec.n_paths:
         raise InputError(f"only {len(order)} directions from the centre cross valid matrix; "
-                         f"{n_paths} paths requested")
+                         f"{spec.n_paths} paths requested (--paths)")
     angle = np.deg2rad(min_angle_deg)
     while True:
         chosen: list[int] = []
         for i in order:
             if all(cand[i] @ cand[j] <= np.cos(angle) for j in chosen):
                 chosen.append(int(i))
-                if len(chosen) == n_paths:
+                if len(chosen) == spec.n_paths:
                     return cand[chosen]
         angle *= 0.8
+
+
+def _first_clear(centre, dirs, body, half_um, voxel_size, r_lo, r_hi, resolution) -> float:
+    """Smallest radius beyond which every path's samples are clear of the cell."""
+    r = np.arange(r_lo, r_hi + resolution, resolution)
+    pts = centre[None, None, :] + r[None, :, None] * dirs[:, None, :]
+    clear = clear_of_cell(pts, body, centre, half_um, voxel_size)
+    start = r_lo
+    for row in clear:
+        blocked = np.flatnonzero(~row)
+        if len(blocked):
+            if blocked[-1] + 1 >= len(r):
+                return float("inf")
+            start = max(start, float(r[blocked[-1] + 1]))
+    return start
 
 
 def make_paths(
     fields,
     centre,
+    spec: PathSpec | None = None,
     *,
-    directions=None,
-    n_paths: int = 3,
-    length_um: float = 100.0,
-    step_um: float | None = None,
-    r_min_um: float | None = None,
-    truncate: bool = False,
     voxel_size=None,
 ) -> RadialPaths:
     """Radial paths from a cell centre, checked against the displacement grid.
@@ -330,30 +430,29 @@ def make_paths(
         The grid (and, for automatic directions, the validity and quality) of these.
     centre : CellBody or sequence of 3 floats
         Path origin (z, y, x), µm.
-    directions : array-like (k, 3), optional
-        Directions (z, y, x), normalised here. Default: `n_paths` chosen automatically by
-        `choose_directions`.
-    n_paths : int
-        Number of automatic directions (default 3).
-    length_um : float
-        Path length, µm (default 100).
-    step_um : float, optional
-        Distance between samples, µm. Default: the smallest grid spacing.
-    r_min_um : float, optional
-        First sampled radius. Default: the cell body's equivalent radius when known, else
-        one step.
-    truncate : bool
-        End paths at the grid's edge instead of raising.
+    spec : PathSpec, optional
+        Directions (given, or ``spec.n_paths`` chosen by `choose_directions`), start,
+        length, step, truncation. Without ``spec.start_um`` the paths start at the first
+        radius where every sample is clear of the cell (`clear_of_cell` with
+        `clearance_box_um`), or for fields without a window record at the body's radius
+        (one step for a bare centre). Without ``spec.length_um`` each path runs to the grid's
+        edge.
     voxel_size : sequence of 3 floats, optional
-        (dz, dy, dx) µm of the imaged volume (automatic directions: resolution weighting,
-        and needed with a body mask).
+        (dz, dy, dx) µm of the imaged volume (automatic directions: resolution weighting;
+        needed to place a body mask).
+
+    Returns
+    -------
+    RadialPaths
+        With ``clear`` set when the fields record their window.
 
     Raises
     ------
     InputError
-        Centre outside the grid, bad directions/length/step, or a path leaving the grid
-        without `truncate`.
+        Centre outside the grid, a path leaving the grid before its given length without
+        ``spec.truncate``, or no radius where the paths clear the cell inside the grid.
     """
+    spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
     c, body = _centre_of(centre)
     origin, spacing, last = _grid_geometry(fields[0])
@@ -363,42 +462,52 @@ def make_paths(
             "grid, which spans {:.2f}..{:.2f}, {:.2f}..{:.2f}, {:.2f}..{:.2f} µm".format(
                 *c, *np.column_stack([origin, last]).ravel())
         )
-    step = float(spacing.min()) if step_um is None else float(step_um)
-    if r_min_um is None:
-        r_min_um = body.radius_um if body is not None and body.radius_um else step
-    r = _radii(float(length_um), step, float(r_min_um))
-    if directions is None:
-        if isinstance(n_paths, bool) or not isinstance(n_paths, int | np.integer) \
-                or n_paths < 1:
-            raise InputError(f"number of paths must be a positive integer, got {n_paths!r}")
-        dirs = choose_directions(fields, c, n_paths=int(n_paths), length_um=float(length_um),
-                                 step_um=step, r_min_um=float(r_min_um), body=body,
-                                 voxel_size=voxel_size, truncate=truncate)
+    step = float(spacing.min()) if spec.step_um is None else float(spec.step_um)
+    if spec.directions is None:
+        dirs = choose_directions(fields, c, spec, body=body, voxel_size=voxel_size)
     else:
-        dirs = np.asarray(directions, dtype=np.float64)
-        if dirs.ndim == 1:
-            dirs = dirs[None, :]
-        if dirs.ndim != 2 or dirs.shape[1] != 3 or len(dirs) == 0 \
-                or not np.all(np.isfinite(dirs)):
-            raise InputError(f"path directions must be (z, y, x) triples, got {directions!r}")
-        norm = np.linalg.norm(dirs, axis=1)
-        if np.any(norm < 1e-12):
-            raise InputError("a path direction is the zero vector")
-        dirs = dirs / norm[:, None]
+        dirs = np.asarray(spec.directions, dtype=np.float64)
+        dirs = dirs / np.linalg.norm(dirs, axis=1)[:, None]
     exits = np.array([_exit_radius(c, d, origin, last) for d in dirs])
-    short = np.flatnonzero(exits < length_um - 1e-9)
-    if len(short) and not truncate:
-        i = int(short[0])
-        raise InputError(
-            "path {} (direction z, y, x = {:.2f}, {:.2f}, {:.2f}) leaves the displacement grid "
-            "at r = {:.1f} µm, before its length {:g} µm; shorten the paths, move them, or "
-            "allow truncation".format(i + 1, *dirs[i], exits[i], length_um)
-        )
-    lengths = np.minimum(exits, float(length_um))
+    if spec.length_um is None:
+        lengths = exits
+    else:
+        short = np.flatnonzero(exits < spec.length_um - 1e-9)
+        if len(short) and not spec.truncate:
+            i = int(short[0])
+            raise InputError(
+                "path {} (direction z, y, x = {:.2f}, {:.2f}, {:.2f}) leaves the displacement "
+                "grid at r = {:.1f} µm, before its length {:g} µm; shorten --path-length, "
+                "leave it out (paths then end at the grid's edge), or allow truncation".format(
+                    i + 1, *dirs[i], exits[i], spec.length_um)
+            )
+        lengths = np.minimum(exits, spec.length_um)
+    half = clearance_box_um(fields[0])
+    if spec.start_um is not None:
+        start = float(spec.start_um)
+    elif half is not None:
+        start = _first_clear(c, dirs, body, half, voxel_size, 0.0, float(lengths.max()),
+                             step / 4.0)
+        if not np.isfinite(start):
+            raise InputError(
+                f"no radius inside the displacement grid where the paths clear the cell by "
+                f"half a correlation window ({2 * half.max():.1f} µm reach): use a smaller "
+                f"window (--window-um) or a larger volume")
+    else:
+        start = body.radius_um if body is not None and body.radius_um else step
+    stop = float(lengths.max())
+    if start > stop:
+        raise InputError(f"the paths start at r = {start:.1f} µm, beyond the displacement "
+                         f"grid's reach ({stop:.1f} µm along the longest path)")
+    r = _radii(start, stop, step)
     if np.any(lengths < r[0]):
         raise InputError(f"a path leaves the displacement grid before its first sample at "
                          f"r = {r[0]:.1f} µm")
-    return RadialPaths(centre_um=c, directions=dirs, r_um=r, lengths_um=lengths)
+    clear = None
+    if half is not None:
+        pts = c[None, None, :] + r[None, :, None] * dirs[:, None, :]
+        clear = clear_of_cell(pts, body, c, half, voxel_size)
+    return RadialPaths(centre_um=c, directions=dirs, r_um=r, lengths_um=lengths, clear=clear)
 
 
 def sample_paths(field: DisplacementField, paths: RadialPaths) -> np.ndarray:
@@ -422,7 +531,8 @@ def sample_paths(field: DisplacementField, paths: RadialPaths) -> np.ndarray:
     return mag
 
 
-def _table(samples: np.ndarray, r: np.ndarray, cell) -> pd.DataFrame:
+def _table(samples: np.ndarray, paths: RadialPaths, cell) -> pd.DataFrame:
+    r = paths.r_um
     flat = samples.reshape(-1, samples.shape[-1])
     ok = np.isfinite(flat)
     n = ok.sum(axis=0)
@@ -434,26 +544,25 @@ def _table(samples: np.ndarray, r: np.ndarray, cell) -> pd.DataFrame:
     many = n > 1
     dev = np.where(ok, flat - mean[None, :], 0.0)
     sd[many] = np.sqrt((dev * dev).sum(axis=0)[many] / (n[many] - 1))
-    return pd.DataFrame({
+    table = pd.DataFrame({
         "cell": [cell] * int(keep.sum()),
         "r_um": r[keep],
         "u_um": mean[keep],
         "u_sd": sd[keep],
         "n_samples": n[keep].astype(np.int64),
     })
+    if paths.clear is not None:
+        # Valid where every path that has a sample there is clear of the cell.
+        sampled = np.isfinite(samples).any(axis=0)
+        table["model_valid"] = np.all(paths.clear | ~sampled, axis=0)[keep]
+    return table
 
 
 def radial_profile(
     fields,
     centre,
+    spec: PathSpec | None = None,
     *,
-    directions=None,
-    n_paths: int = 3,
-    length_um: float = 100.0,
-    step_um: float | None = None,
-    r_min_um: float | None = None,
-    times: Sequence[int] | None = None,
-    truncate: bool = False,
     voxel_size=None,
     cell=1,
     paths: RadialPaths | None = None,
@@ -463,14 +572,15 @@ def radial_profile(
     Parameters
     ----------
     fields : DisplacementField or sequence of them
-        One field per time point, all on the same grid.
+        One field per time point, all on the same grid; field k is stack time point k + 1.
     centre : CellBody or sequence of 3 floats
         Cell centre (z, y, x), µm.
-    directions, n_paths, length_um, step_um, r_min_um, truncate, voxel_size
-        As in `make_paths`; automatic directions are chosen once, from the chosen time
-        points together, and used for all of them.
-    times : sequence of int, optional
-        Indices into `fields` to average (default: all).
+    spec : PathSpec, optional
+        The paths and the time points averaged (``spec.times``, stack numbering).
+        Automatic directions are chosen once, from the chosen time points together, and
+        used for all of them.
+    voxel_size : sequence of 3 floats, optional
+        As in `make_paths`.
     cell : int or str
         Label written in the table's ``cell`` column.
     paths : RadialPaths, optional
@@ -483,98 +593,20 @@ def radial_profile(
     Raises
     ------
     InputError
-        Time index out of range or repeated, fields on different grids, or any error of
-        `make_paths`.
+        Time point out of range, fields on different grids, or any error of `make_paths`.
     """
+    spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
-    chosen = _check_times(times, len(fields))
+    chosen = spec.field_indices(len(fields))
     sel = [fields[t] for t in chosen]
     g0 = fields[0].grid
     for t in chosen:
         if fields[t].shape != fields[0].shape or not all(
                 np.allclose(a, b) for a, b in zip(fields[t].grid, g0, strict=True)):
-            raise InputError(f"displacement field {t} is on a different grid from field 0")
+            raise InputError(f"displacement field of time point {t + 1} is on a different "
+                             f"grid from the first")
     if paths is None:
-        paths = make_paths(sel, centre, directions=directions, n_paths=n_paths,
-                           length_um=length_um, step_um=step_um, r_min_um=r_min_um,
-                           truncate=truncate, voxel_size=voxel_size)
+        paths = make_paths(sel, centre, spec, voxel_size=voxel_size)
     samples = np.stack([sample_paths(f, paths) for f in sel])
-    return RadialProfile(table=_table(samples, paths.r_um, cell), paths=paths,
-                         samples=samples, times=chosen)
-
-
-def estimate_noise(
-    field: DisplacementField,
-    *,
-    method: str = "roughness",
-    exclude=None,
-) -> float:
-    """Measurement noise of one displacement component at one grid point, µm (SD).
-
-    Parameters
-    ----------
-    field : DisplacementField
-        ``method="repeat"``: a field between two scans of the same, unchanged gel (a repeat
-        scan of the reference); every valid value is noise about a possible rigid drift, so
-        the result is the RMS deviation from the per-component median, over components.
-        ``method="roughness"``: any measured field; the noise is what the field's second
-        differences along each axis hold beyond a smooth trend: for white noise of SD σ,
-        ``(u[i-1] - 2 u[i] + u[i+1]) / sqrt(6)`` has SD σ while a smooth field contributes
-        only its curvature. Robust (1.4826 x median absolute value). Neighbouring subsets
-        that overlap share voxels and so share noise, which makes this an underestimate when
-        the grid spacing is smaller than the window; prefer a repeat scan when there is one.
-    method : {"roughness", "repeat"}
-    exclude : ndarray of bool, shape (nz, ny, nx), optional
-        Grid points to leave out (e.g. near the cell where the field is not smooth).
-
-    Raises
-    ------
-    InputError
-        Unknown method, or too few valid grid points (fewer than 10 values).
-    """
-    valid = field.valid & np.all(np.isfinite(field.u), axis=0)
-    if exclude is not None:
-        valid = valid & ~np.asarray(exclude, dtype=bool)
-    u = field.u.astype(np.float64)
-    if method == "repeat":
-        if valid.sum() < 10:
-            raise InputError("too few valid grid points to estimate the noise (need 10)")
-        v = u[:, valid]
-        dev = v - np.median(v, axis=1, keepdims=True)
-        return float(np.sqrt(np.mean(dev * dev)))
-    if method != "roughness":
-        raise InputError(f"noise method must be 'roughness' or 'repeat', got {method!r}")
-    values = []
-    for a in range(3):
-        n = valid.shape[a]
-        if n < 3:
-            continue
-        sl = [slice(None)] * 3
-
-        def take(lo, hi, sl=sl, a=a):
-            s = list(sl)
-            s[a] = slice(lo, hi)
-            return tuple(s)
-
-        ok = valid[take(0, n - 2)] & valid[take(1, n - 1)] & valid[take(2, n)]
-        for comp in range(3):
-            c = u[comp]
-            d2 = (c[take(0, n - 2)] - 2.0 * c[take(1, n - 1)] + c[take(2, n)]) / np.sqrt(6.0)
-            values.append(d2[ok])
-    values = np.concatenate(values) if values else np.empty(0)
-    if values.size < 10:
-        raise InputError("too few valid grid points to estimate the noise (need 10)")
-    return float(1.4826 * np.median(np.abs(values)))
-
-
-def profile_noise(point_sd: float, table: pd.DataFrame) -> float:
-    """SD of the averaged u(r) values from the per-point noise: ``point_sd / sqrt(n)``.
-
-    `n` is the median ``n_samples`` of the table. This treats samples from different paths
-    and time points as independent; in a cumulative series all time points share the
-    reference scan's noise, so it is a lower bound there.
-    """
-    n = float(np.median(np.asarray(table["n_samples"], dtype=np.float64)))
-    if not n >= 1:
-        raise InputError("table has no samples")
-    return float(float(point_sd) / np.sqrt(n))
+    return RadialProfile(table=_table(samples, paths, cell), paths=paths,
+                         samples=samples, times=tuple(t + 1 for t in chosen))
