@@ -9,15 +9,17 @@ stopped. A failing task does not stop the others; the failures are raised togeth
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import multiprocessing
 import os
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 from tqdm.auto import tqdm
 
-__all__ = ["Task", "BatchError", "run_tasks", "default_workers"]
+__all__ = ["BatchError", "Task", "default_workers", "run_tasks", "thread_limit",
+           "threads_per_worker"]
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,37 @@ def default_workers() -> int:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # not on Linux
         return max(1, os.cpu_count() or 1)
+
+
+def threads_per_worker(workers: int | None, n_tasks: int) -> int | None:
+    """Threads each local worker may run so that they share the usable CPUs.
+
+    None (no limit) when the tasks run in this process one after the other.
+    """
+    local = min(workers or default_workers(), max(n_tasks, 1))
+    return max(1, default_workers() // local) if local > 1 else None
+
+
+@contextlib.contextmanager
+def thread_limit(threads: int | None) -> Iterator[None]:
+    """Run the block with at most `threads` compute threads (numba kernels and scipy.fft).
+
+    None leaves the process as it is. The previous limits are restored afterwards.
+    """
+    if threads is None:
+        yield
+        return
+    import numba
+    import scipy.fft
+
+    threads = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
+    before = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        with scipy.fft.set_workers(threads):
+            yield
+    finally:
+        numba.set_num_threads(before)
 
 
 def run_tasks(

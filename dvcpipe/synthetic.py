@@ -14,12 +14,17 @@ render(fibres, shape, voxel_size, *, displacement=None, ...) -> float32 ZYX volu
 render_cell(shape, voxel_size, centre_zyx_um, radius_um, ...) -> float32 ZYX volume
 translation(shift_um), uniform_strain(gradient, centre_um),
 contracting_cell(centre_zyx_um, radius_um, u0_um, n) -> displacement callables
+write_series(directory, *, shape, voxel_size, cell_radius_um, u0_um, n, ...) -> dict
+    A whole time series of a contracting cell on disk (two-channel ImageJ TIFFs, a repeat
+    scan of the reference, ``truth.json``): the test data of the experiment pipeline.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -32,6 +37,7 @@ __all__ = [
     "render_cell",
     "translation",
     "uniform_strain",
+    "write_series",
 ]
 
 Displacement = Callable[[np.ndarray, np.ndarray, np.ndarray],
@@ -416,3 +422,80 @@ def contracting_cell(centre_zyx_um: Sequence[float], radius_um: float, u0_um: fl
         return tuple(-mag * d[i] / safe for i in range(3))
 
     return field
+
+
+def write_series(
+    directory: str | Path,
+    *,
+    shape: tuple[int, int, int] = (48, 128, 128),
+    voxel_size: tuple[float, float, float] = (2.0, 1.0, 1.0),
+    cell_radius_um: float = 5.0,
+    u0_um: tuple[float, ...] = (0.8, 1.6, 2.4),
+    n: float = 0.5,
+    density: float = 0.05,
+    psf_sigma_um: tuple[float, float, float] = (1.2, 0.6, 0.6),
+    photons: float = 200.0,
+    repeat: bool = True,
+    seed: int = 0,
+    stack_prefix: str = "stacks",
+) -> dict[str, Any]:
+    """Write a synthetic confocal time series of a contracting cell in a fibrous gel to disk.
+
+    Stack 0 is the relaxed gel; stack t (t = 1..len(u0_um)) is the same fibre network
+    displaced by ``u = -u0_um[t-1] (a/r)^n r_hat`` around a cell of radius a at the volume's
+    centre (fibres themselves are moved, then imaged with fresh noise). Each stack is an
+    ImageJ TIFF ``<stack_prefix>/t<t>.tif`` with two channels (0: gel, 1: cell) and its voxel
+    size; ``repeat.tif`` (with `repeat`) is a second scan of stack 0's gel with new noise.
+    ``truth.json`` records the field. Every file is written atomically.
+
+    Returns
+    -------
+    dict
+        The truth: centre (µm), radius, u0 per time point, n, voxel size, files.
+    """
+    import tifffile
+
+    # The atomic writers have no dependency beyond the ground floor.
+    from dvcpipe.io.atomic import atomic_path, write_json
+
+    directory = Path(directory)
+    vs = tuple(float(v) for v in voxel_size)
+    centre = tuple(float((s - 1) * d / 2.0) for s, d in zip(shape, vs, strict=True))
+    fibres = fibre_network(shape, vs, density=density, seed=seed,
+                                     exclude=(centre, cell_radius_um))
+    amplitudes = (0.0, *map(float, u0_um))
+    files = []
+
+    def write(path: Path, channels: list[np.ndarray]) -> None:
+        data = np.stack(channels, axis=1) if len(channels) > 1 else channels[0]
+        with atomic_path(path) as tmp:
+            tifffile.imwrite(tmp, data.astype(np.float32), imagej=True,
+                             resolution=(1.0 / vs[2], 1.0 / vs[1]),
+                             metadata={"axes": "ZCYX" if len(channels) > 1 else "ZYX",
+                                       "spacing": vs[0], "unit": "um"})
+
+    for t, u0 in enumerate(amplitudes):
+        field_fn = contracting_cell(centre, cell_radius_um, u0, n) if u0 else None
+        gel = render(fibres, shape, vs, displacement=field_fn,
+                               psf_sigma_um=psf_sigma_um, photons=photons,
+                               seed=seed * 1000 + t)
+        # The contracting cell shrinks by u0; its centre stays.
+        cell = render_cell(shape, vs, centre, cell_radius_um - u0,
+                                     psf_sigma_um=psf_sigma_um, photons=photons,
+                                     seed=seed * 1000 + 500 + t)
+        path = directory / stack_prefix / f"t{t}.tif"
+        write(path, [gel, cell])
+        files.append(path)
+    truth = {
+        "field": "u = -u0 (a/r)^n r_hat for r >= a",
+        "centre_um": list(centre), "cell_radius_um": cell_radius_um,
+        "u0_um": list(amplitudes[1:]), "n": n, "voxel_size_um": list(vs),
+        "shape": list(shape), "stacks": [str(p.relative_to(directory)) for p in files],
+    }
+    if repeat:
+        gel = render(fibres, shape, vs, psf_sigma_um=psf_sigma_um, photons=photons,
+                               seed=seed * 1000 + 999)
+        write(directory / "repeat.tif", [gel])
+        truth["repeat"] = "repeat.tif"
+    write_json(directory / "truth.json", truth)
+    return truth

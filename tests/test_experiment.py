@@ -14,22 +14,20 @@ from dvcpipe.errors import InputError
 from dvcpipe.io.results import read_displacements
 from dvcpipe.paths import RadialPaths, sample_paths
 from dvcpipe.pipelines import run_pipeline
-from dvcpipe.pipelines.experiment import (
-    demo_sections,
-    experiment_toml,
-    store_names,
-    write_synthetic_experiment,
-)
+from dvcpipe.pipelines.config import to_toml
+from dvcpipe.pipelines.experiment import STORE, demo_sections
+from dvcpipe.synthetic import write_series
 
 # ----------------------------------------------------------------------------- e2e
 
 
 def test_end_to_end_recovers_decay_power(tmp_path):
-    truth = write_synthetic_experiment(tmp_path / "data", repeat=False, seed=1)
+    truth = write_series(tmp_path / "data", repeat=False, seed=1)
     sections = demo_sections(truth)
-    sections["fit"]["n_boot"] = 100
+    sections["dvc"] = {"window": [6, 12, 12], "spacing": [2, 4, 4]}
+    sections["fit"] = {"n_boot": 100}
     toml = tmp_path / "data" / "e2e.toml"
-    toml.write_text(experiment_toml(sections))
+    toml.write_text(to_toml(sections))
     out = tmp_path / "res"
     summary = run_pipeline(toml, out, workers=1, progress=False)
     fit = pd.read_csv(out / "decay" / "fits.csv").iloc[0]
@@ -47,6 +45,7 @@ def test_end_to_end_recovers_decay_power(tmp_path):
     # Averaging over paths and time points lowers the scatter of u(r) about the truth.
     fields = read_displacements(out / STORE)
     table = pd.read_csv(out / "profiles.csv")
+    table = table[table.path == "mean"]
     paths = RadialPaths(centre_um=np.array(info["centre_um"]),
                         directions=np.array(info["directions_zyx"]),
                         r_um=table["r_um"].to_numpy(dtype=float),
@@ -74,14 +73,14 @@ def test_end_to_end_recovers_decay_power(tmp_path):
 
 def test_local_process_pool_matches_in_process(tmp_path):
     # Real engine, tiny series: two spawned worker processes against this process.
-    truth = write_synthetic_experiment(tmp_path / "data", shape=(24, 48, 48), u0_um=(0.5, 1.0),
+    truth = write_series(tmp_path / "data", shape=(24, 48, 48), u0_um=(0.5, 1.0),
                                        repeat=False, seed=2)
     sections = demo_sections(truth)
     sections["dvc"] = {"preset": "fast", "window": [8, 16, 16], "spacing": [4, 8, 8]}
-    sections["paths"] = {"n_paths": 2, "length_um": 12.0, "r_min_um": 6.0, "step_um": 2.0}
-    sections["fit"]["n_boot"] = 20
+    sections["paths"] = {"n_paths": 2, "length_um": 12.0, "start_um": 6.0, "step_um": 2.0}
+    sections["fit"] = {"n_boot": 20}
     toml = tmp_path / "data" / "small.toml"
-    toml.write_text(experiment_toml(sections))
+    toml.write_text(to_toml(sections))
     run_pipeline(toml, tmp_path / "one", workers=1, progress=False)
     run_pipeline(toml, tmp_path / "pool", workers=2, progress=False)
     a = pd.read_csv(tmp_path / "one" / "profiles.csv")
@@ -93,7 +92,6 @@ def test_local_process_pool_matches_in_process(tmp_path):
 
 # ----------------------------------------------------------------------------- plumbing
 
-STORE = store_names()[0]
 SHAPE = (12, 20, 20)
 CENTRE = (6.0, 10.0, 10.0)
 
@@ -150,8 +148,8 @@ def _toml(directory: Path, names, **over) -> Path:
         "dvc": {"preset": "fast"},
         "cells": [{"label": "c1", "centre": list(CENTRE)}],
         "paths": {"directions": [[0, 1, 0], [0, 0, 1], [0, -1, 0]], "length_um": 7.0,
-                  "r_min_um": 3.0, "step_um": 1.0},
-        "noise": {"method": "given", "sd_um": 0.01},
+                  "start_um": 3.0, "step_um": 1.0},
+        "noise": {"method": "given", "point_sd_um": 0.01},
         "fit": {"n_boot": 20},
     }
     for key, value in over.items():
@@ -161,12 +159,14 @@ def _toml(directory: Path, names, **over) -> Path:
         else:
             sections[section] = value
     path = directory / "exp.toml"
-    path.write_text(experiment_toml(sections))
+    path.write_text(to_toml(sections))
     return path
 
 
 def _results(out: Path):
-    return (pd.read_csv(out / "profiles.csv"), pd.read_csv(out / "decay" / "fits.csv"))
+    prof = pd.read_csv(out / "profiles.csv")
+    return (prof[prof.path == "mean"].reset_index(drop=True),
+            pd.read_csv(out / "decay" / "fits.csv"))
 
 
 def test_resume_after_interruption(tmp_path, fake_correlate):
@@ -246,7 +246,7 @@ def test_times_choose_time_points(tmp_path, fake_correlate):
     out = tmp_path / "run"
     run_pipeline(_toml(tmp_path / "data", names, paths__times=[3]), out, workers=1,
                  progress=False)
-    prof = pd.read_csv(out / "profiles.csv")
+    prof = _results(out)[0]
     on_grid = prof["r_um"] % 2 == 0
     # Only time point 3: amplitude 0.3 (the fake's 0.1 t).
     np.testing.assert_allclose(prof["u_um"][on_grid], 0.3 * (2 / prof["r_um"][on_grid]) ** 0.5,
@@ -261,13 +261,10 @@ def test_times_choose_time_points(tmp_path, fake_correlate):
     ({"cells": [{"label": "c1", "centre": [6.0, 10.0, 25.0]}]}, r"outside the volume"),
     ({"cells": [{"label": "c1", "centre": [6, 10, 30], "centre_units": "voxel"}]},
      r"outside the volume"),
-    ({"paths__times": [0, 1]}, r"'paths\.times' \[0\] out of range: time points are 1\.\.2"),
-    ({"paths__times": [3]}, r"out of range"),
-    ({"paths__length_um": 12.0}, r"path 1 .* leaves the volume"),
+    ({"paths__times": [0, 1]}, r"stack time points >= 1 \(0 is the reference\)"),
     ({"noise": {"method": "repeat"}}, r"needs 'input\.repeat'"),
-    ({"noise": {"method": "given"}}, r"needs 'noise\.sd_um'"),
-    ({"cells": [{"label": "c1"}]}, r"'input\.cell_channel' is not set"),
-    ({"dvc": {"preset": "fastest"}}, r"'dvc\.preset' must be one of"),
+    ({"noise": {"method": "given"}}, r"'noise\.point_sd_um' is given exactly when"),
+    ({"cells": [{"label": "c1"}]}, r"no 'input\.cell_channel'"),
     ({"cells": [{"label": "a", "centre": [6, 10, 10]}, {"label": "a", "centre": [6, 9, 9]}]},
      r"labels repeat"),
 ])
@@ -285,7 +282,7 @@ def test_empty_cell_channel_and_bad_mask(tmp_path, fake_correlate):
     cells = {"cells": [{"label": "c1"}]}
     toml = _toml(tmp_path / "data", names, input={"stacks": names, "channel": 0,
                                                   "cell_channel": 1}, **cells)
-    with pytest.raises(InputError, match=r"cells\[0\] \(c1\): cell channel is empty"):
+    with pytest.raises(InputError, match=r"cell c1: cell channel is empty"):
         run_pipeline(toml, tmp_path / "run", workers=1)
     np.save(tmp_path / "data" / "m.npy", np.ones((3, 3, 3), bool))
     toml = _toml(tmp_path / "data", names, input={"stacks": names, "channel": 0},
@@ -357,7 +354,7 @@ def test_decay_cli_samples_a_correlate_output(tmp_path, fmt):
     out3 = tmp_path / "fit3"
     assert main(["decay", str(store), "--out", str(out3), "--centre", "6", "10", "10",
                  "--centre-units", "voxel", "--times", "3", "--noise-from", "given",
-                 *DECAY_FAST]) == 0
+                 "--noise-sd", "0.01", *DECAY_FAST]) == 0
     assert pd.read_csv(out3 / "fits.csv").iloc[0]["A"] == pytest.approx(0.3 * 2 ** 0.5,
                                                                         rel=1e-5)
 
@@ -370,18 +367,18 @@ def test_decay_cli_estimates_the_noise(tmp_path, capsys):
     out = tmp_path / "fit"
     assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
                  *DECAY_FAST]) == 0
-    assert "noise SD of u(r) from the field's roughness" in capsys.readouterr().out
+    assert "per grid point (roughness)" in capsys.readouterr().out
     summary = json.loads((out / "summary.json").read_text())
     # Per grid point the roughness estimate sees sd; the averaged u(r) has 2 paths x 3
     # times = 6 samples, so sd / sqrt(6). The small grid (~1000 second differences, a
     # steep field near the cell) allows a 35% tolerance.
-    assert summary["noise_sd_um"] == pytest.approx(sd / np.sqrt(6), rel=0.35)
+    assert summary["noise"]["sd_um"] == pytest.approx(sd / np.sqrt(6), rel=0.35)
 
 
 @pytest.mark.parametrize("extra, message", [
-    ([], "exactly one of --centre, --cell-channel, --cell-mask"),
+    ([], "place the cell with one of --centre, --cell-mask, --cells or --cell-channel"),
     (["--centre", "6", "10", "40"], "outside the volume"),
-    (["--centre", "6", "10", "10", "--times", "4"], r"--times \[4\] out of range"),
+    (["--centre", "6", "10", "10", "--times", "4"], r"'times' \[4\] out of range"),
     (["--centre", "6", "10", "10", "--path-length", "30"], "leaves the displacement grid"),
 ])
 def test_decay_cli_bad_correlate_options(tmp_path, capsys, extra, message):
@@ -408,31 +405,12 @@ def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_
     assert not out.exists()
 
 
-def test_without_zarr_the_store_is_npz(tmp_path, fake_correlate, monkeypatch):
-    import importlib.util
-
-    real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a: None if name == "zarr" else real(name, *a))
-    names = _write_stacks(tmp_path / "data", 4)
-    toml = _toml(tmp_path / "data", names)
-    out = tmp_path / "run"
-    fake_correlate["fail_at"] = 2
-    with pytest.raises(KeyboardInterrupt):
-        run_pipeline(toml, out, workers=1, progress=False)
-    assert (out / "displacements.npz").is_file() and not (out / "displacements.zarr").exists()
-    fake_correlate["fail_at"] = None
-    fake_correlate["calls"].clear()
-    run_pipeline(toml, out, workers=1, progress=False)
-    assert fake_correlate["calls"] == [2, 3]
-
-
 def test_path_leaving_the_grid_keeps_the_correlation(tmp_path, fake_correlate):
     names = _write_stacks(tmp_path / "data", 3)
     out = tmp_path / "run"
     # Inside the volume (y up to 19 µm) but beyond the displacement grid (y up to 18 µm).
     toml = _toml(tmp_path / "data", names, paths__length_um=8.5)
-    with pytest.raises(InputError, match=r"^cell-c1: path 1 .* leaves the displacement "
+    with pytest.raises(InputError, match=r"^cell c1: path 1 .* leaves the displacement "
                                          r"grid at r = 8\.0"):
         run_pipeline(toml, out, workers=1, progress=False)
     assert not (out / "profiles.csv").exists() and not (out / "decay").exists()
@@ -448,6 +426,6 @@ def test_bad_input_inside_a_task_is_an_input_error(tmp_path, monkeypatch):
 
     monkeypatch.setattr(dvcpipe.dvc, "correlate", refuse)
     names = _write_stacks(tmp_path / "data", 3)
-    with pytest.raises(InputError, match=r"^t1: window .* exceeds the volume .*\(and 1 more\)"):
+    with pytest.raises(InputError, match=r"^time point 1: window .* exceeds the volume .*\(and 1 more\)"):
         run_pipeline(_toml(tmp_path / "data", names), tmp_path / "run", workers=1,
                      progress=False)

@@ -25,3 +25,25 @@ def add_batch_options(p: argparse.ArgumentParser, what: str = "the tasks") -> No
                    help="local worker processes; without it, the usable CPUs; 1 runs in "
                    "this process")
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return value
+
+
+def triple(values: list[int] | None, flag: str) -> int | tuple[int, int, int] | None:
+    """One value or three (z, y, x) of a repeated option, as the API takes them."""
+    if values is None:
+        return None
+    if len(values) not in (1, 3):
+        from dvcpipe.errors import InputError
+
+        raise InputError(f"{flag} takes one value or three (z y x), got {len(values)}")
+    return values[0] if len(values) == 1 else tuple(values)

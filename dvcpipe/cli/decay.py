@@ -1,38 +1,51 @@
-"""`dvcpipe decay`: fit the decay of displacement with distance from each cell."""
+"""`dvcpipe decay`: fit the decay of displacement with distance from each cell.
+
+INPUT is a ``cell, r_um, u_um`` table (the decay pipeline) or a ``dvcpipe correlate`` output,
+which is analysed by the experiment pipeline from its stored fields (``input.store``): the
+cells located, u(r) sampled, the noise estimated, the fits written, and a
+``config.resolved.json`` that reruns the analysis exactly (``dvcpipe run``).
+"""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
 
+from dvcpipe.cli._options import positive_float
 from dvcpipe.errors import InputError
 
 HELP = "fit u = A r^-n, the reference power and A r^-n + B r^n to each cell's u(r)"
 
 
+def _channel(text: str) -> int | str:
+    return int(text) if text.lstrip("-").isdigit() else text
+
+
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "decay", help=HELP, description=HELP[0].upper() + HELP[1:] + ".",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("input", type=Path, metavar="INPUT",
                    help="CSV table with columns cell, r_um, u_um, or a correlate output "
                    "(.zarr directory or .npz) to sample u(r) from")
     p.add_argument("--out", type=Path, required=True, metavar="DIR",
-                   help="output directory (fits.csv, summary.json, decay.png)")
+                   help="output directory (fits.csv, summary.json, decay.png, ...)")
     p.add_argument("--method", choices=("log", "weighted"), default="log",
-                   help="least squares on ln u, or on u weighted by 1/noise SD")
+                   help="least squares on ln u (default), or on u weighted by 1/noise SD")
     p.add_argument("--reference-power", type=float, default=2.0, metavar="M",
-                   help="fixed power of the linear-elastic reference fit (2: 3D, 1: 2D)")
-    p.add_argument("--r-min", type=float, default=None, metavar="UM",
+                   help="fixed power of the linear-elastic reference fit (default 2: 3D; "
+                   "1: 2D)")
+    p.add_argument("--r-min", type=positive_float, default=None, metavar="UM",
                    help="fit only points with r >= this (µm)")
-    p.add_argument("--r-max", type=float, default=None, metavar="UM",
+    p.add_argument("--r-max", type=positive_float, default=None, metavar="UM",
                    help="fit only points with r <= this (µm)")
-    p.add_argument("--noise-sd", type=float, default=0.04, metavar="UM",
-                   help="measurement noise SD on u (µm): weights and the plotted band")
+    p.add_argument("--noise-sd", type=positive_float, default=None, metavar="UM",
+                   help="measurement noise SD (µm): of the table's u (default 0.04 for a "
+                   "table); of one displacement component at one grid point with "
+                   "--noise-from given")
     p.add_argument("--bootstrap", type=int, default=1000, metavar="N",
-                   help="bootstrap resamples for the 95%% interval of n")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+                   help="bootstrap resamples for the 95%% interval of n (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed (default 0)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     _add_correlate_input(p)
     return p
@@ -41,86 +54,120 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def _add_correlate_input(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group(
         "correlate output as INPUT",
-        "Sample |u| along radial paths from one cell's centre and average over paths and "
-        "time points (dvcpipe.paths). Place the cell with exactly one of --centre, "
-        "--cell-channel, --cell-mask.")
+        "Sample |u| along radial paths from each cell's centre and average over paths and "
+        "time points. The cell: --centre, --cell-mask, --cells, or segmented from its "
+        "channel (--cell-channel, or the one `correlate --cell-channel` recorded). The "
+        "paths start where the correlation windows clear the cell and run to the grid's "
+        "edge, ending where |u| falls to the noise; the options below override that.")
     g.add_argument("--centre", type=float, nargs=3, metavar=("Z", "Y", "X"),
                    help="cell centre, in --centre-units")
     g.add_argument("--centre-units", choices=("um", "voxel"), default="um",
-                   help="units of --centre: µm from the centre of voxel (0,0,0), or voxels")
-    g.add_argument("--cell-channel", type=Path, metavar="TIFF",
+                   help="units of --centre: µm from the centre of voxel (0,0,0) (default), "
+                   "or voxels")
+    g.add_argument("--cell-channel", type=Path, metavar="FILE",
                    help="stack with the cell channel (its first time point is segmented)")
-    g.add_argument("--cell-channel-index", type=int, metavar="C",
-                   help="channel of --cell-channel holding the cell, if it has several")
+    g.add_argument("--cell-channel-index", type=_channel, metavar="C",
+                   help="channel of --cell-channel holding the cell (index or name)")
     g.add_argument("--cell-mask", type=Path, metavar="FILE",
                    help="cell mask (.npy, .npz or TIFF, nonzero = cell) on the stack's voxels")
-    g.add_argument("--paths", type=int, default=3, metavar="N",
-                   help="number of paths chosen automatically through well-correlated matrix")
+    g.add_argument("--cells", type=Path, metavar="CSV",
+                   help="several cells: a table with a label column and z, y, x (µm) or a "
+                   "mask column per row")
+    g.add_argument("--paths", type=int, default=8, metavar="N",
+                   help="number of paths chosen through well-correlated matrix (default 8)")
     g.add_argument("--direction", type=float, nargs=3, action="append",
                    metavar=("DZ", "DY", "DX"),
                    help="a path direction (repeat for several); replaces --paths")
-    g.add_argument("--path-length", type=float, default=100.0, metavar="UM",
-                   help="path length (µm)")
-    g.add_argument("--path-step", type=float, default=None, metavar="UM",
-                   help="sample spacing along a path (µm); default: the grid spacing")
     g.add_argument("--path-start", type=float, default=None, metavar="UM",
-                   help="first sampled radius (µm); default: the cell radius, or one step")
+                   help="first sampled radius (µm); default: where the windows clear the cell")
+    g.add_argument("--path-length", type=positive_float, default=None, metavar="UM",
+                   help="path length (µm); default: to the displacement grid's edge")
+    g.add_argument("--path-step", type=positive_float, default=None, metavar="UM",
+                   help="sample spacing along a path (µm); default: the grid spacing")
     g.add_argument("--truncate-paths", action="store_true",
-                   help="end paths at the grid's edge instead of failing")
+                   help="end paths of a given --path-length at the grid's edge instead of "
+                   "failing")
     g.add_argument("--times", type=int, nargs="+", metavar="T",
                    help="time points to average (1 = first stack after the reference); "
                    "default: all")
     g.add_argument("--noise-from", choices=("roughness", "given"), default="roughness",
-                   help="noise SD of the sampled u(r): estimated from the field's roughness, "
-                   "or --noise-sd")
+                   help="noise of the fields: from their roughness (default), or --noise-sd")
+    g.add_argument("--snr", type=float, default=5.0, metavar="K",
+                   help="end each profile before |u| falls below K noise SDs (default 5)")
 
 
-_CORRELATE_ONLY = ("centre", "cell_channel", "cell_channel_index", "cell_mask", "direction",
-                   "path_step", "path_start", "times")
+_CORRELATE_ONLY = ("centre", "cell_channel", "cell_channel_index", "cell_mask", "cells",
+                   "direction", "path_step", "path_start", "path_length", "times")
 
 
-def _load_input(args: argparse.Namespace):
-    """The u(r) table of a correlate output (None for a CSV, which the decay job reads).
+def _cells(args: argparse.Namespace, attrs: dict):
+    from dvcpipe.workflow import CellSpec, read_cells_table
 
-    For a correlate output with ``--noise-from roughness`` the estimated noise SD replaces
-    ``args.noise_sd``, so fit weights and the plotted band use it.
-    """
-    suffix = args.input.suffix.lower()
-    if suffix not in (".zarr", ".npz"):
-        used = [f"--{n.replace('_', '-')}" for n in _CORRELATE_ONLY
-                if getattr(args, n) is not None]
-        if used:
-            raise InputError(f"{', '.join(used)} apply only to a correlate output "
-                             f"(.zarr or .npz), not {args.input}")
-        return None
-    from dvcpipe.pipelines.experiment import profile_from_displacements
+    given = [x is not None for x in (args.centre, args.cell_mask, args.cells)]
+    if sum(given) > 1 or (any(given) and args.cell_channel is not None):
+        raise InputError("give one of --centre, --cell-mask, --cells, --cell-channel to "
+                         "place the cell")
+    if args.cells is not None:
+        return read_cells_table(args.cells), None, None
+    if args.centre is not None:
+        return [CellSpec(centre=tuple(args.centre), centre_units=args.centre_units)], None, None
+    if args.cell_mask is not None:
+        return [CellSpec(mask=args.cell_mask)], None, None
+    if args.cell_channel is not None:
+        return [CellSpec()], args.cell_channel, args.cell_channel_index
+    recorded = attrs.get("cell") or {}
+    if recorded.get("stack") is not None and recorded.get("channel") is not None:
+        return [CellSpec()], Path(recorded["stack"]), recorded["channel"]
+    raise InputError("place the cell with one of --centre, --cell-mask, --cells or "
+                     "--cell-channel (the store records no cell channel)")
 
-    table, noise = profile_from_displacements(
-        args.input, centre=args.centre, centre_units=args.centre_units,
-        cell_channel=args.cell_channel, cell_channel_index=args.cell_channel_index,
-        cell_mask=args.cell_mask, n_paths=args.paths, directions=args.direction,
-        length_um=args.path_length, step_um=args.path_step, r_min_um=args.path_start,
-        times=args.times, truncate=args.truncate_paths,
-        noise=args.noise_from == "roughness")
-    if args.noise_from == "roughness":
-        args.noise_sd = noise["sd_um"]
-        print(f"noise SD of u(r) from the field's roughness: {noise['sd_um']:.4g} µm "
-              f"({noise['point_sd_um']:.4g} µm per grid point)")
-    return table
+
+def _experiment(args: argparse.Namespace):
+    from dvcpipe.io.results import read_displacements
+    from dvcpipe.paths import PathSpec
+    from dvcpipe.pipelines import experiment as ex
+
+    attrs = read_displacements(args.input)[0].info.get("attrs", {})
+    cells, cell_stack, cell_channel = _cells(args, attrs)
+    if args.noise_from == "given" and args.noise_sd is None:
+        raise InputError("--noise-from given needs --noise-sd (µm per grid point)")
+    spec = PathSpec(n_paths=args.paths, directions=args.direction, start_um=args.path_start,
+                    length_um=args.path_length, step_um=args.path_step,
+                    truncate=args.truncate_paths, times=args.times)
+    return ex.Config(
+        input=ex.InputConfig(store=args.input, cell_stack=cell_stack,
+                             cell_channel=cell_channel),
+        cells=cells, paths=spec, decay_dir=".",
+        noise=ex.NoiseConfig(method=args.noise_from,
+                             point_sd_um=args.noise_sd if args.noise_from == "given" else None,
+                             snr=args.snr),
+        fit=ex.FitSettings(method=args.method, reference_power=args.reference_power,
+                           r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
+                           seed=args.seed),
+        dvc=ex.DVCConfig(mask_cells=False))
 
 
 def run(args: argparse.Namespace) -> int:
+    from dvcpipe.pipelines import run_pipeline
     from dvcpipe.pipelines.decay import Config, FitConfig
-    from dvcpipe.pipelines.decay import run as run_decay
 
-    for name in ("r_min", "r_max"):
-        value = getattr(args, name)
-        if value is not None and not value > 0:
-            raise InputError(f"--{name.replace('_', '-')} must be > 0 µm, got {value}")
-    table = _load_input(args)
+    if args.input.suffix.lower() in (".zarr", ".npz"):
+        summary = run_pipeline(_experiment(args), args.out, overwrite=args.overwrite,
+                               progress=False)
+        noise = summary["noise"]
+        print(f"noise: {noise['point_sd_um']:.2g} µm per grid point ({noise['method']}), "
+              f"{noise['sd_um']:.2g} µm on the averaged u(r)")
+        print(f"outputs in {args.out}; rerun with: dvcpipe run "
+              f"{args.out / 'config.resolved.json'} --out DIR")
+        return 0
+    used = [f"--{n.replace('_', '-')}" for n in _CORRELATE_ONLY if getattr(args, n) is not None]
+    if used:
+        raise InputError(f"{', '.join(used)} apply only to a correlate output "
+                         f"(.zarr or .npz), not {args.input}")
     fit = FitConfig(method=args.method, reference_power=args.reference_power,
-                    r_min=args.r_min, r_max=args.r_max, noise_sd=args.noise_sd,
+                    r_min=args.r_min, r_max=args.r_max,
+                    noise_sd=0.04 if args.noise_sd is None else args.noise_sd,
                     n_boot=args.bootstrap, seed=args.seed)
-    run_decay(Config(input=args.input, fit=fit), args.out, overwrite=args.overwrite,
-              table=table)
+    run_pipeline(Config(input=args.input, fit=fit), args.out, overwrite=args.overwrite,
+                 progress=False)
     return 0

@@ -35,8 +35,11 @@ def run(args: argparse.Namespace) -> int:
 
     from dvcpipe.errors import InputError
     from dvcpipe.io.atomic import check_outputs_free
+    from dvcpipe.io.atomic import atomic_path
     from dvcpipe.pipelines import run_pipeline
-    from dvcpipe.pipelines.experiment import write_synthetic_experiment
+    from dvcpipe.pipelines.config import to_toml
+    from dvcpipe.pipelines.experiment import demo_sections
+    from dvcpipe.synthetic import write_series
 
     out = args.out
     if out.exists() and not out.is_dir():
@@ -44,7 +47,12 @@ def run(args: argparse.Namespace) -> int:
     check_outputs_free([out / "experiment.toml", out / "results"], args.overwrite)
     start = time.perf_counter()
     print(f"writing the synthetic series to {out} ...")
-    truth = write_synthetic_experiment(out, seed=args.seed)
+    truth = write_series(out, seed=args.seed)
+    with atomic_path(out / "experiment.toml") as tmp:
+        tmp.write_text(to_toml(demo_sections(truth), comment=(
+            "Synthetic experiment written by `dvcpipe demo`; truth in truth.json.\n"
+            "Every setting is the default: only the files and channels are given.\n"
+            "Run it with: dvcpipe run experiment.toml --out results")))
     summary = run_pipeline(out / "experiment.toml", out / "results",
                            overwrite=args.overwrite, scheduler=args.scheduler,
                            workers=args.workers, progress=not args.no_progress)

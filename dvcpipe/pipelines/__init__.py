@@ -2,8 +2,10 @@
 
 Public surface
 --------------
-run_pipeline(path, out_dir, *, overwrite=False, scheduler=None, workers=None, progress=True)
-    Read, validate and run a pipeline file; returns the kind's summary.
+run_pipeline(path_or_config, out_dir, *, overwrite=False, scheduler=None, workers=None,
+             progress=True)
+    Read, validate and run a pipeline file (or run a validated config); returns the kind's
+    summary, and writes ``config.resolved.json``.
 load_pipeline(path) -> (module, config)
     Only read and validate it.
 
@@ -12,14 +14,15 @@ which exposes a dataclass schema ``Config`` and ``run(config, out_dir, *, overwr
 scheduler, workers, progress) -> dict``; a new kind needs only its module. Relative paths
 inside the file are resolved against the file's directory. The resolved configuration
 (absolute paths, every default filled in) is written beside the outputs as
-``config.resolved.json`` once the run has succeeded.
+``config.resolved.json`` once the run has succeeded; a kind with a
+``resolve(config, summary) -> Config`` records what the run decided from the data (e.g. where
+the paths went) so that running the resolved file again reproduces the results.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import os
 import pkgutil
 import re
@@ -28,8 +31,8 @@ from types import ModuleType
 from typing import Any
 
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_path
-from dvcpipe.pipelines.config import from_mapping, read_toml, to_plain
+from dvcpipe.io.atomic import write_json
+from dvcpipe.pipelines.config import from_mapping, read_toml
 
 __all__ = ["RESOLVED_CONFIG", "known_kinds", "load_pipeline", "run_pipeline"]
 
@@ -112,7 +115,7 @@ def load_pipeline(path: str | os.PathLike) -> tuple[ModuleType, Any]:
 
 
 def run_pipeline(
-    path: str | os.PathLike,
+    path: str | os.PathLike | Any,
     out_dir: str | os.PathLike,
     *,
     overwrite: bool = False,
@@ -124,8 +127,9 @@ def run_pipeline(
 
     Parameters
     ----------
-    path : path-like
-        A TOML file with a top-level ``kind``.
+    path : path-like or a kind's Config
+        A TOML file (or ``config.resolved.json``) with a top-level ``kind``, or an already
+        validated config object of a known kind.
     out_dir : path-like
         Output directory (created by the kind once its inputs check out).
     overwrite : bool
@@ -142,7 +146,11 @@ def run_pipeline(
     dict
         The kind's summary.
     """
-    module, config = load_pipeline(path)
+    if dataclasses.is_dataclass(path) and not isinstance(path, type):
+        config = path
+        module = _kind_module(getattr(config, "kind", None), Path("<config>"))
+    else:
+        module, config = load_pipeline(path)
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"output {out_dir} exists and is not a directory")
@@ -150,6 +158,7 @@ def run_pipeline(
                          workers=workers, progress=progress)
     # Written last, after the run succeeded: it describes the outputs now in out_dir. A kind
     # that writes it itself gets the same content replaced atomically.
-    with atomic_path(out_dir / RESOLVED_CONFIG) as tmp:
-        tmp.write_text(json.dumps(to_plain(config), indent=2) + "\n")
+    resolve = getattr(module, "resolve", None)
+    write_json(out_dir / RESOLVED_CONFIG,
+               resolve(config, summary) if resolve is not None else config)
     return summary

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import json
 import math
 import os
 import tomllib
@@ -20,19 +21,30 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
 from dvcpipe.errors import InputError
 
-__all__ = ["from_mapping", "read_toml", "to_plain"]
+__all__ = ["from_mapping", "read_toml", "to_plain", "to_toml"]
 
 T = TypeVar("T")
 
 
 def read_toml(path: str | os.PathLike) -> dict[str, Any]:
-    """Parse a TOML file, turning read and syntax errors into `InputError`."""
+    """Parse a pipeline file, turning read and syntax errors into `InputError`.
+
+    A ``.json`` file (a ``config.resolved.json`` written by a run) is read as JSON, where
+    ``null`` stands for an unset option.
+    """
     path = Path(path)
     try:
+        if path.suffix.lower() == ".json":
+            data = json.loads(path.read_text())
+            if not isinstance(data, dict):
+                raise InputError(f"{path}: a pipeline file holds a table at the top")
+            return {k: v for k, v in data.items() if v is not None}
         with path.open("rb") as fh:
             return tomllib.load(fh)
     except FileNotFoundError:
         raise InputError(f"pipeline file not found: {path}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON: {exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"{path}: not valid TOML: {exc}") from None
     except OSError as exc:
@@ -171,3 +183,30 @@ def _coerce(tp: Any, value: Any, dotted: str) -> Any:
             raise InputError(f"'{dotted}' must be a path string, got {value!r}")
         return Path(value)
     raise TypeError(f"schema type {tp!r} of '{dotted}' is not supported")
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str | Path):
+        return json.dumps(str(v))
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    return repr(v)
+
+
+def to_toml(sections: dict[str, Any], comment: str = "") -> str:
+    """TOML text of a pipeline file from ``{section: {key: value}}`` (a list: an array of
+    tables, e.g. ``cells``).
+
+    Top-level scalars (e.g. ``kind``) come first; values are plain numbers, strings, bools
+    and lists of them.
+    """
+    lines = [f"# {line}" if line else "#" for line in comment.splitlines()]
+    tables = {k: v for k, v in sections.items() if isinstance(v, dict | list)}
+    lines += [f"{k} = {_toml_value(v)}" for k, v in sections.items() if k not in tables]
+    for name, body in tables.items():
+        for entry in (body if isinstance(body, list) else [body]):
+            lines += ["", f"[[{name}]]" if isinstance(body, list) else f"[{name}]"]
+            lines += [f"{k} = {_toml_value(v)}" for k, v in entry.items() if v is not None]
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,268 @@
+"""The one correlation runner: a stack series into a resumable displacement store.
+
+`dvcpipe correlate` and the experiment pipeline both call `correlate_to_store`, so they reach
+the same defaults, record the same provenance and resume the same way.
+
+Public surface
+--------------
+SeriesSource(files, channel=None, voxel_size=None, axes=None)
+    Where the stacks are and how to read them; ``.open()`` reads them lazily.
+correlate_to_store(source, out, *, settings, mode, mask, cell, workers, threads, scheduler,
+                   progress, overwrite, log) -> list[DisplacementField]
+    Every later stack against the first (or each against the one before), each time point
+    written to the store the moment it finishes; a rerun keeps the finished ones.
+correlate_pair(source, i, j, mask, settings, threads) -> DisplacementField
+    One pair of time points of a series (the batch task; reads both stacks itself).
+file_id(path) -> dict
+    Name, size and a digest of a file's ends: enough to tell runs apart.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dvcpipe.batch import BatchError, Task, run_tasks, thread_limit, threads_per_worker
+from dvcpipe.errors import InputError
+
+__all__ = ["SeriesSource", "correlate_pair", "correlate_to_store", "file_id"]
+
+MODES = ("cumulative", "incremental")
+_DIGEST_BYTES = 1 << 20
+
+
+@dataclass(frozen=True)
+class SeriesSource:
+    """A stack series on disk: one multi-time file, or one file per time point in order.
+
+    Attributes
+    ----------
+    files : tuple of str
+        The files; the first time point is the reference.
+    channel : int or str, optional
+        The matrix channel (index, or a name where the format has channel names).
+    voxel_size : (dz, dy, dx), optional
+        µm; overrides the files' calibration.
+    axes : str, optional
+        Axis letters of files without axis metadata (e.g. ``"TZYX"``).
+    """
+
+    files: tuple[str, ...]
+    channel: int | str | None = None
+    voxel_size: tuple[float, float, float] | None = None
+    axes: str | None = None
+
+    def open(self, channel: int | str | bool | None = False):
+        """The lazy `dvcpipe.io.Stack`; `channel` other than False reads another channel."""
+        from dvcpipe.io.stacks import read_stacks
+
+        return read_stacks(list(self.files),
+                           channel=self.channel if channel is False else channel,
+                           voxel_size=self.voxel_size, axes=self.axes)
+
+
+def file_id(path: str | Path) -> dict[str, Any]:
+    """Name, size and a SHA-256 of the first and last MiB of a file."""
+    path = Path(path)
+    size = path.stat().st_size
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        h.update(f.read(_DIGEST_BYTES))
+        if size > _DIGEST_BYTES:
+            f.seek(max(_DIGEST_BYTES, size - _DIGEST_BYTES))
+            h.update(f.read(_DIGEST_BYTES))
+    return {"name": path.name, "bytes": size, "sha256_ends": h.hexdigest()}
+
+
+def correlate_pair(source: SeriesSource, i: int, j: int, mask: np.ndarray | None,
+                   settings: Mapping[str, Any], threads: int | None = None):
+    """Correlate time point `j` against time point `i` of `source` (a batch task).
+
+    Parameters
+    ----------
+    source : SeriesSource
+    i, j : int
+        Time points (0 = the first stack).
+    mask : ndarray of bool, shape (nz, ny, nx), or None
+        Reference voxels left out of every subset (the cells).
+    settings : mapping
+        Keyword arguments of `dvcpipe.dvc.correlate`.
+    threads : int, optional
+        Compute threads of this task (local workers share the machine's cores).
+    """
+    from dvcpipe.dvc import correlate
+
+    with thread_limit(threads):
+        stack = source.open()
+        return correlate(stack.data[i], stack.data[j], voxel_size=stack.voxel_size,
+                         mask=mask, **settings)
+
+
+def _run(tasks, **kwargs) -> dict[str, Any]:
+    """`run_tasks`, with bad input found inside the tasks raised as one `InputError`."""
+    try:
+        return run_tasks(tasks, **kwargs)
+    except BatchError as exc:
+        bad = [(k, e) for k, e in exc.failures.items() if isinstance(e, InputError)]
+        if len(bad) == len(exc.failures):
+            key, err = bad[0]
+            more = f" (and {len(bad) - 1} more)" if len(bad) > 1 else ""
+            raise InputError(f"{key}: {err}{more}") from exc
+        raise
+
+
+def _describe(field) -> str:
+    s = field.info.get("settings", {})
+    vs = np.asarray(s.get("voxel_size", (1.0, 1.0, 1.0)), dtype=float)
+    w, sp = np.asarray(s.get("window", (0, 0, 0))), np.asarray(s.get("spacing", (0, 0, 0)))
+    text = (f"window {'x'.join(map(str, w))} voxels ({'x'.join(f'{v:.3g}' for v in w * vs)} "
+            f"µm), spacing {'x'.join(map(str, sp))} voxels, grid "
+            f"{'x'.join(map(str, field.shape))}")
+    reason = s.get("choice") or s.get("reason")
+    if isinstance(reason, Mapping):
+        reason = reason.get("reason")
+    return text + (f"; {reason}" if reason else "")
+
+
+def correlate_to_store(
+    source: SeriesSource,
+    out: str | Path,
+    *,
+    settings: Mapping[str, Any] | None = None,
+    mode: str = "cumulative",
+    mask: np.ndarray | None = None,
+    provenance: Mapping[str, Any] | None = None,
+    workers: int | None = None,
+    threads: int | None = None,
+    scheduler: str | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> list:
+    """Displacement fields of a series, stored time point by time point in `out`.
+
+    Parameters
+    ----------
+    source : SeriesSource
+        The stacks; at least two time points.
+    out : path-like
+        A ``.zarr`` directory or ``.npz`` file (`dvcpipe.io.DisplacementStore`). A store of
+        the same inputs and settings is resumed; another is refused unless `overwrite`.
+    settings : mapping, optional
+        Keyword arguments of `dvcpipe.dvc.correlate` (preset, window, spacing, ...).
+    mode : {"cumulative", "incremental"}
+        "cumulative": every stack against the first; the time points are independent tasks,
+        run in parallel (local processes or dask) and resumable in any order.
+        "incremental": each stack against the one before, summed along trajectories
+        (`dvcpipe.dvc.correlate_series`); run in order in this process.
+    mask : ndarray of bool, shape (nz, ny, nx), optional
+        Reference voxels left out of every subset (the cells).
+    provenance : mapping, optional
+        More attributes recorded in the store (e.g. how the mask was found); a rerun with
+        different ones does not resume.
+    workers : int, optional
+        Worker processes for the time points (default: the usable CPUs; 1 runs here).
+    threads : int, optional
+        Compute threads per worker (numba and scipy.fft); default: the CPUs shared out.
+    scheduler : str, optional
+        dask.distributed scheduler address.
+    progress : bool
+        Progress bars.
+    overwrite : bool
+        Replace an existing store.
+    log : callable, optional
+        Receives one-line messages (default: print to stderr).
+
+    Returns
+    -------
+    list of DisplacementField
+        Entry k: stack k + 1 against the reference.
+
+    Raises
+    ------
+    InputError
+        Unreadable stacks, fewer than two time points, non-finite voxels, a bad setting, or
+        a store of another run.
+    """
+    from dvcpipe import __version__
+    from dvcpipe.dvc import correlate_series
+    from dvcpipe.io import DisplacementStore
+
+    if log is None:
+        def log(text: str) -> None:
+            print(text, file=sys.stderr)
+
+    if mode not in MODES:
+        raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
+    settings = {k: v for k, v in dict(settings or {}).items() if v is not None}
+    stack = source.open()
+    if len(stack) < 2:
+        raise InputError(f"{stack.source}: {len(stack)} time point; correlation needs a "
+                         "reference and at least one later stack")
+    stack.check_finite()
+    if mask is not None and tuple(mask.shape) != tuple(stack.shape[1:]):
+        raise InputError(f"cell mask has shape {tuple(mask.shape)}, the stacks "
+                         f"{tuple(stack.shape[1:])}")
+    n_times = len(stack) - 1
+    attrs = {
+        "dvcpipe_version": __version__,
+        "voxel_size": [float(v) for v in stack.voxel_size],
+        "voxel_size_source": stack.info["voxel_size_source"],
+        "unit": "µm",
+        "inputs": [file_id(p) for p in source.files],
+        "channel": source.channel,
+        "axes": stack.axes,
+        "stack_shape": list(stack.shape),
+        "settings": {**settings, "mode": mode},
+        "cell_mask_voxels": int(mask.sum()) if mask is not None else 0,
+        **dict(provenance or {}),
+    }
+    store = DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite)
+    log(f"dvcpipe {__version__} correlate: {n_times} time point(s) from {stack.source}; "
+        f"volume {tuple(stack.shape[1:])} voxels of {tuple(stack.voxel_size)} µm "
+        f"({stack.info['voxel_size_source']})"
+        + (f"; {int(mask.sum())} cell voxels left out of the subsets" if mask is not None
+           else ""))
+    done = store.finished()
+    if done:
+        log(f"  resuming {out}: {len(done)} of {n_times} time point(s) already done")
+    announced = []
+
+    def on_result(k: int, field) -> None:
+        store.write(k, field)
+        if not announced:
+            announced.append(True)
+            log("  " + _describe(field))
+
+    if not store.complete:
+        if mode == "cumulative":
+            tasks = [Task(f"time point {k + 1}", correlate_pair,
+                          (source, 0, k + 1, mask, settings,
+                           threads if threads is not None
+                           else threads_per_worker(workers, n_times - len(done))))
+                     for k in range(n_times)]
+            _run(tasks, is_done=lambda key: store.is_done(int(key.split()[-1]) - 1),
+                 on_result=lambda key, f: on_result(int(key.split()[-1]) - 1, f),
+                 scheduler=scheduler, workers=workers, progress=progress,
+                 desc="time points")
+        else:
+            with thread_limit(threads):
+                correlate_series(stack.data, mode=mode, done=done, on_result=on_result,
+                                 progress=progress, voxel_size=stack.voxel_size, mask=mask,
+                                 **settings)
+    fields = [store.read(k) for k in range(n_times)]
+    if not announced:
+        log("  " + _describe(fields[0]))
+    for k, f in enumerate(fields):
+        valid = float(np.mean(f.valid)) if f.valid.size else 0.0
+        mag = f.magnitude[f.valid]
+        median = f"{float(np.median(mag)):.3g} µm" if mag.size else "n/a"
+        log(f"  stack {k + 1}: {'converged' if f.converged else 'NOT converged'}, "
+            f"{f.info.get('iterations')} iterations, {valid:.0%} valid, median |u| {median}")
+    return fields

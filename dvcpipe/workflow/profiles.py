@@ -1,0 +1,230 @@
+"""u(r) of every cell from displacement fields: sampling, the noise, and where the signal ends.
+
+Public surface
+--------------
+CellProfile
+    One cell's body, sampled profile, the table the fit uses and how far the signal reaches.
+sample_cells(fields, bodies, labels, spec, *, voxel_size, point_sd, snr) -> list[CellProfile]
+    Radial paths from each cell (`dvcpipe.paths.radial_profile`), the profile ended where
+    |u| falls to `snr` noise SDs (`dvcpipe.paths.signal_reach`).
+point_noise(method, fields, bodies, *, repeat, given) -> dict
+    The noise SD of one displacement component at one grid point, by the named method.
+profiles_table(profiles) -> DataFrame
+    ``profiles.csv``: every cell's averaged u(r) (``path = "mean"``) and each path's
+    time-averaged u(r), with SD and count, and which rows the fit uses.
+paths_record(profiles) -> dict
+    ``paths.json``: each cell's centre, how it was found, directions, radii and reach.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from dvcpipe.errors import InputError
+from dvcpipe.paths import (
+    CellBody,
+    PathSpec,
+    RadialProfile,
+    field_noise,
+    radial_profile,
+    roughness_noise,
+    signal_reach,
+)
+
+__all__ = ["CellProfile", "paths_record", "point_noise", "profiles_table", "sample_cells"]
+
+
+@dataclass(frozen=True)
+class CellProfile:
+    """One cell's u(r).
+
+    Attributes
+    ----------
+    label : str
+    body : CellBody
+    profile : RadialProfile
+        Every sample along the paths.
+    table : DataFrame
+        The averaged rows the fit uses: ``cell, r_um, u_um, u_sd, n_samples[, model_valid]``,
+        radii up to `reach_um`.
+    reach_um : float
+        The last radius kept: beyond it |u| is below `snr` noise SDs (inf: never).
+    spec : PathSpec
+        The paths as placed (directions, start, length, step, times), which reproduces them.
+    """
+
+    label: str
+    body: CellBody
+    profile: RadialProfile
+    table: pd.DataFrame
+    reach_um: float
+    spec: PathSpec
+
+    def units(self) -> pd.DataFrame:
+        """The per-path, time-averaged rows within the reach (the resampling units)."""
+        units = self.profile.units()
+        return units[units["r_um"] <= self.reach_um + 1e-9].assign(cell=self.label)
+
+
+def _placed(spec: PathSpec, prof: RadialProfile) -> PathSpec:
+    p = prof.paths
+    return replace(spec, directions=[tuple(map(float, d)) for d in p.directions],
+                   start_um=float(p.r_um[0]), length_um=float(p.lengths_um.max()),
+                   step_um=float(p.r_um[1] - p.r_um[0]) if len(p.r_um) > 1 else spec.step_um,
+                   truncate=True, times=list(prof.times))
+
+
+def sample_cells(
+    fields: Sequence,
+    bodies: Sequence[CellBody],
+    labels: Sequence[str],
+    spec: PathSpec | Sequence[PathSpec],
+    *,
+    voxel_size: Sequence[float],
+    point_sd: float | None = None,
+    snr: float = 5.0,
+) -> list[CellProfile]:
+    """Sample every cell's u(r) and end each profile where the signal does.
+
+    Parameters
+    ----------
+    fields : sequence of DisplacementField
+        Field k is stack time point k + 1 against the reference.
+    bodies, labels : sequences
+        The cells (`dvcpipe.workflow.locate_cells`) and their labels.
+    spec : PathSpec, or one per cell
+    voxel_size : (dz, dy, dx)
+        µm of the stacks.
+    point_sd : float, optional
+        Noise SD of one component at one grid point (`point_noise`); without it the
+        profiles are not ended early.
+    snr : float
+        A profile ends before the first radius where its mean |u| is below ``snr * point_sd``.
+
+    Raises
+    ------
+    InputError
+        Any error of `dvcpipe.paths.radial_profile`, naming the cell.
+    """
+    specs = [spec] * len(bodies) if isinstance(spec, PathSpec) else list(spec)
+    out = []
+    for body, label, sp in zip(bodies, labels, specs, strict=True):
+        try:
+            prof = radial_profile(fields, body, sp, voxel_size=voxel_size, cell=label)
+        except InputError as exc:
+            raise InputError(f"cell {label}: {exc}") from None
+        table = prof.table
+        reach = float("inf") if point_sd is None else signal_reach(table, point_sd, snr=snr)
+        out.append(CellProfile(label=label, body=body, profile=prof,
+                               table=table[table["r_um"] <= reach + 1e-9].reset_index(
+                                   drop=True),
+                               reach_um=reach, spec=_placed(sp, prof)))
+    return out
+
+
+def point_noise(
+    method: str,
+    fields: Sequence,
+    bodies: Sequence[CellBody],
+    *,
+    repeat=None,
+    given: float | None = None,
+    near_um: float = 0.0,
+) -> dict[str, Any]:
+    """Noise SD (µm) of one displacement component at one grid point.
+
+    Parameters
+    ----------
+    method : {"roughness", "repeat", "given"}
+        "repeat": the spread of `repeat`, a field between the reference and a second scan
+        of the unchanged gel (the best estimate); "roughness": the fields' second
+        differences away from the cells (an underestimate where subsets overlap);
+        "given": `given`.
+    fields : sequence of DisplacementField
+    bodies : sequence of CellBody
+        Their near fields are left out of the roughness: two body radii, at least `near_um`.
+    repeat : DisplacementField, optional
+    given : float, optional
+    near_um : float
+        Smallest exclusion radius (e.g. where the paths start).
+
+    Returns
+    -------
+    dict
+        ``method`` and ``point_sd_um``.
+    """
+    if method == "given":
+        if given is None or not given > 0:
+            raise InputError("noise method 'given' needs a positive point SD (µm)")
+        return {"method": method, "point_sd_um": float(given)}
+    if method == "repeat":
+        if repeat is None:
+            raise InputError("noise method 'repeat' needs a repeat scan of the reference")
+        return {"method": method, "point_sd_um": field_noise(repeat, method="repeat")}
+    if method != "roughness":
+        raise InputError(f"noise method must be 'roughness', 'repeat' or 'given', "
+                         f"got {method!r}")
+    radii = [max(2.0 * (b.radius_um or 0.0), near_um) for b in bodies]
+    return {"method": method,
+            "point_sd_um": roughness_noise(fields, [b.centre_um for b in bodies], radii)}
+
+
+def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
+    """Averaged and per-path rows of every cell (``profiles.csv``).
+
+    Columns ``cell, path, r_um, u_um, u_sd, n_samples, model_valid, used``: ``path`` is
+    ``"mean"`` for the average over paths and time points (what the fit sees where
+    ``used``), else the path number (1-based) with its mean over time points, the SD over
+    them and their number.
+    """
+    rows = []
+    for cp in profiles:
+        t = cp.profile.table.copy()
+        t.insert(1, "path", "mean")
+        if "model_valid" not in t.columns:
+            t["model_valid"] = True
+        t["used"] = t["r_um"] <= cp.reach_um + 1e-9
+        rows.append(t)
+        s = cp.profile.samples                          # (n_times, n_paths, n_r)
+        ok = np.isfinite(s)
+        count = ok.sum(axis=0)
+        mean = np.where(count > 0, np.where(ok, s, 0.0).sum(axis=0) / np.maximum(count, 1),
+                        np.nan)
+        dev = np.where(ok, s - mean[None], 0.0)
+        sd = np.where(count > 1, np.sqrt((dev * dev).sum(axis=0) / np.maximum(count - 1, 1)),
+                      np.nan)
+        clear = cp.profile.paths.clear
+        r = cp.profile.paths.r_um
+        for p in range(s.shape[1]):
+            have = count[p] > 0
+            rows.append(pd.DataFrame({
+                "cell": cp.label, "path": str(p + 1), "r_um": r[have], "u_um": mean[p, have],
+                "u_sd": sd[p, have], "n_samples": count[p, have],
+                "model_valid": clear[p, have] if clear is not None else True,
+                "used": r[have] <= cp.reach_um + 1e-9}))
+    return pd.concat(rows, ignore_index=True)
+
+
+def paths_record(profiles: Sequence[CellProfile]) -> dict[str, Any]:
+    """Each cell's centre, radius, directions, radii and reach (``paths.json``)."""
+    return {
+        cp.label: {
+            "centre_um": cp.body.centre_um.tolist(),
+            "centre_method": cp.body.method,
+            "radius_um": cp.body.radius_um,
+            "directions_zyx": cp.profile.paths.directions.tolist(),
+            "lengths_um": cp.profile.paths.lengths_um.tolist(),
+            "start_um": float(cp.profile.paths.r_um[0]),
+            "step_um": cp.spec.step_um,
+            "signal_reach_um": cp.reach_um,
+            "r_fitted_um": ([float(cp.table.r_um.min()), float(cp.table.r_um.max())]
+                            if len(cp.table) else None),
+            "times": list(cp.profile.times),
+        }
+        for cp in profiles
+    }
