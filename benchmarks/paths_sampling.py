@@ -53,7 +53,7 @@ def bench_interpolation() -> pd.DataFrame:
 
 
 def bench_averaging(demo: Path) -> pd.DataFrame | None:
-    from dvcpipe.fit import fit_cells
+    from dvcpipe.fit import FitOptions, fit_cells
     from dvcpipe.io import read_displacements
     from dvcpipe.paths import radial_profile
     from dvcpipe.pipelines.experiment import store_names
@@ -75,7 +75,7 @@ def bench_averaging(demo: Path) -> pd.DataFrame | None:
                                   r_min_um=24.0, times=times, voxel_size=vs)
             t = prof.table
             expect = u0[times].mean() * (a / t["r_um"]) ** n_true
-            fit = fit_cells(t, method="log", n_boot=10).fits.iloc[0]
+            fit = fit_cells(t, FitOptions(method="log", n_boot=10)).fits.iloc[0]
             rows.append({"time_points": len(times), "paths": n_paths,
                          "n": fit["n"], "n_error": fit["n"] - n_true,
                          "rms_rel_error_u": float(np.sqrt(np.mean((t["u_um"] / expect - 1)

@@ -54,11 +54,11 @@ def test_compare_table_figure_and_resume(tmp_path):
     table = pd.read_csv(out / "comparison.csv")
     cells = table[table["source"] == "cell"]
     # The cells' n are the decay fits of the same table with the same method.
-    from dvcpipe.fit import fit_cells
+    from dvcpipe.fit import FitOptions, fit_cells
     from dvcpipe.io import read_decay_table
 
     ref = fit_cells(read_decay_table(ROOT / "data" / "fibroblasts_fibrin_3d.csv"),
-                    method="log", n_boot=20)
+                    FitOptions(method="log", n_boot=20))
     assert cells["n"].to_numpy() == pytest.approx(ref.fits["n"].to_numpy(), rel=1e-12)
     assert set(table.loc[table["source"] == "continuum", "n"]) == {1.0, 2.0}
     # Normalised curves pass through 1 at r_ref (fitted value for cells, interpolated for

@@ -110,7 +110,8 @@ def _load_input(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
-    from dvcpipe.pipelines.decay import Config, FitConfig
+    from dvcpipe.fit import FitOptions
+    from dvcpipe.pipelines.decay import Config
     from dvcpipe.pipelines.decay import run as run_decay
 
     for name in ("r_min", "r_max"):
@@ -118,9 +119,9 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and not value > 0:
             raise InputError(f"--{name.replace('_', '-')} must be > 0 µm, got {value}")
     table = _load_input(args)
-    fit = FitConfig(method=args.method, reference_power=args.reference_power,
-                    r_min=args.r_min, r_max=args.r_max, noise_sd=args.noise_sd,
-                    n_boot=args.bootstrap, seed=args.seed)
+    fit = FitOptions(method=args.method, reference_power=args.reference_power,
+                     r_min=args.r_min, r_max=args.r_max, noise_sd=args.noise_sd,
+                     n_boot=args.bootstrap, seed=args.seed)
     run_decay(Config(input=args.input, fit=fit), args.out, overwrite=args.overwrite,
               table=table)
     return 0

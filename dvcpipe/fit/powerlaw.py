@@ -2,8 +2,11 @@
 
 Models, for distance r (µm) from the cell centre and displacement magnitude u (µm):
 
-- power law ``u = A r^-n`` (A, n free; or n fixed, the linear-elastic reference);
-- finite domain ``u = A r^-n + B r^n`` (the second term is the image of a bounded matrix).
+- power law ``u = A·shape(r, n)`` with ``shape = r^-n`` unless an instrument model is given
+  (A, n free; or n fixed, the linear-elastic reference). One fitting function,
+  `power_law`, backs the two lmfit models `POWER_LAW` (on u) and `LOG_POWER_LAW` (on ln u);
+- finite domain ``u = A r^-n + B r^n`` (the second term is the image of a bounded matrix),
+  always analytic.
 
 Two fit methods:
 
@@ -14,38 +17,73 @@ Two fit methods:
 ``"weighted"``
     least squares on u with weights ``1 / noise_sd``: the maximum-likelihood estimate when
     the noise is additive, Gaussian and of constant SD, as the 0.04 µm measurement noise is.
+    Constant weights do not move the fit, so an unknown noise SD (None) gives the same fit.
 
 Standard errors come from lmfit's covariance scaled by the reduced chi-square, so they reflect
 the scatter actually seen about the model rather than the nominal noise alone.
+
+An instrument model ``shape(r_um, n) -> ndarray`` gives the predicted u/A at radii r for a
+field ``A r^-n`` as the instrument measures it (e.g. averaged over correlation windows). It
+must be vectorised over r and smooth in n. Fits call it once per trial n on all radii; the
+bootstrap refits profile A out in closed form and search n alone, and index one evaluation on
+the cell's radii rather than calling it per resampled point.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 
 import lmfit
 import numpy as np
+from scipy.optimize import minimize_scalar
+
+from dvcpipe.fit.options import METHODS
 
 __all__ = [
+    "LOG_POWER_LAW",
     "METHODS",
-    "PowerLawFit",
+    "POWER_LAW",
     "FiniteDomainFit",
-    "fit_power_law",
-    "fit_finite_domain",
+    "PowerInterval",
+    "PowerLawFit",
+    "Shape",
     "bootstrap_power",
+    "fit_finite_domain",
+    "fit_power_law",
+    "log_power_law",
+    "power_law",
     "rms_error",
 ]
 
-METHODS = ("log", "weighted")
+Shape = Callable[[np.ndarray, float], np.ndarray]
 
 # Exponent bounds: wide enough for any physical decay, finite so a degenerate data set cannot
-# send the optimiser to overflow.
+# send the optimiser to overflow. A free fit that ends on one has found no minimum.
 _N_BOUNDS = (-10.0, 10.0)
+_TINY = 1e-300
+
+
+def power_law(r: np.ndarray, A: float, n: float, shape: Shape | None = None) -> np.ndarray:
+    """``u = A·shape(r, n)``, µm; `shape` defaults to ``r^-n`` (r in µm)."""
+    return A * _shape_values(r, n, shape)
+
+
+def log_power_law(r: np.ndarray, A: float, n: float,
+                  shape: Shape | None = None) -> np.ndarray:
+    """``ln u`` of `power_law` (clipped so a trial step with u <= 0 stays finite)."""
+    return np.log(np.clip(power_law(r, A, n, shape), _TINY, None))
+
+
+POWER_LAW = lmfit.Model(power_law, independent_vars=["r", "shape"], name="power_law")
+LOG_POWER_LAW = lmfit.Model(log_power_law, independent_vars=["r", "shape"],
+                            name="log_power_law")
+_MODELS = {"weighted": POWER_LAW, "log": LOG_POWER_LAW}
 
 
 @dataclass(frozen=True)
 class PowerLawFit:
-    """Result of fitting ``u = A r^-n``.
+    """Result of fitting ``u = A·shape(r, n)`` (``shape = r^-n`` by default).
 
     Attributes
     ----------
@@ -56,34 +94,49 @@ class PowerLawFit:
     A_stderr, n_stderr : float
         One-sigma standard errors; NaN when they cannot be estimated (too few points, a
         fixed parameter, or a singular covariance).
+    cov_A_n, corr_A_n : float
+        Covariance and correlation of A and n; NaN when n is fixed or not estimated.
     rms : float
         Root-mean-square error of the fit on u, µm.
+    aic, bic : float
+        Akaike and Bayesian information criteria of the fit (on ln u for ``"log"``).
     n_fixed : bool
         Whether n was held fixed.
     method : str
         ``"log"`` or ``"weighted"``.
     success : bool
-        Whether the optimiser reported convergence.
+        Whether the optimiser converged (and a free n did not end on its bound ±10).
     message : str
-        The optimiser's message.
+        The optimiser's message, or why the fit failed.
     n_points : int
         Number of points fitted.
+    shape : callable or None
+        The instrument model used (None: ``r^-n``).
+    result : lmfit.model.ModelResult or None
+        The full lmfit result (fit report, covariance); None when the model could not be
+        evaluated.
     """
 
     A: float
     n: float
     A_stderr: float
     n_stderr: float
+    cov_A_n: float
+    corr_A_n: float
     rms: float
+    aic: float
+    bic: float
     n_fixed: bool
     method: str
     success: bool
     message: str
     n_points: int
+    shape: Shape | None = field(default=None, repr=False, compare=False)
+    result: lmfit.model.ModelResult | None = field(default=None, repr=False, compare=False)
 
     def __call__(self, r: np.ndarray) -> np.ndarray:
         """The fitted u at distances `r` (µm)."""
-        return self.A * np.asarray(r, dtype=np.float64) ** -self.n
+        return power_law(np.asarray(r, dtype=np.float64), self.A, self.n, self.shape)
 
 
 @dataclass(frozen=True)
@@ -108,6 +161,37 @@ class FiniteDomainFit:
         return self.A * r**-self.n + self.B * r**self.n
 
 
+@dataclass(frozen=True)
+class PowerInterval:
+    """Bootstrap percentile interval of the free power n.
+
+    Attributes
+    ----------
+    low, high : float
+        The ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles of the refitted
+        n; NaN when no refit succeeded.
+    samples : ndarray, shape (n_boot,)
+        Refitted n of every resample, NaN where the refit failed.
+    n_success : int
+        Refits that gave a finite n inside the bounds.
+    resampled : {"points", "units"}
+        What was drawn with replacement.
+    confidence : float
+    """
+
+    low: float
+    high: float
+    samples: np.ndarray = field(repr=False)
+    n_success: int
+    resampled: str
+    confidence: float
+
+    @property
+    def n_boot(self) -> int:
+        """Number of resamples drawn."""
+        return int(self.samples.size)
+
+
 def rms_error(u: np.ndarray, model: np.ndarray) -> float:
     """Root-mean-square difference of `u` and `model` (same units as u)."""
     d = np.asarray(u, dtype=np.float64) - np.asarray(model, dtype=np.float64)
@@ -119,10 +203,11 @@ def fit_power_law(
     u: np.ndarray,
     *,
     method: str = "log",
-    noise_sd: float = 0.04,
+    noise_sd: float | None = None,
     n: float | None = None,
+    shape: Shape | None = None,
 ) -> PowerLawFit:
-    """Fit ``u = A r^-n`` to one decay curve.
+    """Fit ``u = A·shape(r, n)`` (``shape = r^-n`` by default) to one decay curve.
 
     Parameters
     ----------
@@ -131,42 +216,66 @@ def fit_power_law(
     u : array_like, shape (k,)
         Displacement magnitudes, µm (> 0 for ``method="log"``).
     method : {"log", "weighted"}
-        Least squares on ln u, or on u weighted by ``1 / noise_sd``.
-    noise_sd : float
-        Measurement noise SD on u, µm (weights of the ``"weighted"`` method).
+        Least squares on ln u (`LOG_POWER_LAW`), or on u (`POWER_LAW`) weighted by
+        ``1 / noise_sd``.
+    noise_sd : float, optional
+        Measurement noise SD on u, µm (weights of the ``"weighted"`` method; None: uniform).
     n : float, optional
         Hold the power fixed at this value (the linear-elastic reference fit); only A is fitted.
+    shape : callable, optional
+        Instrument model ``shape(r, n) -> ndarray`` of u/A, shape (k,), > 0.
 
     Returns
     -------
     PowerLawFit
+        ``success`` is False (with the reason in ``message``) when the optimiser failed,
+        the model gave non-finite values, or a free n ended on its bound ±10.
+
+    Examples
+    --------
+    >>> r = np.geomspace(10.0, 80.0, 12)
+    >>> fit = fit_power_law(r, 3.0 * r**-0.5)
+    >>> round(fit.n, 6), round(fit.A, 6)
+    (0.5, 3.0)
     """
     r, u = _check_curve(r, u, method, n_params=1 if n is not None else 2)
+    n0 = _loglog_guess(r, u)[0] if n is None else float(n)
+    s0 = _shape_values(r, n0, shape)
+    if s0.shape != r.shape or not np.all(np.isfinite(s0) & (s0 > 0)):
+        return _failed(r, method, n, shape, f"the instrument model gave {s0.shape} values "
+                       f"(finite, > 0 needed for {r.shape}) at n = {n0:.3g}")
     params = lmfit.Parameters()
-    n0, a0 = _loglog_guess(r, u)
-    if n is not None:
-        n0 = float(n)
-        a0 = float(np.exp(np.mean(np.log(np.clip(u, 1e-300, None)) + n0 * np.log(r))))
-    params.add("A", value=a0, min=0.0)
+    params.add("A", value=max(_amplitude(u, s0, method), 1e-12), min=0.0)
     params.add("n", value=n0, min=_N_BOUNDS[0], max=_N_BOUNDS[1], vary=n is None)
-    lnr = np.log(r)
-
-    def model(p):
-        return p["A"].value * np.exp(-p["n"].value * lnr)
-
-    result = lmfit.minimize(_residual_function(model, u, method, noise_sd), params)
+    data = np.log(u) if method == "log" else u
+    weights = None if method == "log" or noise_sd is None else np.full(r.size, 1.0 / noise_sd)
+    try:
+        with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+            result = _MODELS[method].fit(data, params, r=r, shape=shape, weights=weights)
+    except ValueError as exc:  # lmfit refuses a model that evaluates to NaN
+        return _failed(r, method, n, shape, str(exc))
     p = result.params
+    success, message = bool(result.success), str(result.message)
+    if n is None and np.any(np.isclose(p["n"].value, _N_BOUNDS, rtol=0.0, atol=1e-6)):
+        success, message = False, f"n ended on its bound {p['n'].value:g}: no minimum inside"
+    cov, corr = _cov_corr(result)
     return PowerLawFit(
         A=float(p["A"].value),
         n=float(p["n"].value),
         A_stderr=_stderr(p["A"]),
         n_stderr=_stderr(p["n"]),
-        rms=rms_error(u, model(p)),
+        cov_A_n=cov,
+        corr_A_n=corr,
+        rms=rms_error(u, power_law(r, p["A"].value, p["n"].value, shape)),
+        aic=float(result.aic),
+        bic=float(result.bic),
         n_fixed=n is not None,
         method=method,
-        success=bool(result.success),
-        message=str(result.message),
+        success=success,
+        message=message,
         n_points=len(r),
+        shape=shape,
+        result=result,
     )
 
 
@@ -175,12 +284,13 @@ def fit_finite_domain(
     u: np.ndarray,
     *,
     method: str = "log",
-    noise_sd: float = 0.04,
+    noise_sd: float | None = None,
 ) -> FiniteDomainFit:
     """Fit the finite-domain form ``u = A r^-n + B r^n`` (n >= 0, B of either sign).
 
-    Parameters and methods as in `fit_power_law`. With three parameters, three points fit
-    exactly and leave no error estimate (stderrs NaN).
+    Parameters and methods as in `fit_power_law` (no instrument model: this form stays
+    analytic). With three parameters, three points fit exactly and leave no error estimate
+    (stderrs NaN).
     """
     r, u = _check_curve(r, u, method, n_params=3)
     start = fit_power_law(r, u, method=method, noise_sd=noise_sd)
@@ -194,7 +304,19 @@ def fit_finite_domain(
         rn = r ** p["n"].value
         return p["A"].value / rn + p["B"].value * rn
 
-    result = lmfit.minimize(_residual_function(model, u, method, noise_sd), params)
+    if method == "log":
+        lnu = np.log(u)
+
+        def residual(p):
+            # Clip so a trial step with a non-positive model gives a large, finite residual.
+            return np.log(np.clip(model(p), _TINY, None)) - lnu
+    else:
+        sd = 1.0 if noise_sd is None else noise_sd
+
+        def residual(p):
+            return (model(p) - u) / sd
+
+    result = lmfit.minimize(residual, params)
     p = result.params
     return FiniteDomainFit(
         A=float(p["A"].value),
@@ -216,41 +338,141 @@ def bootstrap_power(
     u: np.ndarray,
     *,
     method: str = "log",
-    noise_sd: float = 0.04,
     n_boot: int = 1000,
     seed: int = 0,
     confidence: float = 0.95,
-) -> tuple[float, float, np.ndarray]:
-    """Percentile bootstrap interval of the free power n, resampling points with replacement.
+    shape: Shape | None = None,
+    units: np.ndarray | None = None,
+    n_start: float | None = None,
+) -> PowerInterval:
+    """Percentile bootstrap interval of the free power n.
 
-    Resamples with fewer than three distinct distances cannot determine a power and are
-    drawn again.
+    Without `units`, points are resampled with replacement; resamples with fewer than three
+    distinct distances cannot determine a power and are drawn again (at most ``100 n_boot``
+    draws in all). With `units`, whole sampling units (rows) are resampled with replacement,
+    re-averaged at each r (NaN-mean) and refitted: errors correlated along r within a unit
+    then widen the interval as they should. A unit resample whose average covers fewer than
+    three distances, or has u <= 0 with the log method, is a failed refit.
+
+    Each refit minimises the method's least squares over n with A in closed form (the same
+    optimum as `fit_power_law`), so a slow instrument model is called once per trial n.
+
+    Parameters
+    ----------
+    r, u : array_like, shape (k,)
+        The fitted curve (µm); u is the NaN-mean of `units` when those are given.
+    method : {"log", "weighted"}
+    n_boot : int
+        Resamples (>= 10).
+    seed : int
+    confidence : float
+        In (0, 1).
+    shape : callable, optional
+        Instrument model, as in `fit_power_law`.
+    units : array_like, shape (m, k), optional
+        u of each independent sampling unit (one radial path at one time point) at the
+        distances `r`, µm; NaN where a unit has no sample.
+    n_start : float, optional
+        Starting n of each refit (the full fit's n); default: the log–log line.
 
     Returns
     -------
-    low, high : float
-        The ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles of n.
-    samples : ndarray, shape (n_boot,)
-        The bootstrap values of n.
+    PowerInterval
     """
     r, u = _check_curve(r, u, method, n_params=2)
     if n_boot < 10:
         raise ValueError(f"n_boot must be at least 10, got {n_boot}")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence must lie in (0, 1), got {confidence}")
     if len(np.unique(r)) < 3:
         raise ValueError("bootstrap needs at least three distinct distances")
+    n0 = _loglog_guess(r, u)[0] if n_start is None or not np.isfinite(n_start) else n_start
+
+    def full_shape(n: float) -> np.ndarray:
+        return _shape_values(r, n, shape)
+
     rng = np.random.default_rng(seed)
-    samples = np.empty(n_boot)
+    samples = np.full(n_boot, np.nan)
     k = len(r)
-    i = 0
-    while i < n_boot:
-        idx = rng.integers(0, k, size=k)
-        if len(np.unique(r[idx])) < 3:
-            continue
-        samples[i] = fit_power_law(r[idx], u[idx], method=method, noise_sd=noise_sd).n
-        i += 1
-    alpha = (1.0 - confidence) / 2.0
-    low, high = np.quantile(samples, [alpha, 1.0 - alpha])
-    return float(low), float(high), samples
+    if units is None:
+        i = draws = 0
+        while i < n_boot and draws < 100 * n_boot:
+            draws += 1
+            idx = rng.integers(0, k, size=k)
+            if len(np.unique(r[idx])) < 3:
+                continue
+            samples[i] = _refit_n(u[idx], lambda n, idx=idx: full_shape(n)[idx], method, n0)
+            i += 1
+        resampled = "points"
+    else:
+        units = np.asarray(units, dtype=np.float64)
+        if units.ndim != 2 or units.shape[1] != k:
+            raise ValueError(f"units must have shape (m, {k}), got {units.shape}")
+        m = units.shape[0]
+        for i in range(n_boot):
+            drawn = units[rng.integers(0, m, size=m)]
+            seen = np.isfinite(drawn).any(axis=0)
+            if len(np.unique(r[seen])) < 3:
+                continue
+            ub = np.nanmean(drawn[:, seen], axis=0)
+            if method == "log" and np.any(ub <= 0):
+                continue
+            samples[i] = _refit_n(ub, lambda n, seen=seen: full_shape(n)[seen], method, n0)
+        resampled = "units"
+    ok = np.isfinite(samples)
+    if ok.any():
+        alpha = (1.0 - confidence) / 2.0
+        low, high = (float(q) for q in np.quantile(samples[ok], [alpha, 1.0 - alpha]))
+    else:
+        low = high = float("nan")
+    return PowerInterval(low=low, high=high, samples=samples, n_success=int(ok.sum()),
+                         resampled=resampled, confidence=float(confidence))
+
+
+def _refit_n(u: np.ndarray, shape_at: Callable[[float], np.ndarray], method: str,
+             n0: float) -> float:
+    """Least-squares n with A profiled out (closed form); NaN when no minimum is found."""
+    y = np.log(u) if method == "log" else u
+
+    def cost(n: float) -> float:
+        s = shape_at(n)
+        if method == "log":
+            d = y - np.log(np.clip(s, _TINY, None))
+            d = d - d.mean()  # the best ln A for this n
+        else:
+            d = y - max(_amplitude(y, s, method), 0.0) * s
+        c = float(d @ d)
+        return c if np.isfinite(c) else 1e300
+
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        res = minimize_scalar(cost, bracket=(n0 - 0.05, n0 + 0.05), method="brent",
+                              options={"xtol": 1e-10, "maxiter": 200})
+    n = float(res.x)
+    if not (res.success and np.isfinite(n) and _N_BOUNDS[0] < n < _N_BOUNDS[1]):
+        return float("nan")
+    return n
+
+
+def _amplitude(u: np.ndarray, s: np.ndarray, method: str) -> float:
+    """Least-squares A of ``u ≈ A s`` for given shape values: geometric (log) or linear."""
+    if method == "log":
+        return float(np.exp(np.mean(np.log(u) - np.log(np.clip(s, _TINY, None)))))
+    return float((u @ s) / (s @ s))
+
+
+def _shape_values(r: np.ndarray, n: float, shape: Shape | None) -> np.ndarray:
+    if shape is None:
+        return np.exp(-n * np.log(r))
+    return np.asarray(shape(r, n), dtype=np.float64)
+
+
+def _failed(r: np.ndarray, method: str, n: float | None, shape: Shape | None,
+            message: str) -> PowerLawFit:
+    nan = float("nan")
+    return PowerLawFit(A=nan, n=nan if n is None else float(n), A_stderr=nan, n_stderr=nan,
+                       cov_A_n=nan, corr_A_n=nan, rms=nan, aic=nan, bic=nan,
+                       n_fixed=n is not None, method=method, success=False, message=message,
+                       n_points=len(r), shape=shape, result=None)
 
 
 def _check_curve(r, u, method: str, n_params: int) -> tuple[np.ndarray, np.ndarray]:
@@ -277,20 +499,16 @@ def _loglog_guess(r: np.ndarray, u: np.ndarray) -> tuple[float, float]:
     return float(np.clip(-slope, *_N_BOUNDS)), float(np.exp(intercept))
 
 
-def _residual_function(model, u: np.ndarray, method: str, noise_sd: float):
-    if method == "log":
-        lnu = np.log(u)
-
-        def residual(p):
-            # Clip so a trial step with a non-positive model gives a large, finite residual.
-            return np.log(np.clip(model(p), 1e-300, None)) - lnu
-    else:
-        if not noise_sd > 0:
-            raise ValueError(f"noise_sd must be > 0, got {noise_sd}")
-
-        def residual(p):
-            return (model(p) - u) / noise_sd
-    return residual
+def _cov_corr(result: lmfit.model.ModelResult) -> tuple[float, float]:
+    """Covariance and correlation of A and n from lmfit's (scaled) covariance matrix."""
+    covar = result.covar
+    names = list(result.var_names or [])
+    if covar is None or "A" not in names or "n" not in names:
+        return float("nan"), float("nan")
+    i, j = names.index("A"), names.index("n")
+    cov = float(covar[i, j])
+    denom = np.sqrt(covar[i, i] * covar[j, j])
+    return cov, float(cov / denom) if denom > 0 else float("nan")
 
 
 def _stderr(param: lmfit.Parameter) -> float:

@@ -7,7 +7,7 @@ A TOML file such as ``pipelines/model_vs_data.toml``::
     cell_radius_um = 10.0       # a, to put the cells' r in units of the cell radius
     r_ref = 3.0                 # every curve is normalised to 1 at r = r_ref · a
 
-    [fit]                       # dvcpipe.fit.fit_cells options for the cells
+    [fit]                       # dvcpipe.fit.FitOptions for the cells
     method = "log"
 
     [models]                    # 3D contracting-sphere runs (dvcpipe.network.scenes.sphere)
@@ -24,7 +24,7 @@ The cells are fitted with ``u = A r^-n`` (`dvcpipe.fit.fit_cells` on
 mean ± SD over seeds of the sphere's ``n_power``. The continuum references are the lines
 ``r^-2`` (3D linear elasticity) and ``r^-1`` (3D, zero compression stiffness).
 
-Public surface: `Config`, `FitConfig`, `ModelConfig`, `run` (the protocol of ``dvcpipe run``).
+Public surface: `Config`, `ModelConfig`, `run` (the protocol of ``dvcpipe run``).
 
 Outputs in ``out_dir``: ``models/<key>.json|.npz`` (one sphere run each, kept: a rerun only
 computes missing ones; ``models.reuse`` lists directories whose identical runs are copied
@@ -47,18 +47,9 @@ from typing import Any, Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.fit.options import FitOptions
 
-__all__ = ["Config", "FitConfig", "ModelConfig", "run"]
-
-
-@dataclass(frozen=True)
-class FitConfig:
-    """Options of `dvcpipe.fit.fit_cells` for the measured cells."""
-
-    method: Literal["log", "weighted"] = "log"
-    noise_sd: float = 0.04
-    n_boot: int = 200
-    seed: int = 0
+__all__ = ["Config", "ModelConfig", "run"]
 
 
 @dataclass(frozen=True)
@@ -97,7 +88,8 @@ class Config:
         Cell radius a (µm) that scales the measured r.
     r_ref : float
         Normalisation radius in units of a, inside every cell's measured range.
-    fit : FitConfig
+    fit : FitOptions
+        Options of the cells' decay fits (`dvcpipe.fit.fit_cells`).
     models : ModelConfig
     """
 
@@ -105,7 +97,7 @@ class Config:
     data: Path = Path("data/fibroblasts_fibrin_3d.csv")
     cell_radius_um: float = 10.0
     r_ref: float = 3.0
-    fit: FitConfig = field(default_factory=FitConfig)
+    fit: FitOptions = field(default_factory=FitOptions)
     models: ModelConfig = field(default_factory=ModelConfig)
 
     def __post_init__(self) -> None:
@@ -164,8 +156,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     from dvcpipe.plots.scenes import plot_model_vs_data
 
     table = read_decay_table(config.data)
-    decay = fit_cells(table, method=config.fit.method, noise_sd=config.fit.noise_sd,
-                      n_boot=config.fit.n_boot, seed=config.fit.seed)
+    decay = fit_cells(table, config.fit)
     a, r_ref = config.cell_radius_um, config.r_ref
     cells, rows, curves = {}, [], []
     for _, fit in decay.fits.iterrows():

@@ -6,7 +6,6 @@ options.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -14,34 +13,22 @@ from typing import Any, Literal
 import pandas as pd
 
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_path, check_outputs_free
-from dvcpipe.pipelines.config import to_plain
+from dvcpipe.fit.options import FitOptions
+from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 
-__all__ = ["Config", "FitConfig", "OUTPUTS", "run", "format_table"]
+__all__ = ["Config", "OUTPUTS", "run", "format_table"]
 
 OUTPUTS = ("fits.csv", "summary.json", "decay.png", "config.resolved.json")
 
 
 @dataclass(frozen=True)
-class FitConfig:
-    """Fit settings (see `dvcpipe.fit.fit_cells`)."""
-
-    method: Literal["log", "weighted"] = "log"
-    reference_power: float = 2.0
-    r_min: float | None = None
-    r_max: float | None = None
-    noise_sd: float = 0.04
-    n_boot: int = 1000
-    seed: int = 0
-
-
-@dataclass(frozen=True)
 class Config:
-    """A decay pipeline file: ``kind = "decay"``, ``input`` (CSV) and a ``[fit]`` table."""
+    """A decay pipeline file: ``kind = "decay"``, ``input`` (CSV) and a ``[fit]`` table
+    (`dvcpipe.fit.FitOptions`)."""
 
     input: Path
     kind: Literal["decay"] = "decay"
-    fit: FitConfig = field(default_factory=FitConfig)
+    fit: FitOptions = field(default_factory=FitOptions)
 
 
 def run(
@@ -87,17 +74,14 @@ def run(
     check_outputs_free([out_dir / name for name in OUTPUTS], overwrite)
     if table is None:
         table = read_decay_table(config.input)
-    f = config.fit
-    result = fit_cells(table, method=f.method, reference_power=f.reference_power,
-                       r_min=f.r_min, r_max=f.r_max, noise_sd=f.noise_sd, n_boot=f.n_boot,
-                       seed=f.seed)
+    result = fit_cells(table, config.fit)
     summary = {**result.summary, "input": str(config.input)}
-    fig = plot_decay(result, noise_sd=f.noise_sd)
+    fig = plot_decay(result)
 
     with atomic_path(out_dir / "fits.csv") as tmp:
         result.fits.to_csv(tmp, index=False, float_format="%.6g")
-    _write_json(out_dir / "summary.json", summary)
-    _write_json(out_dir / "config.resolved.json", to_plain(config))
+    write_json(out_dir / "summary.json", summary)
+    write_json(out_dir / "config.resolved.json", config)
     save_figure(fig, out_dir / "decay.png")
     if echo:
         print(format_table(result.fits, summary))
@@ -106,43 +90,52 @@ def run(
 
 
 def format_table(fits: pd.DataFrame, summary: dict[str, Any]) -> str:
-    """A terminal table of the per-cell fits and the mean ± SD over cells."""
+    """A terminal table of the per-cell fits, their verdicts and the mean ± SD over ok cells.
+
+    `fits` may come back from fits.csv, where an empty reason reads as NaN.
+    """
+    ref_power = summary["reference_power"]
+    reasons = fits["reason"].fillna("").astype(str)
     view = pd.DataFrame({
         "cell": fits["cell"],
         "points": fits["n_points"],
         "n": fits["n"].map("{:.3f}".format),
         "± se": fits["n_stderr"].map("{:.3f}".format),
-        "95% CI": [f"[{lo:.2f}, {hi:.2f}]"
-                   for lo, hi in zip(fits["n_ci_low"], fits["n_ci_high"], strict=True)],
+        f"{100 * summary['confidence']:g}% CI": [
+            f"[{lo:.2f}, {hi:.2f}]"
+            for lo, hi in zip(fits["n_ci_low"], fits["n_ci_high"], strict=True)],
         "A": fits["A"].map("{:.3g}".format),
         "rms r^-n (µm)": fits["rms_power"].map("{:.4f}".format),
-        f"rms r^-{summary['reference_power']:g} (µm)":
-            fits["rms_reference"].map("{:.4f}".format),
+        f"rms r^-{ref_power:g} (µm)": fits["rms_reference"].map("{:.4f}".format),
         "ratio": fits["rms_ratio"].map("{:.3f}".format),
         "n (A r^-n + B r^n)": fits["fd_n"].map("{:.3f}".format),
-        "ok": fits["converged"].map({True: "yes", False: "NO"}),
+        "ok": fits["ok"].astype(bool).map({True: "yes", False: "no"}),
+        "reason": reasons,
     })
-    ref = f"RMS(r^-n) / RMS(r^-{summary['reference_power']:g})"
+    ref = f"RMS(r^-n) / RMS(r^-{ref_power:g})"
+    noise = summary["noise_sd_um"]
     lines = [
-        f"decay fits ({summary['method']} least squares, reference power "
-        f"{summary['reference_power']:g}, noise SD {summary['noise_sd_um']:g} µm)",
+        f"decay fits ({summary['method']} least squares, reference power {ref_power:g}, "
+        f"noise SD {'unknown' if noise is None else f'{noise:g} µm'}, interval from "
+        f"resampled {summary['interval']})",
         view.to_string(index=False),
         "",
     ]
-    if summary["n_cells"] > 1:
+    n_ok, n_cells = summary["n_cells_ok"], summary["n_cells"]
+    over = (f"{n_cells} cells, all ok" if n_ok == n_cells
+            else f"the {n_ok} ok cells of {n_cells}")
+    if n_ok > 1:
         lines += [
             f"n      = {summary['n_mean']:.3f} ± {summary['n_sd']:.3f}   "
-            f"(mean ± SD over {summary['n_cells']} cells)",
+            f"(mean ± SD over {over})",
             f"ratio  = {summary['ratio_mean']:.3f} ± {summary['ratio_sd']:.3f}   ({ref})",
         ]
-    else:
-        lines += [f"n      = {summary['n_mean']:.3f}   (one cell: no spread over cells)",
+    elif n_ok == 1:
+        lines += [f"n      = {summary['n_mean']:.3f}   (one ok cell: no spread over cells)",
                   f"ratio  = {summary['ratio_mean']:.3f}   ({ref})"]
-    if not summary["all_converged"]:
-        lines.append("WARNING: some fits did not converge (column 'ok'); do not use them.")
+    else:
+        lines.append(f"n      = nan   ({summary['message']})")
+    if n_ok < n_cells:
+        lines.append(f"{n_cells - n_ok} cell(s) not ok (column 'reason'): left out of the "
+                     "mean and SD.")
     return "\n".join(lines)
-
-
-def _write_json(path: Path, data: dict[str, Any]) -> None:
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(to_plain(data), indent=2) + "\n")

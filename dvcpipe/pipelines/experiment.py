@@ -680,7 +680,7 @@ def _analyse(config, plan, fields, repeat_path, out_dir, *, overwrite, scheduler
         for c, b, p in zip(config.cells, plan.bodies, profiles, strict=True)
     }
     f = config.fit
-    dcfg = decay.Config(input=out_dir / "profiles.csv", fit=decay.FitConfig(
+    dcfg = decay.Config(input=out_dir / "profiles.csv", fit=decay.FitOptions(
         method=f.method, reference_power=f.reference_power, r_min=f.r_min, r_max=f.r_max,
         noise_sd=noise["sd_um"], n_boot=f.n_boot, seed=f.seed))
     # The fits go to a temporary directory that replaces decay/ only when complete, and the
