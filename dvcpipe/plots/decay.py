@@ -5,11 +5,12 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import textwrap
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.ticker import FormatStrFormatter
+from matplotlib.ticker import FormatStrFormatter, FuncFormatter, NullFormatter
 
 from dvcpipe.fit import CellDecay, DecayResult
 from dvcpipe.io.atomic import atomic_path
@@ -54,7 +55,7 @@ def plot_decay(
     matplotlib.figure.Figure
     """
     sigma = result.options.noise_sd if noise_sd is None else noise_sd
-    fig = Figure(figsize=(7.0, 5.0), layout="constrained")
+    fig = Figure(figsize=(8.5, 4.8), layout="constrained")
     ax = fig.add_subplot()
     r_all = np.concatenate([c.r for c in result.cells.values()])
     u_all = np.concatenate([c.u for c in result.cells.values()])
@@ -92,9 +93,11 @@ def plot_decay(
     ax.set_title(title or _default_title(result), fontsize=10)
     for axis in (ax.xaxis, ax.yaxis):
         axis.set_major_formatter(FormatStrFormatter("%g"))
-    # Data span less than a decade in r: label the minor ticks too.
-    ax.xaxis.set_minor_formatter(FormatStrFormatter("%g"))
-    ax.legend(fontsize=7, ncols=1 if len(result.cells) < 4 else 2, loc="lower left")
+    # Data span about a decade: label minor ticks too, fewer of them the wider the axis.
+    for axis, (lo, hi) in ((ax.xaxis, ax.get_xlim()), (ax.yaxis, ax.get_ylim())):
+        axis.set_minor_formatter(_minor_formatter(hi / lo))
+    # Outside the axes, so long verdicts never hide data.
+    fig.legend(*ax.get_legend_handles_labels(), fontsize=7, loc="outside right upper")
     return fig
 
 
@@ -102,6 +105,17 @@ def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = 150) -> None
     """Write `fig` atomically; the format follows the suffix of `path` (.png, .svg, .pdf)."""
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=dpi, format=os.fspath(path).rsplit(".", 1)[-1])
+
+
+def _minor_formatter(span: float):
+    """Every minor tick labelled below a decade, those at 2 and 5 below two, none beyond."""
+    if span < 10:
+        return FormatStrFormatter("%g")
+    if span < 100:
+        return FuncFormatter(
+            lambda v, _: f"{v:g}" if round(v / 10 ** math.floor(math.log10(v))) in (2, 5)
+            else "")
+    return NullFormatter()
 
 
 def _n_text(cell: CellDecay) -> str:
@@ -118,7 +132,9 @@ def _cell_label(label: object, cell: CellDecay) -> str:
     text = f"cell {label}: {_n_text(cell)}"
     if cell.ok:
         return text
-    return "\n".join(textwrap.wrap(f"{text}, not ok: {cell.reason}", 48))
+    # The legend keeps each reason's headline; fits.csv has the numbers in brackets.
+    short = re.sub(r" \([^)]*\)", "", cell.reason)
+    return "\n".join(textwrap.wrap(f"{text}, not ok: {short}", 40))
 
 
 def _default_title(result: DecayResult) -> str:
