@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -106,3 +107,61 @@ def test_help_and_version():
     assert "--reference-power" in sub.stdout and "--r-min" in sub.stdout
     ver = subprocess.run([*run, "--version"], capture_output=True, text=True, check=True)
     assert ver.stdout.strip() == f"dvcpipe {__version__}"
+
+
+def _csv(path, cells):
+    """Write a decay table of power-law cells {label: (r array, n, extra columns)}."""
+    rows = []
+    for label, (r, n, extra) in cells.items():
+        for i, ri in enumerate(r):
+            rows.append({"cell": label, "r_um": ri, "u_um": 4.0 * ri**-n * (1 + 0.01 * (-1) ** i),
+                         **{k: v[i] for k, v in extra.items()}})
+    pd.DataFrame(rows).to_csv(path, index=False)
+
+
+def test_not_ok_cell_is_reported_and_left_out_of_the_mean(tmp_path, capsys):
+    path = tmp_path / "in.csv"
+    wide, narrow = np.arange(15.0, 80.0, 5.0), np.linspace(20.0, 35.0, 8)
+    _csv(path, {"good": (wide, 0.5, {}), "narrow": (narrow, 0.9, {})})
+    out = tmp_path / "out"
+    assert main(["decay", str(path), "--out", str(out), *FAST]) == 0
+    printed = capsys.readouterr().out
+    assert "radii span a factor 1.75 < min_span 2" in printed
+    assert "mean ± SD" not in printed and "1 cell(s) not ok" in printed
+    fits = pd.read_csv(out / "fits.csv", keep_default_na=False)
+    assert list(fits["ok"]) == [True, False]
+    assert list(fits["reason"]) == ["", "radii span a factor 1.75 < min_span 2"]
+    for col in ("corr_A_n", "cov_A_n", "aic", "bic", "aic_reference", "boot_success"):
+        assert col in fits.columns
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_cells"] == 2 and summary["n_cells_ok"] == 1
+    assert summary["n_mean"] == pytest.approx(fits["n"][0], rel=1e-5)  # CSV: 6 digits
+    assert summary["n_sd"] is None  # NaN (one ok cell) is written as null
+
+
+def test_model_valid_column_and_error_bars_from_the_table(tmp_path):
+    from dvcpipe.fit import FitOptions, fit_cells
+    from dvcpipe.io import read_decay_table
+    from dvcpipe.plots.decay import plot_decay
+
+    path = tmp_path / "in.csv"
+    r = np.arange(15.0, 80.0, 5.0)
+    valid = np.ones(r.size, dtype=bool)
+    valid[-1] = False
+    _csv(path, {"c1": (r, 0.47, {"model_valid": valid, "u_sd": np.full(r.size, 0.03),
+                                 "n_samples": np.full(r.size, 9)})})
+    table = read_decay_table(path)
+    res = fit_cells(table, FitOptions(noise_sd=0.0026, n_boot=50))
+    assert res.fits["reason"][0] == "points where the model is not valid"
+    np.testing.assert_allclose(res.cells["c1"].u_err, 0.01)
+    fig = plot_decay(res)
+    title = fig.axes[0].get_title()
+    low, high = res.cells["c1"].n_ci
+    assert title == f"cell c1: n = 0.47 [{low:.2f}, {high:.2f}] (not ok)"
+    labels = [" ".join(t.get_text().split()) for t in fig.legends[0].get_texts()]
+    assert "noise floor 0.0026 µm" in labels
+    assert any("not ok: points where the model is not valid" in t for t in labels)
+    assert not any("nan" in t for t in [title, *labels])
+    # Within the model's range (r <= 70 µm) the same cell is ok.
+    ok = fit_cells(table, FitOptions(noise_sd=0.0026, n_boot=50, r_max=70.0))
+    assert ok.fits["ok"][0] and "not ok" not in plot_decay(ok).axes[0].get_title()
