@@ -14,6 +14,7 @@ from typing import Any
 __version__ = "0.1.0"
 
 _PUBLIC = {
+    "FitOptions": "dvcpipe.fit",
     "fit_decay": "dvcpipe.fit",
     "fit_cells": "dvcpipe.fit",
     "DisplacementField": "dvcpipe.dvc",
