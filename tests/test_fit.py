@@ -366,6 +366,13 @@ def test_samples_must_average_to_the_table():
         fit_cells(table, FitOptions(n_boot=20), samples=samples.drop(columns="unit"))
     with pytest.raises(InputError, match="no r_um = 15"):
         fit_cells(table, FitOptions(n_boot=20), samples=samples[samples["r_um"] != 15.0])
+    with pytest.raises(InputError, match="r_um = 16, which the table lacks"):
+        fit_cells(table, FitOptions(n_boot=20),
+                  samples=samples.replace({"r_um": {15.0: 16.0}}))
+    # Samples outside the r range are left out with the table's points.
+    ranged = fit_cells(table, FitOptions(n_boot=20, r_min=20.0),
+                       samples=samples.replace({"r_um": {15.0: 16.0}}))
+    assert ranged.fits["r_min_um"][0] == 20.0 and ranged.summary["interval"] == "units"
 
 
 # --- the instrument-model hook ------------------------------------------------------------

@@ -283,7 +283,7 @@ def fit_cells(
             raise InputError(f"cell {cell}: fewer than 3 distinct r values")
         r = pts["r_um"].to_numpy(float)
         u = pts["u_um"].to_numpy(float)
-        units = None if samples is None else _unit_matrix(samples, cell, r, u)
+        units = None if samples is None else _unit_matrix(samples, cell, r, u, o)
         valid = pts["model_valid"].to_numpy(bool) if "model_valid" in pts.columns else None
         fit = fit_decay(r, u, dataclasses.replace(o, seed=o.seed + i),
                         shape=shape_of.get(str(cell)), units=units, model_valid=valid,
@@ -364,23 +364,32 @@ def _check_samples(samples: pd.DataFrame, labels: list) -> pd.DataFrame:
     return samples
 
 
-def _unit_matrix(samples: pd.DataFrame, cell: Any, r: np.ndarray,
-                 u: np.ndarray) -> np.ndarray:
+def _unit_matrix(samples: pd.DataFrame, cell: Any, r: np.ndarray, u: np.ndarray,
+                 o: FitOptions) -> np.ndarray:
     """u of each unit at the cell's fitted r, shape (units, k), NaN where a unit has none."""
     own = samples[samples["cell"].astype(str) == str(cell)]
-    wide = own.pivot(index="unit", columns="r_um", values="u_um")
-    sr = wide.columns.to_numpy(float)
-    matrix = np.full((len(wide), r.size), np.nan)
-    for j, rj in enumerate(r):
-        hit = np.flatnonzero(np.isclose(sr, rj, rtol=1e-9, atol=0.0))
-        if hit.size == 0:
-            raise InputError(f"samples of cell {cell} have no r_um = {rj:g}")
-        matrix[:, j] = wide.iloc[:, hit[0]].to_numpy(float)
-    with np.errstate(invalid="ignore"):
-        mean = np.nanmean(matrix, axis=0)
+    sr = own["r_um"].to_numpy(float)
+    inside = np.ones(sr.size, dtype=bool)
+    if o.r_min is not None:
+        inside &= sr >= o.r_min
+    if o.r_max is not None:
+        inside &= sr <= o.r_max
+    own, sr = own[inside], sr[inside]
+    # Each sample's column: the fitted radius it equals (to rounding).
+    match = np.isclose(sr[:, None], r[None, :], rtol=1e-9, atol=0.0)
+    stray = ~match.any(axis=1)
+    if stray.any():
+        raise InputError(f"samples of cell {cell} have r_um = {sr[stray][0]:g}, which the "
+                         "table lacks")
+    units, row = np.unique(own["unit"].astype(str).to_numpy(), return_inverse=True)
+    matrix = np.full((units.size, r.size), np.nan)
+    matrix[row, match.argmax(axis=1)] = own["u_um"].to_numpy(float)
+    missing = ~np.isfinite(matrix).any(axis=0)
+    if missing.any():
+        raise InputError(f"samples of cell {cell} have no r_um = {r[missing][0]:g}")
+    mean = np.nanmean(matrix, axis=0)
     # Tables written with 6 significant digits round the mean by up to 5e-6 relative.
-    tol = 1e-4 * np.max(np.abs(u))
-    if not np.all(np.isfinite(mean)) or np.max(np.abs(mean - u)) > tol:
+    if np.max(np.abs(mean - u)) > 1e-4 * np.max(np.abs(u)):
         raise InputError(f"samples of cell {cell} do not average to its u_um (the table's u "
                          "must be the NaN-mean over units at each r)")
     return matrix
