@@ -95,7 +95,7 @@ def format_table(fits: pd.DataFrame, summary: dict[str, Any]) -> str:
     `fits` may come back from fits.csv, where an empty reason reads as NaN.
     """
     ref_power = summary["reference_power"]
-    reasons = fits["reason"].fillna("").astype(str)
+    reasons = fits["reason"].astype("string").fillna("")
     view = pd.DataFrame({
         "cell": fits["cell"],
         "points": fits["n_points"],
