@@ -60,6 +60,8 @@ def plot_decay(
     r_all = np.concatenate([c.r for c in result.cells.values()])
     u_all = np.concatenate([c.u for c in result.cells.values()])
     rr_all = np.geomspace(r_all.min(), r_all.max(), 100)
+    # The weighted method fits u <= 0 too; a log axis can only show the positive points.
+    shown = u_all[u_all > 0] if np.any(u_all > 0) else np.array([1.0])
     for k, (label, cell) in enumerate(result.cells.items()):
         colour = _COLOURS[k % len(_COLOURS)] if cell.ok else _NOT_OK
         order = np.argsort(cell.r)
@@ -67,7 +69,7 @@ def plot_decay(
         err = None if cell.u_err is None else cell.u_err[order]
         if err is not None:
             # Keep the lower bar above zero on the log axis.
-            err = np.vstack([np.minimum(err, 0.95 * u), err])
+            err = np.vstack([np.clip(np.minimum(err, 0.95 * u), 0.0, None), err])
         ax.errorbar(r, u, yerr=err, fmt="o", color=colour, markersize=4, elinewidth=0.8,
                     capsize=2, label=_cell_label(label, cell), zorder=3 if cell.ok else 2)
         rr = np.geomspace(r[0], r[-1], 60)
@@ -79,15 +81,16 @@ def plot_decay(
                    label=f"noise floor {sigma:.2g} µm")
     r0 = r_all.min()
     u0 = u_all[r_all == r0].max()
+    u0 = u0 if u0 > 0 else shown.max()
     for m, style in zip(reference_powers, ("--", ":", "-."), strict=False):
         ax.plot(rr_all, u0 * (rr_all / r0) ** -m, style, color="k", linewidth=1,
                 label=f"$r^{{-{m:g}}}$ (reference)")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    low = u_all.min() * 0.5
+    low = shown.min() * 0.5
     if sigma is not None and sigma > 0:
         low = min(low, sigma * 0.5)  # show the noise floor even far below the data
-    ax.set_ylim(low, u_all.max() * 1.6)
+    ax.set_ylim(low, shown.max() * 1.6)
     ax.set_xlabel("distance from cell centre r (µm)")
     ax.set_ylabel("displacement |u| (µm)")
     ax.set_title(title or _default_title(result), fontsize=10)
