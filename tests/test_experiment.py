@@ -426,6 +426,7 @@ def test_bad_input_inside_a_task_is_an_input_error(tmp_path, monkeypatch):
 
     monkeypatch.setattr(dvcpipe.dvc, "correlate", refuse)
     names = _write_stacks(tmp_path / "data", 3)
-    with pytest.raises(InputError, match=r"^time point 1: window .* exceeds the volume .*\(and 1 more\)"):
+    with pytest.raises(InputError,
+                       match=r"^time point 1: window .* exceeds the volume .*\(and 1 more\)"):
         run_pipeline(_toml(tmp_path / "data", names), tmp_path / "run", workers=1,
                      progress=False)

@@ -123,6 +123,7 @@ def _cells(args: argparse.Namespace, attrs: dict):
 
 
 def _experiment(args: argparse.Namespace):
+    from dvcpipe.fit import FitOptions
     from dvcpipe.io.results import read_displacements
     from dvcpipe.paths import PathSpec
     from dvcpipe.pipelines import experiment as ex
@@ -141,15 +142,16 @@ def _experiment(args: argparse.Namespace):
         noise=ex.NoiseConfig(method=args.noise_from,
                              point_sd_um=args.noise_sd if args.noise_from == "given" else None,
                              snr=args.snr),
-        fit=ex.FitSettings(method=args.method, reference_power=args.reference_power,
-                           r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
-                           seed=args.seed),
+        fit=FitOptions(method=args.method, reference_power=args.reference_power,
+                       r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
+                       seed=args.seed),
         dvc=ex.DVCConfig(mask_cells=False))
 
 
 def run(args: argparse.Namespace) -> int:
+    from dvcpipe.fit import FitOptions
     from dvcpipe.pipelines import run_pipeline
-    from dvcpipe.pipelines.decay import Config, FitConfig
+    from dvcpipe.pipelines.decay import Config
 
     if args.input.suffix.lower() in (".zarr", ".npz"):
         summary = run_pipeline(_experiment(args), args.out, overwrite=args.overwrite,
@@ -164,10 +166,10 @@ def run(args: argparse.Namespace) -> int:
     if used:
         raise InputError(f"{', '.join(used)} apply only to a correlate output "
                          f"(.zarr or .npz), not {args.input}")
-    fit = FitConfig(method=args.method, reference_power=args.reference_power,
-                    r_min=args.r_min, r_max=args.r_max,
-                    noise_sd=0.04 if args.noise_sd is None else args.noise_sd,
-                    n_boot=args.bootstrap, seed=args.seed)
+    fit = FitOptions(method=args.method, reference_power=args.reference_power,
+                     r_min=args.r_min, r_max=args.r_max,
+                     noise_sd=0.04 if args.noise_sd is None else args.noise_sd,
+                     n_boot=args.bootstrap, seed=args.seed)
     run_pipeline(Config(input=args.input, fit=fit), args.out, overwrite=args.overwrite,
                  progress=False)
     return 0

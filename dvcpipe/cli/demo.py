@@ -34,8 +34,7 @@ def run(args: argparse.Namespace) -> int:
     import pandas as pd
 
     from dvcpipe.errors import InputError
-    from dvcpipe.io.atomic import check_outputs_free
-    from dvcpipe.io.atomic import atomic_path
+    from dvcpipe.io.atomic import atomic_path, check_outputs_free
     from dvcpipe.pipelines import run_pipeline
     from dvcpipe.pipelines.config import to_toml
     from dvcpipe.pipelines.experiment import demo_sections

@@ -21,7 +21,8 @@ analysis exactly (paths placed, noise fixed), which `dvcpipe.pipelines.run_pipel
 Public surface
 --------------
 Config (sections InputConfig, DVCConfig, cells: list of `dvcpipe.workflow.CellSpec`,
-`dvcpipe.paths.PathSpec`, NoiseConfig, FitSettings), run(config, out_dir, ...) -> dict,
+`dvcpipe.paths.PathSpec`, NoiseConfig, fit: `dvcpipe.fit.FitOptions` whose noise comes from
+[noise]), run(config, out_dir, ...) -> dict,
 resolve(config, summary) -> Config, demo_sections(truth), OUTPUTS
 """
 
@@ -38,11 +39,12 @@ from typing import Any, Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.fit import FitOptions
 from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 from dvcpipe.paths import PathSpec
 from dvcpipe.workflow import CellSpec
 
-__all__ = ["OUTPUTS", "Config", "DVCConfig", "FitSettings", "InputConfig", "NoiseConfig",
+__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig",
            "demo_sections", "resolve", "run"]
 
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay")
@@ -118,18 +120,6 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
-class FitSettings:
-    """Decay-fit settings (see `dvcpipe.fit.fit_cells`); the noise comes from [noise]."""
-
-    method: Literal["log", "weighted"] = "log"
-    reference_power: float = 2.0
-    r_min: float | None = None
-    r_max: float | None = None
-    n_boot: int = 1000
-    seed: int = 0
-
-
-@dataclass(frozen=True)
 class CellPaths:
     """Paths placed for one cell (what `resolve` records; overrides [paths] for it)."""
 
@@ -148,7 +138,7 @@ class Config:
     paths: PathSpec = field(default_factory=PathSpec)
     placed: list[CellPaths] = field(default_factory=list)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    fit: FitSettings = field(default_factory=FitSettings)
+    fit: FitOptions = field(default_factory=FitOptions)
     #: Where the fits go inside the output directory ("." for the directory itself).
     decay_dir: str = "decay"
 
@@ -319,16 +309,16 @@ def run(
                             snr=config.noise.snr)
     table = pd.concat([p.table for p in profiles], ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
-    f = config.fit
-    dcfg = decay.Config(input=out_dir / "profiles.csv", fit=decay.FitConfig(
-        method=f.method, reference_power=f.reference_power, r_min=f.r_min, r_max=f.r_max,
-        noise_sd=noise["sd_um"], n_boot=f.n_boot, seed=f.seed))
-    # The fits go to a temporary directory that replaces decay/ only when complete, and the
+    dcfg = decay.Config(input=out_dir / "profiles.csv",
+                        fit=dataclasses.replace(config.fit, noise_sd=noise["sd_um"]))
+    units = pd.concat([p.units() for p in profiles], ignore_index=True)
+    # The fits go to a temporary directory that becomes decay/ only when complete, and the
     # files below are written after it: a failing fit leaves no analysis output behind.
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".decay.", dir=out_dir))
     try:
-        fit_summary = decay.run(dcfg, tmp, overwrite=True, table=table, echo=False)
+        fit_summary = decay.run(dcfg, tmp, overwrite=True, table=table, samples=units,
+                                echo=False)
         fits = pd.read_csv(tmp / "fits.csv")
         _place_fits(tmp, decay_dir)
     finally:
