@@ -28,7 +28,8 @@ VOXEL = (1.0, 0.5, 0.5)  # µm, z coarser than x, y as in confocal stacks
 # Integer translations in voxels (z, y, x) of stacks 1 and 2 against stack 0.
 SHIFTS_VOX = [(1, 2, -3), (2, 3, -1)]
 # The balanced preset with a window and grid small enough for these volumes.
-SMALL = ["--preset", "balanced", "--window", "16", "--spacing", "8", "--no-progress"]
+SMALL = ["--preset", "balanced", "--window", "16", "--spacing", "8", "--no-progress",
+         "--workers", "1"]
 
 
 def render_series(shifts_vox=SHIFTS_VOX, seed=0):
@@ -134,10 +135,10 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, series, capsys, make):
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--spacing", "0"], "--spacing must be >= 1"),
+    (["--spacing", "0"], "spacing must be at least 1 voxel"),
     (["--window", "16", "16"], "one value or three"),
     (["--out-suffix", ".h5"], ".zarr directory or an .npz"),
-    (["--mask-shape", (32, 48, 40)], "mask shape"),
+    (["--mask-shape", (32, 48, 40)], "has shape (32, 48, 40), the stacks (32, 48, 48)"),
 ])
 def test_bad_options_exit_2_and_write_nothing(tmp_path, multi_time, capsys, argv, message):
     out = tmp_path / "out.npz"
@@ -237,17 +238,17 @@ def test_mask_excludes_its_subsets(tmp_path, multi_time):
 def test_interrupted_run_resumes_without_recomputing(tmp_path, multi_time, monkeypatch):
     # zarr here; the npz store's resume bookkeeping is tested in test_io_results.py
     fmt = "zarr"
-    from dvcpipe.dvc import series as series_module
+    import dvcpipe.dvc
     from dvcpipe.io.results import DisplacementStore
 
     calls = []
-    real_correlate = series_module.correlate
+    real_correlate = dvcpipe.dvc.correlate
 
     def counting_correlate(*args, **kwargs):
         calls.append(1)
         return real_correlate(*args, **kwargs)
 
-    monkeypatch.setattr(series_module, "correlate", counting_correlate)
+    monkeypatch.setattr(dvcpipe.dvc, "correlate", counting_correlate)
     real_write = DisplacementStore.write
 
     def write_then_interrupt(self, k, field):
@@ -269,8 +270,8 @@ def test_interrupted_run_resumes_without_recomputing(tmp_path, multi_time, monke
     reference = tmp_path / f"uninterrupted.{fmt}"
     assert run_cli(multi_time, "--out", reference, *SMALL) == 0
     for a, b in zip(resumed, read_displacements(reference), strict=True):
-        # The resumed run starts time point 1 from the stored float32 field 0, which equals
-        # the in-memory one bit for bit, so the results must match exactly.
+        # Every time point is correlated against the reference on its own, so the resumed
+        # run's results must match the uninterrupted run's exactly.
         np.testing.assert_array_equal(a.u, b.u)
         np.testing.assert_array_equal(a.valid, b.valid)
         np.testing.assert_array_equal(a.quality, b.quality)
@@ -281,7 +282,8 @@ def test_store_of_other_settings_is_refused_then_overwritten(tmp_path, multi_tim
     assert run_cli(multi_time, "--out", out, *SMALL) == 0
     capsys.readouterr()
     before = out.read_bytes()
-    other = ["--preset", "balanced", "--window", "16", "--spacing", "6", "--no-progress"]
+    other = ["--preset", "balanced", "--window", "16", "--spacing", "6", "--no-progress",
+             "--workers", "1"]
     assert run_cli(multi_time, "--out", out, *other) == 2
     assert "different run (differs in: settings.spacing)" in one_line_error(capsys)
     assert out.read_bytes() == before

@@ -9,15 +9,16 @@ import pytest
 
 from dvcpipe.cli import main
 from dvcpipe.pipelines import load_pipeline
-from dvcpipe.pipelines.config import to_plain
-from dvcpipe.pipelines.experiment import demo_sections, experiment_toml
+from dvcpipe.io.atomic import json_safe
+from dvcpipe.pipelines.config import to_toml
+from dvcpipe.pipelines.experiment import demo_sections
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _without_paths(config) -> dict:
     """The resolved config with every file reduced to its name (to compare two layouts)."""
-    plain = to_plain(config)
+    plain = json_safe(config)
     inp = plain["input"]
     inp["stacks"] = [Path(p).name for p in inp["stacks"]]
     inp["repeat"] = Path(inp["repeat"]).name
@@ -28,7 +29,7 @@ def test_repository_pipeline_matches_the_demo(tmp_path):
     _, repo = load_pipeline(ROOT / "pipelines" / "experiment.toml")
     truth = {"stacks": [f"stacks/t{t}.tif" for t in range(4)], "repeat": "repeat.tif"}
     demo = tmp_path / "experiment.toml"
-    demo.write_text(experiment_toml(demo_sections(truth)))
+    demo.write_text(to_toml(demo_sections(truth)))
     _, written = load_pipeline(demo)
     assert _without_paths(repo) == _without_paths(written)
     # It points at the demo's default output directory, out/demo at the repository root.

@@ -116,7 +116,7 @@ def test_load_pipeline_only_validates(tmp_path):
     module, cfg = load_pipeline(toml)
     assert module.__name__ == "dvcpipe.pipelines.experiment"
     assert cfg.input.stacks == [(tmp_path / "s" / "t0.tif").resolve()]
-    assert cfg.paths.n_paths == 3 and cfg.paths.length_um == 100.0  # the documented defaults
+    assert cfg.paths.n_paths == 8 and cfg.paths.length_um is None  # the documented defaults
 
 
 def test_cli_run(tmp_path, probe_kind, capsys, monkeypatch):

@@ -35,11 +35,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--reference-power", type=float, default=2.0, metavar="M",
                    help="fixed power of the linear-elastic reference fit (default 2: 3D; "
                    "1: 2D)")
-    p.add_argument("--r-min", type=positive_float, default=None, metavar="UM",
+    p.add_argument("--r-min", type=float, default=None, metavar="UM",
                    help="fit only points with r >= this (µm)")
-    p.add_argument("--r-max", type=positive_float, default=None, metavar="UM",
+    p.add_argument("--r-max", type=float, default=None, metavar="UM",
                    help="fit only points with r <= this (µm)")
-    p.add_argument("--noise-sd", type=positive_float, default=None, metavar="UM",
+    p.add_argument("--noise-sd", type=float, default=None, metavar="UM",
                    help="measurement noise SD (µm): of the table's u (default 0.04 for a "
                    "table); of one displacement component at one grid point with "
                    "--noise-from given")

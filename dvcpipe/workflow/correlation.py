@@ -130,6 +130,14 @@ def _describe(field) -> str:
     return text + (f"; {reason}" if reason else "")
 
 
+def _check_settings(shape, settings: Mapping[str, Any]) -> None:
+    """Refuse bad settings before the store exists (the engine's own one check)."""
+    from dvcpipe.dvc.engine import resolve_settings
+
+    options = dict(settings)
+    resolve_settings(shape, options.pop("preset", "balanced"), options)
+
+
 def correlate_to_store(
     source: SeriesSource,
     out: str | Path,
@@ -223,6 +231,7 @@ def correlate_to_store(
         "cell_mask_voxels": int(mask.sum()) if mask is not None else 0,
         **dict(provenance or {}),
     }
+    _check_settings(tuple(stack.shape[1:]), settings)
     store = DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite)
     log(f"dvcpipe {__version__} correlate: {n_times} time point(s) from {stack.source}; "
         f"volume {tuple(stack.shape[1:])} voxels of {tuple(stack.voxel_size)} µm "
