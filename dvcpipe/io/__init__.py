@@ -19,6 +19,8 @@ write_vtk(directory, fields, ...)
     One VTK ``.vti`` per time point plus a ``.pvd`` collection for ParaView.
 atomic_path(path), atomic_dir(path), check_outputs_free(paths, overwrite)
     Atomic-write helpers used by every stage.
+save_scene, load_scene, SceneStore (`dvcpipe.io.scenes`, imported on its own)
+    Network-scene results and the run store the model pipelines resume from.
 """
 
 from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free

@@ -7,8 +7,9 @@ solve(nodes, elements, *, stiffness, law, prescribed, ...) -> NetworkSolution
 NetworkSolution
     ``u`` (N, d), ``strain`` (M,), ``force`` (M,), ``reaction`` (N, d), ``converged``,
     ``iterations``, ``residual``, ``info``.
-Law, Bilinear(rho), WormLikeChain(rho, eps_c)
-    Normalised stress-strain laws σ̂(ε) with ``stress`` and ``tangent`` (`dvcpipe.network.laws`).
+Law, Bilinear(rho), WormLikeChain(rho, eps_c), make_law(name, rho, options)
+    Normalised stress-strain laws σ̂(ε) with ``stress`` and ``tangent``, and a law from its
+    name (`dvcpipe.network.laws`).
 available_solvers()
     Installed sparse linear-solver backends (`dvcpipe.network.linalg`).
 Network, square_lattice_2d, cubic_lattice_3d, jitter, dilute, select_nodes, remove_elements,
@@ -17,9 +18,9 @@ square_lattice_moduli
     elements, sub-networks, Cauchy–Born moduli (`dvcpipe.network.lattice`).
 ring_average, ring_edges, RingProfile, strain_summary
     Ring-averaged displacement and element-strain summaries (`dvcpipe.network.analysis`).
-SCENES, get_scene, SceneResult
-    Boundary-value scenes (``"circle"``, ...) and their stored results
-    (`dvcpipe.network.scenes`).
+SCENES, get_scene, Scene, SceneResult
+    Boundary-value scenes (``"circle"``, ...), the protocol a scene module follows and what
+    a run returns (`dvcpipe.network.scenes`; stored by `dvcpipe.io.scenes`).
 """
 
 from dvcpipe.network.analysis import RingProfile, ring_average, ring_edges, strain_summary
@@ -33,15 +34,16 @@ from dvcpipe.network.lattice import (
     square_lattice_2d,
     square_lattice_moduli,
 )
-from dvcpipe.network.laws import Bilinear, Law, WormLikeChain
+from dvcpipe.network.laws import Bilinear, Law, WormLikeChain, make_law
 from dvcpipe.network.linalg import available_solvers
-from dvcpipe.network.scenes import SCENES, SceneResult, get_scene
+from dvcpipe.network.scenes import SCENES, Scene, SceneResult, get_scene
 from dvcpipe.network.solver import NetworkSolution, solve
 
 __all__ = [
     "SCENES",
     "Network",
     "RingProfile",
+    "Scene",
     "SceneResult",
     "cubic_lattice_3d",
     "dilute",
@@ -59,5 +61,6 @@ __all__ = [
     "NetworkSolution",
     "WormLikeChain",
     "available_solvers",
+    "make_law",
     "solve",
 ]

@@ -6,7 +6,8 @@ immutable objects with two vectorised methods, ``stress(eps)`` and ``tangent(eps
 (= dσ̂/dε); any object with those two methods (see `Law`) can be handed to
 `dvcpipe.network.solve`.
 
-Public surface: `Law` (the protocol), `Bilinear`, `WormLikeChain`.
+Public surface: `Law` (the protocol), `Bilinear`, `WormLikeChain`, `LAWS` (name → class) and
+`make_law(name, rho, options)` (a law from a scene's ``law`` name).
 
 Both laws normalise the tensile tangent at zero strain to 1, and use ρ ∈ (0, 1] as the ratio of
 the compressive to the tensile stiffness: ρ = 1 is a fibre that does not buckle, ρ = 0.1 the
@@ -24,7 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from dvcpipe.errors import InputError
 
-__all__ = ["Bilinear", "Law", "WormLikeChain"]
+__all__ = ["LAWS", "Bilinear", "Law", "WormLikeChain", "make_law"]
 
 
 @runtime_checkable
@@ -153,3 +154,22 @@ class WormLikeChain:
         tension = (2.0 / 3.0) * (0.5 / q**3 + 1.0)
         tension = np.where(inside, tension, np.inf)
         return np.where(e >= 0.0, tension, self.rho)
+
+
+LAWS: dict[str, type] = {"bilinear": Bilinear, "wlc": WormLikeChain}
+
+
+def make_law(name: str, rho: float, options: dict[str, float] | None = None) -> Law:
+    """The law called `name` (a key of `LAWS`) with ratio `rho` and extra keyword `options`.
+
+    Raises
+    ------
+    InputError
+        An unknown name or an option the law does not take.
+    """
+    if name not in LAWS:
+        raise InputError(f"unknown law {name!r}; use {' or '.join(map(repr, LAWS))}")
+    try:
+        return LAWS[name](rho, **dict(options or {}))
+    except TypeError as exc:
+        raise InputError(f"law {name!r}: {exc}") from None

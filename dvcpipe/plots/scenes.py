@@ -3,9 +3,9 @@
 Public surface
 --------------
 scene_figures(scene, results) -> dict[str, Figure]
-    The scene's own figures from its stored runs (``{key: SceneResult}``): strain maps for
-    ``two_cells``, ν versus applied strain for ``tension``, normal strain versus shear for
-    ``shear``, u(r) profiles for the decay scenes. Empty for a scene without any.
+    The figures a scene's module asks for (its ``figures()``: `FigureSpec` kinds
+    ``profiles``, ``curves``, ``strain_maps``), drawn from its stored runs
+    (``{key: SceneResult}``). Empty when no run converged.
 plot_two_cells(results) -> Figure
 plot_curves(results, *, x, y, xlabel, ylabel, reference=None) -> Figure
 plot_profiles(results) -> Figure
@@ -22,29 +22,25 @@ from matplotlib.figure import Figure
 __all__ = ["plot_curves", "plot_model_vs_data", "plot_profiles", "plot_two_cells",
            "scene_figures"]
 
-_DECAY_SCENES = ("circle", "fixed_circle", "ellipse", "sphere")
 
 
 def scene_figures(scene: str, results: dict) -> dict[str, Figure]:
-    """Figures of one scene's runs, by file stem (``strain_maps``, ``poisson``, ...)."""
+    """Figures of one scene's converged runs, by file stem (``strain_maps``, ``poisson``, ...).
+
+    Parameters
+    ----------
+    scene : str
+        Scene name; its module's ``figures()`` (`dvcpipe.network.scenes.Scene`) says which.
+    results : dict
+        ``key -> SceneResult``.
+    """
+    from dvcpipe.network.scenes import get_scene
+
     ok = {k: r for k, r in results.items() if r.scalars.get("converged")}
     if not ok:
         return {}
-    if scene == "two_cells":
-        return {"strain_maps": plot_two_cells(ok)}
-    if scene == "tension":
-        return {"poisson": plot_curves(ok, x="applied", y="poisson",
-                                       xlabel="applied strain",
-                                       ylabel="effective Poisson ratio ν",
-                                       reference=1.0)}
-    if scene == "shear":
-        return {"normal_strain": plot_curves(ok, x="applied", y="normal_strain",
-                                             xlabel="applied shear γ",
-                                             ylabel="normal strain ε$_{yy}$",
-                                             reference=0.0)}
-    if scene in _DECAY_SCENES:
-        return {"profiles": plot_profiles(ok)}
-    return {}
+    return {name: _PLOTS[spec.kind](ok, **spec.options)
+            for name, spec in get_scene(scene).figures().items()}
 
 
 def _groups(results: dict, names=("rho", "connectivity", "law")) -> dict[tuple, list]:
@@ -221,3 +217,7 @@ def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
     ax_n.set_xlabel("decay power n")
     ax_n.invert_yaxis()
     return fig
+
+
+# FigureSpec kind -> the function that draws it from ``{key: SceneResult}``.
+_PLOTS = {"profiles": plot_profiles, "curves": plot_curves, "strain_maps": plot_two_cells}

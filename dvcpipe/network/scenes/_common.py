@@ -1,5 +1,5 @@
-"""Building blocks shared by the scenes beyond the free circle: mirror planes, cells cut out of
-a lattice, the solve with a scene's options, and the usual summary numbers.
+"""Building blocks shared by the scenes: parameters, mirror planes, cells cut out of a
+lattice, the solve with a scene's options, the profile fits and the usual summary numbers.
 
 Private to `dvcpipe.network.scenes`; the scenes' own modules are the public surface.
 
@@ -32,16 +32,18 @@ from typing import Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
-from dvcpipe.network.analysis import strain_summary
+from dvcpipe.network.analysis import RingProfile, strain_summary
 from dvcpipe.network.lattice import Network, jitter, remove_elements, select_nodes
+from dvcpipe.network.laws import make_law
+from dvcpipe.network.solver import solve
 
-# Edges of the strain histogram stored with every run (as the circle scene stores it).
+# Edges of the strain histogram stored with every run: symmetric, finest near zero.
 STRAIN_BINS = np.concatenate([-np.geomspace(1.0, 1e-6, 31), np.geomspace(1e-6, 1.0, 31)])
 
 
 @dataclass(frozen=True)
 class BaseParams:
-    """Parameters every network scene shares (see `dvcpipe.network.scenes.circle.Params`).
+    """Parameters every network scene shares.
 
     Attributes
     ----------
@@ -93,8 +95,8 @@ class BaseParams:
     def check_common(self, c_max: float) -> None:
         """Validate the shared fields; `c_max` is the lattice's maximum connectivity."""
         if not 0.0 < self.connectivity <= c_max:
-            raise InputError(f"connectivity must be in (0, {c_max:g}] for this lattice, "
-                             f"got {self.connectivity}")
+            raise InputError(f"connectivity must be in (0, {c_max:g}] for this lattice (its "
+                             f"maximum is C = {c_max:g}), got {self.connectivity}")
         if not 0.0 < self.rho <= 1.0:
             raise InputError(f"rho must be in (0, 1], got {self.rho}")
         if self.law not in ("bilinear", "wlc"):
@@ -252,18 +254,15 @@ def solve_scene(net: Network, prescribed: np.ndarray, params: BaseParams):
     solve starting from the last one's equilibrium (the solver's ``initial``); the last
     solve is the problem as posed, to the same tolerance. Below rigidity percolation the
     strong elements sit at strains of 1e-6 and the mechanisms are held by the weak elements
-    alone; started from zero at ``weak = 1e-6``, Newton creeps along them (351 iterations,
-    66 min for the 49³ quarter sphere at C = 3.5), while the stiffer first problems converge
-    in a few iterations each and hand over an equilibrium a few Newton steps from the final
-    one (26 iterations, 66 s in all). Because the stages are fixed decades, runs with
+    alone; started from zero at ``weak = 1e-6``, Newton creeps along them, while the stiffer
+    first problems converge in a few iterations each and hand over an equilibrium a few
+    Newton steps from the final one (timings in docs/network.md). Because the stages are
+    fixed decades, runs with
     different ``weak`` pass through the same intermediate problems. Where a floppy piece
     has several equilibria the path picks one (in the 2D tests, a lower-energy one than the
     solve from zero). The solution's ``iterations`` count every solve;
     ``info["continuation"]`` lists the stages.
     """
-    from dvcpipe.network.scenes.circle import make_law
-    from dvcpipe.network.solver import solve
-
     options = {"tol": params.tol, "geometric": params.geometric,
                "linear_solver": params.linear_solver}
     if params.max_iterations is not None:
@@ -329,6 +328,49 @@ def field_arrays(net: Network, sol) -> dict[str, np.ndarray]:
     return {"nodes": net.nodes, "elements": net.elements, "strong": net.strong,
             "stiffness": net.stiffness, "displacement": np.asarray(sol.u),
             "strain": np.asarray(sol.strain)}
+
+
+def fit_profile(profile: RingProfile, fit_range: tuple[float, float],
+                finite_fit_range: tuple[float, float], *, valid: bool = True) -> dict:
+    """Fits of a ring profile (r in units of a): ``A r^-n`` and ``A r^-n + B r^n``.
+
+    Both by least squares on ln u (`dvcpipe.fit`, method "log"); ``n_radial`` is the power
+    of the inward radial component alone over `fit_range`, NaN where that component is not
+    positive throughout. Returns NaN fits when `valid` is false (an unconverged solve is not
+    fitted), and raises `InputError` when a range holds fewer than 4 rings.
+    """
+    from dvcpipe.fit import fit_finite_domain, fit_power_law
+
+    keys = ("n_power", "n_power_stderr", "A_power", "rms_power",
+            "n_finite", "n_finite_stderr", "A_finite", "B_finite", "rms_finite", "n_radial")
+    if not valid:
+        return dict.fromkeys(keys, float("nan"))
+    sel_p = _in_range(profile, fit_range)
+    sel_f = _in_range(profile, finite_fit_range)
+    p = fit_power_law(profile.r[sel_p], profile.u[sel_p], method="log")
+    f = fit_finite_domain(profile.r[sel_f], profile.u[sel_f], method="log")
+    # The inward radial part alone leaves out the tangential motion (rotation of floppy
+    # regions) that |u| includes.
+    radial = profile.u_radial[sel_p]
+    n_radial = (fit_power_law(profile.r[sel_p], radial, method="log").n
+                if np.all(radial > 0) else float("nan"))
+    return {"n_power": p.n, "n_power_stderr": p.n_stderr, "A_power": p.A, "rms_power": p.rms,
+            "n_finite": f.n, "n_finite_stderr": f.n_stderr, "A_finite": f.A, "B_finite": f.B,
+            "rms_finite": f.rms, "n_radial": n_radial}
+
+
+def _in_range(profile: RingProfile, rng: tuple[float, float]) -> np.ndarray:
+    sel = (profile.r >= rng[0]) & (profile.r <= rng[1]) & (profile.u > 0)
+    if np.count_nonzero(sel) < 4:
+        raise InputError(f"fit range {rng} (units of a) holds fewer than 4 rings; "
+                         "widen it or raise the resolution")
+    return sel
+
+
+def profile_arrays(profile: RingProfile) -> dict[str, np.ndarray]:
+    """The ring profile's arrays as every decay scene stores them."""
+    return {"r": profile.r, "u": profile.u, "u_sd": profile.u_sd,
+            "u_radial": profile.u_radial, "count": profile.count}
 
 
 def displacement_gradient(positions: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -10,6 +10,8 @@ build(params) -> EllipseModel
 simulate(params) -> SceneResult
     Solve, take u1 along the major axis against x1, fit ``A x1^-n`` (and the finite-domain
     form).
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 
 Geometry
 --------
@@ -43,13 +45,14 @@ import numpy as np
 from dvcpipe.errors import InputError
 from dvcpipe.network.analysis import ring_average, ring_edges
 from dvcpipe.network.lattice import Network, dilute, select_nodes, square_lattice_2d
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
     cut_cell,
     field_arrays,
+    fit_profile,
     halve_in_plane,
     mirror_conditions,
     mirror_jitter,
@@ -58,9 +61,8 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
     strain_histogram,
 )
-from dvcpipe.network.scenes.circle import fit_profile
 
-__all__ = ["NAME", "EllipseModel", "Params", "build", "simulate"]
+__all__ = ["EllipseModel", "NAME", "Params", "build", "figures", "simulate"]
 
 NAME = "ellipse"
 
@@ -189,3 +191,8 @@ def simulate(params: Params) -> SceneResult:
         arrays.update(field_arrays(net, sol))
     return SceneResult(scene=NAME, params=plain(params), scalars=scalars, arrays=arrays,
                        network=net, solution=sol)
+
+
+def figures() -> dict[str, FigureSpec]:
+    """The seed-averaged u(r) profiles along the axes."""
+    return {"profiles": FigureSpec("profiles")}

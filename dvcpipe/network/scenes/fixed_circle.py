@@ -9,6 +9,8 @@ build(params) -> CircleModel
     `circle.build` plus zero displacement prescribed on the outer ring.
 simulate(params) -> SceneResult
     Solve, ring-average |u|, fit ``A r^-n`` and ``A r^-n + B r^n``.
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 
 The network, the cell and its inward motion are those of the free circle with the same
 parameters and seed (`circle.build`); only the outer ring changes, from traction-free to
@@ -28,18 +30,20 @@ from dataclasses import replace
 import numpy as np
 
 from dvcpipe.network.analysis import ring_average, ring_edges
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     base_scalars,
     field_arrays,
+    fit_profile,
     plain,
+    profile_arrays,
     solve_scene,
     strain_histogram,
 )
-from dvcpipe.network.scenes.circle import CircleModel, Params, fit_profile
+from dvcpipe.network.scenes.circle import CircleModel, Params
 from dvcpipe.network.scenes.circle import build as build_free
 
-__all__ = ["NAME", "Params", "build", "simulate"]
+__all__ = ["NAME", "Params", "build", "figures", "simulate"]
 
 NAME = "fixed_circle"
 
@@ -67,10 +71,13 @@ def simulate(params: Params) -> SceneResult:
         np.all(model.prescribed == 0.0, axis=1) & ~model.cell))
     scalars.update(fit_profile(profile, params.fit_range, params.finite_fit_range,
                                valid=bool(sol.converged)))
-    arrays = {"r": profile.r, "u": profile.u, "u_sd": profile.u_sd,
-              "u_radial": profile.u_radial, "count": profile.count,
-              **strain_histogram(sol.strain, net.strong)}
+    arrays = {**profile_arrays(profile), **strain_histogram(sol.strain, net.strong)}
     if params.store_fields:
         arrays.update(field_arrays(net, sol))
     return SceneResult(scene=NAME, params=plain(params), scalars=scalars, arrays=arrays,
                        network=net, solution=sol)
+
+
+def figures() -> dict[str, FigureSpec]:
+    """The seed-averaged u(r) profiles."""
+    return {"profiles": FigureSpec("profiles")}

@@ -8,6 +8,8 @@ Params
 build(params, shear) -> ShearModel
 simulate(params) -> SceneResult
     One solve per applied shear; apparent shear and normal strain in the strip's centre.
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 normal_strain_small(rho) -> float
     The perfect lattice's small-strain normal strain per unit shear (Cauchy–Born).
 
@@ -49,7 +51,7 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 from dvcpipe.network.lattice import Network, dilute, square_lattice_2d
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
@@ -62,7 +64,7 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
 )
 
-__all__ = ["NAME", "Params", "ShearModel", "build", "normal_strain_small", "simulate"]
+__all__ = ["NAME", "Params", "ShearModel", "build", "figures", "normal_strain_small", "simulate"]
 
 NAME = "shear"
 
@@ -168,3 +170,11 @@ def simulate(params: Params) -> SceneResult:
         arrays.update(field_arrays(net, sol))
     return SceneResult(scene=NAME, params=plain(params), scalars=scalars, arrays=arrays,
                        network=net, solution=sol)
+
+
+def figures() -> dict[str, FigureSpec]:
+    """The normal strain against the applied shear."""
+    return {"normal_strain": FigureSpec("curves", {"x": "applied", "y": "normal_strain",
+                                              "xlabel": "applied shear γ",
+                                              "ylabel": "normal strain ε$_{yy}$",
+                                              "reference": 0.0})}

@@ -9,6 +9,8 @@ Params
 build(params) -> SphereModel
 simulate(params) -> SceneResult
     Solve, average |u| over circles in the x–y plane through the cell, fit ``A r^-n``.
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 
 Geometry
 --------
@@ -54,13 +56,14 @@ import numpy as np
 from dvcpipe.errors import InputError
 from dvcpipe.network.analysis import ring_average, ring_edges
 from dvcpipe.network.lattice import Network, cubic_lattice_3d, dilute
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
     cut_cell,
     field_arrays,
+    fit_profile,
     halve_in_plane,
     mirror_conditions,
     mirror_jitter,
@@ -69,9 +72,8 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
     strain_histogram,
 )
-from dvcpipe.network.scenes.circle import fit_profile
 
-__all__ = ["NAME", "Params", "SphereModel", "build", "simulate"]
+__all__ = ["NAME", "Params", "SphereModel", "build", "figures", "simulate"]
 
 NAME = "sphere"
 
@@ -215,3 +217,8 @@ def simulate(params: Params) -> SceneResult:
         arrays.update(field_arrays(net, sol))
     return SceneResult(scene=NAME, params=plain(params), scalars=scalars, arrays=arrays,
                        network=net, solution=sol)
+
+
+def figures() -> dict[str, FigureSpec]:
+    """The seed-averaged in-plane u(r) profiles."""
+    return {"profiles": FigureSpec("profiles")}

@@ -8,6 +8,8 @@ Params
 build(params, strain) -> TensionModel
 simulate(params) -> SceneResult
     One solve per applied strain; apparent strains and the effective Poisson ratio.
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 poisson_small_strain(rho) -> float
     The perfect lattice's small-strain Poisson ratio (Cauchy–Born), for checks.
 
@@ -54,7 +56,7 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 from dvcpipe.network.lattice import Network, dilute, square_lattice_2d
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
@@ -69,7 +71,7 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
 )
 
-__all__ = ["NAME", "Params", "TensionModel", "build", "poisson_small_strain", "simulate"]
+__all__ = ["NAME", "Params", "TensionModel", "build", "figures", "poisson_small_strain", "simulate"]
 
 NAME = "tension"
 
@@ -165,3 +167,11 @@ def simulate(params: Params) -> SceneResult:
         arrays.update(field_arrays(net, sol))
     return SceneResult(scene=NAME, params=plain(params), scalars=scalars, arrays=arrays,
                        network=net, solution=sol)
+
+
+def figures() -> dict[str, FigureSpec]:
+    """The effective Poisson ratio ν against the applied strain."""
+    return {"poisson": FigureSpec("curves", {"x": "applied", "y": "poisson",
+                                        "xlabel": "applied strain ΔH / H",
+                                        "ylabel": "effective Poisson ratio ν",
+                                        "reference": 1.0})}

@@ -9,6 +9,8 @@ Params
 build(params) -> TwoCellModel
 simulate(params) -> SceneResult
     Solve; element strains for the maps; tether-localisation and densification numbers.
+figures() -> dict[str, FigureSpec]
+    The scene's own figures (drawn by `dvcpipe.plots.scenes`).
 band_masks(midpoints, params) -> dict of masks
 
 Geometry
@@ -61,13 +63,14 @@ import numpy as np
 from dvcpipe.errors import InputError
 from dvcpipe.network.analysis import ring_average, ring_edges
 from dvcpipe.network.lattice import Network, dilute, square_lattice_2d
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
     cut_cell,
     field_arrays,
+    fit_profile,
     halve_in_plane,
     mirror_conditions,
     mirror_jitter,
@@ -77,9 +80,8 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
     strain_histogram,
 )
-from dvcpipe.network.scenes.circle import fit_profile
 
-__all__ = ["NAME", "Params", "TwoCellModel", "band_masks", "build", "simulate"]
+__all__ = ["NAME", "Params", "TwoCellModel", "band_masks", "build", "figures", "simulate"]
 
 NAME = "two_cells"
 
@@ -246,3 +248,8 @@ def band_numbers(strain: np.ndarray, masks: dict[str, np.ndarray], weights: np.n
             "band_tension_mean": mean_t,
             "band_compression_mean": mean_c,
         }
+
+
+def figures() -> dict[str, FigureSpec]:
+    """Tensile and compressive element-strain maps (runs with ``store_fields``)."""
+    return {"strain_maps": FigureSpec("strain_maps")}
