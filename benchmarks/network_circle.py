@@ -22,9 +22,9 @@ import numpy as np
 import pandas as pd
 
 from dvcpipe.errors import InputError
+from dvcpipe.io.scenes import load_scene
 from dvcpipe.network.analysis import RingProfile
-from dvcpipe.network.scenes import SceneResult
-from dvcpipe.network.scenes.circle import fit_profile
+from dvcpipe.network.scenes._common import fit_profile
 from dvcpipe.pipelines import simulate as pipeline
 from dvcpipe.pipelines.config import from_mapping
 
@@ -87,7 +87,7 @@ def fit_range_study(out: Path) -> pd.DataFrame:
     ranges = [(1.5, 5.0), (2.0, 10.0), (2.0, 20.0), (3.0, 30.0), (5.0, 45.0)]
     rows = []
     for path in sorted((out / "resolution" / "runs").glob("*.json")):
-        res = SceneResult.load(path.with_suffix(""))
+        res = load_scene(path.with_suffix(""))
         if not res.scalars["converged"]:
             continue
         a = res.arrays

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from dvcpipe.errors import InputError
+from dvcpipe.io.scenes import load_scene, save_scene
 from dvcpipe.network.lattice import square_lattice_moduli
-from dvcpipe.network.scenes import SceneResult, get_scene
+from dvcpipe.network.scenes import get_scene
 from dvcpipe.network.scenes.circle import Params, build, lame_annulus, simulate
 
 
@@ -145,8 +146,8 @@ def test_scene_registry_and_result_round_trip(tmp_path):
     with pytest.raises(InputError, match="unknown scene"):
         get_scene("ellipse-typo")
     res = simulate(small())
-    res.save(tmp_path / "run")
-    back = SceneResult.load(tmp_path / "run")
+    save_scene(res, tmp_path / "run")
+    back = load_scene(tmp_path / "run")
     assert back.scalars.keys() == res.scalars.keys()
     for k, v in res.scalars.items():
         if isinstance(v, float) and np.isnan(v):

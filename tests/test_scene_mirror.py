@@ -11,9 +11,9 @@ the halved in-plane rigidities are exact.
 import numpy as np
 
 from dvcpipe.network import solve
+from dvcpipe.network.laws import make_law
 from dvcpipe.network.scenes import sphere, two_cells
 from dvcpipe.network.scenes._common import Plane, reflect, reflect_field
-from dvcpipe.network.scenes.circle import make_law
 
 TOL = 1e-10
 

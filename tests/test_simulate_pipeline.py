@@ -10,8 +10,9 @@ import pytest
 
 from dvcpipe.cli import main
 from dvcpipe.errors import InputError
-from dvcpipe.network.scenes import SceneResult
+from dvcpipe.io.scenes import load_scene
 from dvcpipe.network.scenes.circle import Params, simulate
+from dvcpipe.pipelines import run_pipeline
 from dvcpipe.pipelines import simulate as pipeline
 from dvcpipe.pipelines.config import from_mapping
 
@@ -44,7 +45,7 @@ def config(**sweep) -> pipeline.Config:
 
 def test_sweep_tables_match_the_runs_and_rerun_resumes(tmp_path):
     cfg = config()
-    out = pipeline.run(cfg, tmp_path, workers=1, progress=False)
+    out = run_pipeline(cfg, tmp_path, workers=1, progress=False)
     assert (out["runs"], out["computed"], out["resumed"]) == (8, 8, 0)
     runs = pd.read_csv(tmp_path / "runs.csv")
     assert len(runs) == 8
@@ -54,7 +55,7 @@ def test_sweep_tables_match_the_runs_and_rerun_resumes(tmp_path):
                                 "rho": 0.1, "seed": 1}))
     row = runs[(runs.connectivity == 5.0) & (runs.rho == 0.1) & (runs.seed == 1)].iloc[0]
     assert row.n_power == pytest.approx(direct.scalars["n_power"], rel=1e-9)
-    stored = SceneResult.load(tmp_path / "runs" / row.key)
+    stored = load_scene(tmp_path / "runs" / row.key)
     np.testing.assert_allclose(stored.arrays["u"], direct.arrays["u"], rtol=1e-9)
     # summary.csv is the mean and SD over the two seeds of each (C, ρ).
     summary = pd.read_csv(tmp_path / "summary.csv")
@@ -109,9 +110,15 @@ def test_cli_runs_the_sweep_and_reports_bad_files(tmp_path, capsys):
     toml.write_text(TOML)
     assert main(["simulate", str(toml), "--out", str(tmp_path / "out"), "--workers", "1",
                  "--no-progress"]) == 0
-    printed = json.loads(capsys.readouterr().out)
-    assert printed["runs"] == 8 and printed["unconverged"] == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("8 runs: 8 computed, 0 resumed, 0 unconverged\n")
     assert len(pd.read_csv(tmp_path / "out" / "runs.csv")) == 8
+    # The table shows every combination's n as mean ± SD from summary.csv, to 2 decimals.
+    summary = pd.read_csv(tmp_path / "out" / "summary.csv")
+    for _, s in summary.iterrows():
+        assert f"{s.n_power_mean:.2f} ± {s.n_power_sd:.2f}" in printed
+    assert "{" not in printed  # a table, not a JSON dump
+    assert (tmp_path / "out" / "config.resolved.json").exists()
     bad = tmp_path / "bad.toml"
     bad.write_text(TOML.replace("rho = [0.1, 1.0]", "rho = [0.0]"))
     assert main(["simulate", str(bad), "--out", str(tmp_path / "o2")]) == 2

@@ -15,7 +15,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "run", help=HELP, description="Run a TOML pipeline file. Its top-level 'kind' picks "
         "the pipeline; relative paths in it are relative to the file. The resolved "
-        "configuration is written beside the outputs as config.resolved.json.",
+        "configuration is written beside the outputs as config.resolved.json. --workers N "
+        "runs N tasks (model runs, cells, time points) at a time, each in its own worker "
+        "process.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     p.add_argument("pipeline", type=Path, metavar="FILE.toml", help="pipeline file")

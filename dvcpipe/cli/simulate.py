@@ -5,7 +5,6 @@ resumes."""
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from dvcpipe.cli._options import add_batch_options
@@ -19,7 +18,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         help="run a fibre-network model sweep (e.g. pipelines/fig3_circle.toml)",
         description="Run every combination of a scene's swept parameters, store each run as "
         "it finishes (DIR/runs/), and write runs.csv, summary.csv and the n-versus-parameter "
-        "figure. A rerun skips finished runs.",
+        "figure. A rerun skips finished runs. The file is read as 'dvcpipe run' reads it "
+        "(relative paths against its directory). --workers N runs N model runs at a time, "
+        "each in its own worker process.",
     )
     p.add_argument("pipeline", type=Path, help="TOML file with kind = \"simulate\"")
     p.add_argument("--out", type=Path, required=True, help="output directory")
@@ -32,19 +33,19 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from dvcpipe.batch import BatchError
     from dvcpipe.errors import InputError
-    from dvcpipe.pipelines import simulate
-    from dvcpipe.pipelines.config import from_mapping, read_toml
+    from dvcpipe.pipelines import load_pipeline, run_pipeline
+    from dvcpipe.pipelines.simulate import format_summary
 
-    data = read_toml(args.pipeline)
-    if data.get("kind") != "simulate":
-        raise InputError(f"{args.pipeline}: kind must be \"simulate\", got {data.get('kind')!r}")
-    config = from_mapping(simulate.Config, data)
+    module, config = load_pipeline(args.pipeline)
+    if module.__name__ != "dvcpipe.pipelines.simulate":
+        raise InputError(f"{args.pipeline}: kind must be \"simulate\", got {config.kind!r}; "
+                         "run it with 'dvcpipe run'")
     try:
-        summary = simulate.run(config, args.out, overwrite=args.overwrite,
+        summary = run_pipeline(config, args.out, overwrite=args.overwrite,
                                scheduler=args.scheduler, workers=args.workers,
                                progress=not args.no_progress)
     except BatchError as exc:
         print(f"dvcpipe simulate: {exc}")
         return 1
-    print(json.dumps(summary, indent=1))
+    print(format_summary(summary))
     return 0 if summary["unconverged"] == 0 else 1

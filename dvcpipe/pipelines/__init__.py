@@ -2,24 +2,28 @@
 
 Public surface
 --------------
-run_pipeline(path, out_dir, *, overwrite=False, scheduler=None, workers=None, progress=True)
-    Read, validate and run a pipeline file; returns the kind's summary.
+run_pipeline(source, out_dir, *, overwrite=False, scheduler=None, workers=None, progress=True)
+    Run a pipeline file (read and validated here) or an already validated ``Config`` of a
+    known kind; returns the kind's summary. The one writer of ``config.resolved.json``.
 load_pipeline(path) -> (module, config)
-    Only read and validate it.
+    Only read and validate a file.
+pipeline_module(config) -> module
+    The kind's module of a validated ``Config``.
 
 A file's top-level ``kind = "<name>"`` selects the module ``dvcpipe.pipelines.<name>``,
 which exposes a dataclass schema ``Config`` and ``run(config, out_dir, *, overwrite,
 scheduler, workers, progress) -> dict``; a new kind needs only its module. Relative paths
 inside the file are resolved against the file's directory. The resolved configuration
 (absolute paths, every default filled in) is written beside the outputs as
-``config.resolved.json`` once the run has succeeded.
+``config.resolved.json`` by `run_pipeline` once the run has succeeded; kinds do not write it.
+``workers`` is the number of local worker processes (each run of a sweep, cell or time point
+is one task).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 import os
 import pkgutil
 import re
@@ -28,10 +32,10 @@ from types import ModuleType
 from typing import Any
 
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_path
+from dvcpipe.io.atomic import write_json
 from dvcpipe.pipelines.config import from_mapping, read_toml, to_plain
 
-__all__ = ["RESOLVED_CONFIG", "known_kinds", "load_pipeline", "run_pipeline"]
+__all__ = ["RESOLVED_CONFIG", "known_kinds", "load_pipeline", "pipeline_module", "run_pipeline"]
 
 RESOLVED_CONFIG = "config.resolved.json"
 _NOT_KINDS = {"config"}
@@ -111,8 +115,24 @@ def load_pipeline(path: str | os.PathLike) -> tuple[ModuleType, Any]:
     return module, _resolve_paths(config, path.resolve().parent)
 
 
+def pipeline_module(config: Any) -> ModuleType:
+    """The module of the pipeline kind whose ``Config`` `config` is.
+
+    Raises
+    ------
+    InputError
+        `config` is not an instance of a known kind's ``Config``.
+    """
+    kind = getattr(config, "kind", None)
+    module = _kind_module(kind, Path(f"<{type(config).__name__}>"))
+    if not isinstance(config, module.Config):
+        raise InputError(f"a {type(config).__name__} is not the Config of pipeline kind "
+                         f"{kind!r}")
+    return module
+
+
 def run_pipeline(
-    path: str | os.PathLike,
+    source: str | os.PathLike | Any,
     out_dir: str | os.PathLike,
     *,
     overwrite: bool = False,
@@ -120,12 +140,14 @@ def run_pipeline(
     workers: int | None = None,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Run the pipeline file `path`, writing its outputs into `out_dir`.
+    """Run a pipeline, writing its outputs and then ``config.resolved.json`` into `out_dir`.
 
     Parameters
     ----------
-    path : path-like
-        A TOML file with a top-level ``kind``.
+    source : path-like or Config
+        A TOML file with a top-level ``kind`` (read with `load_pipeline`), or a validated
+        ``Config`` of a known kind (e.g. built by a command from its options; its paths are
+        taken as they are).
     out_dir : path-like
         Output directory (created by the kind once its inputs check out).
     overwrite : bool
@@ -133,7 +155,7 @@ def run_pipeline(
     scheduler : str, optional
         dask.distributed scheduler address; default: local processes.
     workers : int, optional
-        Local worker processes.
+        Number of local worker processes.
     progress : bool
         Show progress bars.
 
@@ -142,14 +164,16 @@ def run_pipeline(
     dict
         The kind's summary.
     """
-    module, config = load_pipeline(path)
+    if isinstance(source, str | os.PathLike):
+        module, config = load_pipeline(source)
+    else:
+        module, config = pipeline_module(source), source
     out_dir = Path(out_dir)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"output {out_dir} exists and is not a directory")
     summary = module.run(config, out_dir, overwrite=overwrite, scheduler=scheduler,
                          workers=workers, progress=progress)
-    # Written last, after the run succeeded: it describes the outputs now in out_dir. A kind
-    # that writes it itself gets the same content replaced atomically.
-    with atomic_path(out_dir / RESOLVED_CONFIG) as tmp:
-        tmp.write_text(json.dumps(to_plain(config), indent=2) + "\n")
+    # Written last, after the run succeeded: it describes the outputs now in out_dir, and a
+    # collection takes it as the mark of a finished member.
+    write_json(out_dir / RESOLVED_CONFIG, to_plain(config))
     return summary

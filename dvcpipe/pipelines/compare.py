@@ -31,7 +31,8 @@ computes missing ones; ``models.reuse`` lists directories whose identical runs a
 instead of recomputed, e.g. those of ``pipelines/fig_sphere.toml``), ``comparison.csv``
 (one row per cell, model and continuum line: source, label, n, n_sd, rho, connectivity,
 runs), ``profiles.csv`` (the normalised curves: source, label, r_over_a, u_norm),
-``model_vs_data.png`` and ``config.resolved.json``. As in the ``simulate`` kind, the
+``model_vs_data.png`` and (from `dvcpipe.pipelines.run_pipeline`) ``config.resolved.json``;
+the runs are stored through `dvcpipe.io.scenes.SceneStore`. As in the ``simulate`` kind, the
 derived table, curves and figure are rebuilt from the stored runs on every invocation; the
 runs themselves are only replaced with ``overwrite``.
 """
@@ -39,7 +40,6 @@ runs themselves are only replaced with ``overwrite``.
 from __future__ import annotations
 
 import dataclasses
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -159,7 +159,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     from dvcpipe.fit import fit_cells
     from dvcpipe.io import read_decay_table
     from dvcpipe.io.atomic import atomic_path
-    from dvcpipe.network.scenes import SceneResult
+    from dvcpipe.io.scenes import SceneStore
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.scenes import plot_model_vs_data
 
@@ -180,18 +180,17 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
                      "n_sd": float(fit["n_stderr"]), "rho": np.nan, "connectivity": np.nan,
                      "runs": 1})
     out_dir = Path(out_dir)
-    model_dir = out_dir / "models"
+    store = SceneStore(out_dir / "models")
     todo = model_runs(config)
-    done = set() if overwrite else _stored(model_dir, dict(todo))
-    reused = _reuse(config.models.reuse, {k: p for k, p in todo if k not in done},
-                    model_dir)
+    done = set() if overwrite else store.done(dict(todo))
+    reused = store.reuse(config.models.reuse, {k: p for k, p in todo if k not in done},
+                         scene="sphere")
     done |= reused
     computed = run_tasks([Task(key, _sphere_task, (params,)) for key, params in todo],
-                         is_done=lambda key: key in done,
-                         on_result=lambda key, res: res.save(model_dir / key),
+                         is_done=lambda key: key in done, on_result=store.save,
                          scheduler=scheduler, workers=workers, progress=progress,
                          desc="compare: sphere models")
-    results = {key: SceneResult.load(model_dir / key) for key, _ in todo}
+    results = {key: store.load(key) for key, _ in todo}
 
     models, unconverged = {}, 0
     for rho in config.models.rho:
@@ -239,42 +238,6 @@ def _sphere_task(params: dict):
     from dvcpipe.pipelines.config import from_mapping
 
     return sphere.simulate(from_mapping(sphere.Params, params)).stripped()
-
-
-def _stored(model_dir: Path, plain: dict[str, dict]) -> set[str]:
-    """Keys stored with identical parameters; InputError for one stored with others."""
-    done = set()
-    for key, params in plain.items():
-        path = model_dir / f"{key}.json"
-        if not (path.exists() and (model_dir / f"{key}.npz").exists()):
-            continue
-        stored = json.loads(path.read_text())["params"]
-        if stored != params:
-            raise InputError(f"{path} was computed with other parameters; pass "
-                             "--overwrite or use another output directory")
-        done.add(key)
-    return done
-
-
-def _reuse(dirs: list[Path], wanted: dict[str, dict], model_dir: Path) -> set[str]:
-    """Copy runs with identical parameters from `dirs` into `model_dir`; their keys."""
-    from dvcpipe.network.scenes import SceneResult
-
-    found = set()
-    for d in dirs:
-        for path in sorted(Path(d).glob("*.json")) if Path(d).is_dir() else []:
-            if not path.with_suffix(".npz").exists():
-                continue
-            try:
-                doc = json.loads(path.read_text())
-            except (OSError, ValueError):
-                continue
-            for key, params in wanted.items():
-                if key not in found and doc.get("scene") == "sphere" and \
-                        doc.get("params") == params:
-                    SceneResult.load(path.with_suffix("")).save(model_dir / key)
-                    found.add(key)
-    return found
 
 
 def _mean_profile(results: list) -> tuple[np.ndarray, np.ndarray]:

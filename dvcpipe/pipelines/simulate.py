@@ -18,14 +18,15 @@ A TOML file such as ``pipelines/fig3_circle.toml``::
     x = "connectivity"          # the swept parameter on the figure's horizontal axis
 
 Public surface: `Config` (the file's schema), `run(config, out_dir, ...)` (the protocol of
-``dvcpipe run``), `runs(config)` (the expanded list of ``(key, params)``).
+``dvcpipe run``), `runs(config)` (the expanded list of ``(key, params)``),
+`format_summary(summary)` (the terminal table ``dvcpipe simulate`` prints).
 
 Outputs in ``out_dir``:
 
 ``runs/<key>.json`` + ``runs/<key>.npz``
-    One run each (`SceneResult.save`), written as the run finishes; a rerun skips the keys
-    whose JSON exists with the same parameters (resume) and refuses ones stored with other
-    parameters unless ``overwrite`` (then every run is recomputed).
+    One run each (`dvcpipe.io.scenes.SceneStore`), written as the run finishes; a rerun
+    skips the keys stored with the same parameters (resume) and refuses ones stored with
+    other parameters unless ``overwrite`` (then every run is recomputed).
 ``runs.csv``
     One row per run: swept parameters, convergence, exponents, strain summary.
 ``summary.csv``
@@ -39,7 +40,7 @@ Outputs in ``out_dir``:
     The scene's own figures (`dvcpipe.plots.scenes.scene_figures`: strain maps, ν versus
     strain, ...).
 ``config.resolved.json``
-    The validated configuration.
+    The validated configuration (written by `dvcpipe.pipelines.run_pipeline`, last).
 
 The derived tables and the figure are rebuilt from every stored run on each invocation.
 """
@@ -54,11 +55,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import numpy as np
+
 from dvcpipe.errors import InputError
 from dvcpipe.io.atomic import atomic_path
+from dvcpipe.io.scenes import SceneStore
 from dvcpipe.pipelines.config import from_mapping, to_plain
 
-__all__ = ["Config", "PlotConfig", "run", "runs"]
+__all__ = ["Config", "PlotConfig", "format_summary", "run", "runs"]
 
 # Exponents aggregated over seeds in summary.csv.
 _EXPONENTS = ("n_power", "n_finite", "n_radial")
@@ -150,24 +154,17 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         ``unconverged``, and the output paths ``runs_csv``, ``summary_csv``, ``figure``.
     """
     from dvcpipe.batch import Task, run_tasks
-    from dvcpipe.network.scenes import SceneResult
 
     out_dir = Path(out_dir)
-    run_dir = out_dir / "runs"
+    store = SceneStore(out_dir / "runs")
     todo = runs(config)
     plain = {key: to_plain(dataclasses.asdict(p)) for key, p in todo}
-    stored = {} if overwrite else _stored_params(run_dir, plain)
-    with atomic_path(out_dir / "config.resolved.json") as tmp:
-        tmp.write_text(json.dumps(to_plain(config), indent=1))
-
-    def on_result(key: str, result: SceneResult) -> None:
-        result.save(run_dir / key)
-
+    stored = set() if overwrite else store.done(plain)
     tasks = [Task(key, _simulate_task, (config.scene, plain[key])) for key, _ in todo]
-    computed = run_tasks(tasks, is_done=lambda key: key in stored, on_result=on_result,
+    computed = run_tasks(tasks, is_done=lambda key: key in stored, on_result=store.save,
                          scheduler=scheduler, workers=workers, progress=progress,
                          desc=f"simulate {config.scene}")
-    results = {key: SceneResult.load(run_dir / key) for key, _ in todo}
+    results = {key: store.load(key) for key, _ in todo}
     table = _runs_table(results, list(config.sweep))
     summary = _summary_table(table, list(config.sweep))
     paths = {"runs_csv": out_dir / "runs.csv", "summary_csv": out_dir / "summary.csv"}
@@ -179,6 +176,41 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     return {"runs": len(todo), "computed": len(computed), "resumed": len(todo) - len(computed),
             "unconverged": int((~table["converged"].astype(bool)).sum()),
             **{k: str(v) for k, v in paths.items()}}
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A terminal table of a sweep: the exponents' mean ± SD over seeds per combination.
+
+    Parameters
+    ----------
+    summary : dict
+        What `run` returns (it names ``summary.csv``).
+    """
+    import pandas as pd
+
+    table = pd.read_csv(summary["summary_csv"])
+    cols = [c for c in table.columns if not c.endswith(("_mean", "_sd"))]
+    view = table[cols].copy()
+    for name in (e for e in _EXPONENTS if f"{e}_mean" in table.columns):
+        view[name] = [_mean_sd(m, sd) for m, sd in
+                      zip(table[f"{name}_mean"], table[f"{name}_sd"], strict=True)]
+    lines = [f"{summary['runs']} runs: {summary['computed']} computed, "
+             f"{summary['resumed']} resumed, {summary['unconverged']} unconverged",
+             view.to_string(index=False) if len(view) else "(no runs)",
+             "exponents: mean ± SD over seeds of the converged runs (no SD for one run)"]
+    if summary["unconverged"]:
+        lines.append("WARNING: some runs did not converge; they are left out of the means "
+                     "(runs.csv, column 'converged').")
+    outputs = [v for k, v in summary.items() if isinstance(v, str) and k != "summary_csv"]
+    lines.append("wrote " + ", ".join([summary["summary_csv"], *outputs]))
+    return "\n".join(lines)
+
+
+def _mean_sd(mean: float, sd: float) -> str:
+    """``mean ± sd`` to two decimals (the spread over seeds is a few hundredths at least)."""
+    if not np.isfinite(mean):
+        return "–"
+    return f"{mean:.2f}" + (f" ± {sd:.2f}" if np.isfinite(sd) else "")
 
 
 def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, Path]:
@@ -208,27 +240,6 @@ def _simulate_task(scene: str, params: dict):
 
     module = get_scene(scene)
     return module.simulate(from_mapping(module.Params, params)).stripped()
-
-
-def _stored_params(run_dir: Path, plain: dict[str, dict]) -> dict[str, dict]:
-    """Keys already stored with identical parameters; InputError for a conflicting one."""
-    done = {}
-    for key, params in plain.items():
-        path = run_dir / f"{key}.json"
-        if not path.exists() or not (run_dir / f"{key}.npz").exists():
-            continue
-        try:
-            stored = json.loads(path.read_text())["params"]
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"{path}: unreadable stored run ({exc}); pass --overwrite "
-                             "to recompute") from None
-        if stored != params:
-            diff = sorted(k for k in set(stored) | set(params)
-                          if stored.get(k) != params.get(k))
-            raise InputError(f"{path} was computed with other parameters "
-                             f"({', '.join(diff)}); pass --overwrite or use another --out")
-        done[key] = stored
-    return done
 
 
 def _runs_table(results: dict, swept: list[str]):
