@@ -473,3 +473,19 @@ def test_auto_solver_prefers_the_large_system_order_in_3d(monkeypatch):
     assert linalg.resolve_solver("auto", 1000, dim=2) == "cholmod"
     assert linalg.resolve_solver("auto", 1000, dim=3) == "pardiso"
     assert linalg.resolve_solver("auto", 10**6, dim=2) == "pardiso"
+
+
+def test_auto_announces_superlu_as_slow_for_3d_only(monkeypatch, recwarn):
+    from dvcpipe.network import linalg
+
+    monkeypatch.setattr(linalg, "_installed", lambda name: name == "superlu")
+    with pytest.warns(linalg.SlowSolverWarning, match="SuperLU"):
+        assert linalg.resolve_solver("auto", 1000, dim=3) == "superlu"
+    recwarn.clear()
+    assert linalg.resolve_solver("auto", 1000, dim=2) == "superlu"
+    assert linalg.resolve_solver("superlu", 1000, dim=3) == "superlu"  # asked for: no warning
+    assert not [w for w in recwarn if issubclass(w.category, linalg.SlowSolverWarning)]
+    monkeypatch.setattr(linalg, "_installed", lambda name: True)
+    recwarn.clear()
+    assert linalg.resolve_solver("auto", 1000, dim=3) == "pardiso"
+    assert not [w for w in recwarn if issubclass(w.category, linalg.SlowSolverWarning)]

@@ -5,7 +5,8 @@ and may be indefinite where compressed elements contribute negative geometric st
 Backends (installed ones only):
 
 ``"pardiso"``
-    Intel MKL PARDISO through `pypardiso` (extra ``fast``), sparse Cholesky (matrix type 2)
+    Intel MKL PARDISO through `pypardiso` (a base dependency on x86-64, where mkl has
+    wheels), sparse Cholesky (matrix type 2)
     on the upper triangle; the symbolic analysis is done once per sparsity pattern.
 ``"cholmod"``
     CHOLMOD supernodal Cholesky through `scikit-sparse` (extra ``cholmod``); symbolic
@@ -27,10 +28,11 @@ up (PARDISO 2-3x faster per solve than CHOLMOD at 250 000) — and for systems u
 unknowns, where PARDISO's setup dominates (about 2x slower than CHOLMOD or SuperLU there),
 the order cholmod, superlu, pardiso. Three-dimensional networks fill in far more: there
 PARDISO comes first at every size (7x faster than SuperLU over a whole solve of the 25³
-quarter sphere, 11 838 unknowns).
+quarter sphere, 11 838 unknowns), so ``"auto"`` announces SuperLU with a one-line
+`SlowSolverWarning` when it has to take it for a 3D model.
 
 Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSolver`,
-`LinearSolverError`, `NotPositiveDefiniteError`.
+`LinearSolverError`, `NotPositiveDefiniteError`, `SlowSolverWarning`.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from __future__ import annotations
 import copy
 import functools
 import importlib
+import warnings
 from typing import Any, Protocol
 
 import numpy as np
@@ -50,6 +53,7 @@ from dvcpipe.errors import InputError
 __all__ = [
     "LinearSolverError",
     "NotPositiveDefiniteError",
+    "SlowSolverWarning",
     "SparseSolver",
     "available_solvers",
     "make_solver",
@@ -75,6 +79,10 @@ class LinearSolverError(RuntimeError):
 
 class NotPositiveDefiniteError(LinearSolverError):
     """A Cholesky-type backend found the matrix not positive definite."""
+
+
+class SlowSolverWarning(UserWarning):
+    """``"auto"`` fell back to SuperLU for a 3D network (no faster backend installed)."""
 
 
 class SparseSolver(Protocol):
@@ -128,7 +136,12 @@ def resolve_solver(name: str, size: int | None = None, dim: int = 2) -> str:
     if name == "auto":
         small = size is not None and size < _SMALL and dim < 3
         order = _AUTO_ORDER_SMALL if small else _AUTO_ORDER
-        return next(n for n in order if _installed(n))
+        chosen = next(n for n in order if _installed(n))
+        if chosen == "superlu" and dim >= 3:
+            warnings.warn("linear solver: SuperLU, several times slower than PARDISO on 3D "
+                          "networks; install pypardiso (x86-64) or scikit-sparse",
+                          SlowSolverWarning, stacklevel=2)
+        return chosen
     if name not in _ALL:
         raise InputError(f"linear_solver must be 'auto' or one of {_ALL}, got {name!r}")
     if not _installed(name):

@@ -53,8 +53,13 @@ def _groups(results: dict, names=("rho", "connectivity", "law")) -> dict[tuple, 
     return dict(sorted(out.items(), key=lambda kv: str(kv[0])))
 
 
+_SYMBOLS = {"rho": "ρ", "connectivity": "C"}
+
+
 def _label(group: tuple) -> str:
-    return ", ".join(f"{'ρ' if n == 'rho' else n} = {v}" for n, v in group) or "all runs"
+    """``ρ = 0.1, C = 8``: the group's parameters, floats to the digits they were given."""
+    return ", ".join(f"{_SYMBOLS.get(n, n)} = {v:g}" if isinstance(v, float)
+                     else f"{_SYMBOLS.get(n, n)} = {v}" for n, v in group) or "all runs"
 
 
 def plot_curves(results: dict, *, x: str, y: str, xlabel: str, ylabel: str,
@@ -160,6 +165,8 @@ def plot_two_cells(results: dict) -> Figure:
             ax.add_collection(lc)
             ax.autoscale()
             ax.set_aspect("equal")
+            ax.set_xlabel("x / a")
+            ax.set_ylabel("y / a")
             ax.set_title(f"{name} strain, {_label(group)}", fontsize=9)
             fig.colorbar(lc, ax=ax, shrink=0.8, label=f"|ln(l/L)| ({name})")
             s = res.scalars
