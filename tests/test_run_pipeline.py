@@ -140,3 +140,25 @@ def test_cli_run_bad_input_exits_2(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
     assert main(["run", str(tmp_path / "missing.toml")]) == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_run_pipeline_takes_a_validated_config_and_writes_the_resolved_file(tmp_path):
+    from dvcpipe.pipelines import pipeline_module
+    from dvcpipe.pipelines import simulate as kind
+    from dvcpipe.pipelines.config import from_mapping
+
+    config = from_mapping(kind.Config, {
+        "kind": "simulate", "scene": "tension",
+        "params": {"size": 8, "connectivity": 8.0, "strains": [0.001]},
+        "sweep": {"rho": [1.0]}, "plot": {"x": "rho"}})
+    assert pipeline_module(config) is kind
+    out = tmp_path / "out"
+    summary = run_pipeline(config, out, workers=1, progress=False)
+    assert summary["runs"] == 1 and summary["unconverged"] == 0
+    resolved = json.loads((out / "config.resolved.json").read_text())
+    assert resolved["scene"] == "tension" and resolved["sweep"] == {"rho": [1.0]}
+    # The kind itself no longer writes it: only run_pipeline does.
+    kind.run(config, tmp_path / "direct", workers=1, progress=False)
+    assert not (tmp_path / "direct" / "config.resolved.json").exists()
+    with pytest.raises(InputError, match="kind"):
+        run_pipeline({"kind": "simulate"}, tmp_path / "bad")
