@@ -175,3 +175,16 @@ def test_far_field_frame_removes_only_the_rigid_rotation():
         pytest.approx(0.0, abs=1e-15)
     # With the rotation removed the outer |u| is smaller.
     assert far.arrays["u"][-5:].mean() < cell.arrays["u"][-5:].mean()
+
+
+def test_every_scene_follows_the_scene_protocol():
+    from dvcpipe.network.scenes import SCENES, FigureSpec, Scene
+    from dvcpipe.plots.scenes import _PLOTS
+
+    for name in SCENES:
+        module = get_scene(name)
+        assert isinstance(module, Scene) and module.NAME == name
+        module.Params()  # every parameter has a valid default
+        specs = module.figures()
+        assert specs and all(isinstance(s, FigureSpec) and s.kind in _PLOTS
+                             for s in specs.values()), name

@@ -5,7 +5,8 @@ A TOML file such as ``pipelines/all.toml``::
     kind = "collection"
     pipelines = ["fig3_circle.toml", "fig_sphere.toml", "model_vs_data.toml"]
 
-Each member runs through `dvcpipe.pipelines.run_pipeline` into ``out_dir/<member stem>/``,
+Each member is validated first, then runs (its validated configuration) through
+`dvcpipe.pipelines.run_pipeline` into ``out_dir/<member stem>/``,
 one after the other, and fans its own work out (its runs, cells, time points) with the
 collection's ``scheduler`` / ``workers``: locally on processes, or on a dask.distributed
 cluster. A rerun resumes: a member whose ``config.resolved.json`` (written only after it
@@ -100,7 +101,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             status = "done before"
         else:
             try:
-                run_pipeline(path, target, overwrite=overwrite, scheduler=scheduler,
+                run_pipeline(member, target, overwrite=overwrite, scheduler=scheduler,
                              workers=workers, progress=progress)
             except (InputError, BatchError, RuntimeError, KeyError, ValueError) as exc:
                 failures[path.stem] = exc
