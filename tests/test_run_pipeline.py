@@ -162,3 +162,20 @@ def test_run_pipeline_takes_a_validated_config_and_writes_the_resolved_file(tmp_
     assert not (tmp_path / "direct" / "config.resolved.json").exists()
     with pytest.raises(InputError, match="kind"):
         run_pipeline({"kind": "simulate"}, tmp_path / "bad")
+
+
+def test_run_pipeline_passes_kind_options_to_the_kind(tmp_path, bundled_table_path):
+    # The decay kind fits a table handed over in memory (as `dvcpipe decay` builds one from
+    # a displacement result) instead of reading its input: one cell only, so 1 fit row.
+    from dvcpipe.io import read_decay_table
+    from dvcpipe.pipelines import decay
+    from dvcpipe.pipelines.config import from_mapping
+
+    table = read_decay_table(bundled_table_path)
+    one = table[table["cell"] == table["cell"].iloc[0]]
+    config = from_mapping(decay.Config, {"kind": "decay", "input": str(bundled_table_path),
+                                         "fit": {"n_boot": 20}})
+    out = tmp_path / "out"
+    run_pipeline(config, out, progress=False, table=one, echo=False)
+    assert len(pd.read_csv(out / "fits.csv")) == 1
+    assert json.loads((out / "config.resolved.json").read_text())["fit"]["n_boot"] == 20

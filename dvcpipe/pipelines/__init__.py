@@ -2,7 +2,8 @@
 
 Public surface
 --------------
-run_pipeline(source, out_dir, *, overwrite=False, scheduler=None, workers=None, progress=True)
+run_pipeline(source, out_dir, *, overwrite=False, scheduler=None, workers=None, progress=True,
+             **kind_options)
     Run a pipeline file (read and validated here) or an already validated ``Config`` of a
     known kind; returns the kind's summary. The one writer of ``config.resolved.json``.
 load_pipeline(path) -> (module, config)
@@ -139,6 +140,7 @@ def run_pipeline(
     scheduler: str | None = None,
     workers: int | None = None,
     progress: bool = True,
+    **kind_options: Any,
 ) -> dict[str, Any]:
     """Run a pipeline, writing its outputs and then ``config.resolved.json`` into `out_dir`.
 
@@ -158,6 +160,9 @@ def run_pipeline(
         Number of local worker processes.
     progress : bool
         Show progress bars.
+    **kind_options
+        Further keyword arguments of the kind's ``run`` (e.g. the ``decay`` kind's
+        ``table``, a decay table a command has already built).
 
     Returns
     -------
@@ -172,7 +177,7 @@ def run_pipeline(
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"output {out_dir} exists and is not a directory")
     summary = module.run(config, out_dir, overwrite=overwrite, scheduler=scheduler,
-                         workers=workers, progress=progress)
+                         workers=workers, progress=progress, **kind_options)
     # Written last, after the run succeeded: it describes the outputs now in out_dir, and a
     # collection takes it as the mark of a finished member.
     write_json(out_dir / RESOLVED_CONFIG, to_plain(config))
