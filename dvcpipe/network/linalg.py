@@ -24,12 +24,11 @@ The Cholesky-type backends (pardiso, cholmod, amg) raise `NotPositiveDefiniteErr
 the matrix is not positive definite, so the caller can switch to a descent-safe tangent or to
 SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — the order in
 which ``benchmarks/network_solver.py`` ranks them on the 2D circle from about 60 000 unknowns
-up (PARDISO 2-3x faster per solve than CHOLMOD at 250 000) — and for systems under 30 000
-unknowns, where PARDISO's setup dominates (about 2x slower than CHOLMOD or SuperLU there),
-the order cholmod, superlu, pardiso. Three-dimensional networks fill in far more: there
-PARDISO comes first at every size (7x faster than SuperLU over a whole solve of the 25³
-quarter sphere, 11 838 unknowns), so ``"auto"`` announces SuperLU with a one-line
-`SlowSolverWarning` when it has to take it for a 3D model.
+up — and for 2D systems under 30 000 unknowns, where PARDISO's setup dominates, the order
+cholmod, superlu, pardiso. Three-dimensional networks fill in far more: there PARDISO comes
+first at every size, and ``"auto"`` announces SuperLU with a one-line `SlowSolverWarning`
+when it has to take it for a 3D model. The timings behind this order are in
+docs/network.md, section 10.
 
 Public surface: `available_solvers`, `resolve_solver`, `make_solver`, `SparseSolver`,
 `LinearSolverError`, `NotPositiveDefiniteError`, `SlowSolverWarning`.
@@ -159,7 +158,7 @@ class _SuperLU:
         A = sp.csc_matrix(K)
         try:
             # For a symmetric matrix a symmetric ordering with diagonal pivots fills in far
-            # less than COLAMD with partial pivoting (about 3x faster on 2D lattices).
+            # less than COLAMD with partial pivoting (docs/network.md, section 10).
             lu = spla.splu(
                 A,
                 permc_spec="MMD_AT_PLUS_A",
