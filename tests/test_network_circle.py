@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from dvcpipe.errors import InputError
+from dvcpipe.io.scenes import load_scene, save_scene
 from dvcpipe.network.lattice import square_lattice_moduli
-from dvcpipe.network.scenes import SceneResult, get_scene
+from dvcpipe.network.scenes import get_scene
 from dvcpipe.network.scenes.circle import Params, build, lame_annulus, simulate
 
 
@@ -145,8 +146,8 @@ def test_scene_registry_and_result_round_trip(tmp_path):
     with pytest.raises(InputError, match="unknown scene"):
         get_scene("ellipse-typo")
     res = simulate(small())
-    res.save(tmp_path / "run")
-    back = SceneResult.load(tmp_path / "run")
+    save_scene(res, tmp_path / "run")
+    back = load_scene(tmp_path / "run")
     assert back.scalars.keys() == res.scalars.keys()
     for k, v in res.scalars.items():
         if isinstance(v, float) and np.isnan(v):
@@ -174,3 +175,16 @@ def test_far_field_frame_removes_only_the_rigid_rotation():
         pytest.approx(0.0, abs=1e-15)
     # With the rotation removed the outer |u| is smaller.
     assert far.arrays["u"][-5:].mean() < cell.arrays["u"][-5:].mean()
+
+
+def test_every_scene_follows_the_scene_protocol():
+    from dvcpipe.network.scenes import SCENES, FigureSpec, Scene
+    from dvcpipe.plots.scenes import _PLOTS
+
+    for name in SCENES:
+        module = get_scene(name)
+        assert isinstance(module, Scene) and module.NAME == name
+        module.Params()  # every parameter has a valid default
+        specs = module.figures()
+        assert specs and all(isinstance(s, FigureSpec) and s.kind in _PLOTS
+                             for s in specs.values()), name
