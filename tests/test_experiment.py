@@ -145,7 +145,7 @@ def _toml(directory: Path, names, **over) -> Path:
     sections = {
         "kind": "experiment",
         "input": {"stacks": names},
-        "dvc": {"preset": "fast"},
+        "dvc": {"preset": "fast", "window": 6, "spacing": 3},
         "cells": [{"label": "c1", "centre": list(CENTRE)}],
         "paths": {"directions": [[0, 1, 0], [0, 0, 1], [0, -1, 0]], "length_um": 7.0,
                   "start_um": 3.0, "step_um": 1.0},
@@ -221,7 +221,8 @@ def test_changed_settings_do_not_resume(tmp_path, fake_correlate):
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(_toml(tmp_path / "data", names), out, workers=1, progress=False)
     fake_correlate["fail_at"] = None
-    changed = _toml(tmp_path / "data", names, dvc={"preset": "fast", "window": 8})
+    changed = _toml(tmp_path / "data", names, dvc={"preset": "fast", "window": 8,
+                                                    "spacing": 3})
     with pytest.raises(InputError, match="different run"):
         run_pipeline(changed, out, workers=1, progress=False)
 
