@@ -2,29 +2,53 @@
 
 Public surface
 --------------
-correlate(reference, deformed, *, voxel_size, preset, window, spacing, ...) -> DisplacementField
-    Iterative FFT correlation with symmetric warping; see `dvcpipe.dvc.engine`.
+correlate(reference, deformed, *, voxel_size, settings, preset, window, spacing, workers, ...)
+    -> DisplacementField. Iterative FFT correlation with symmetric warping; see
+    `dvcpipe.dvc.engine`.
 correlate_series(stacks, *, mode="cumulative" | "incremental", ...) -> list[DisplacementField]
-PRESETS
-    Named settings: "fast", "balanced", "accurate".
+Settings
+    Every knob, frozen: ``Settings.from_preset(name, **overrides)``; window and spacing in
+    voxels, in µm (``window_um``, ``spacing_um``) or automatic;
+    ``settings.resolve(reference, voxel_size, *, mask) -> (ResolvedSettings, WindowChoice)``.
+    See `dvcpipe.dvc.settings`.
+WindowChoice
+    The window and spacing used and why (predicted error, target, volume, grid).
+PRESETS, describe_presets()
+    Named settings "fast", "balanced", "accurate", and their description in words.
+MIN_WINDOW, MIN_GRID_POINTS
+    The smallest window (voxels per axis) and the fewest grid points per axis accepted.
 DisplacementField
-    The result: grid (µm), u (3, nz, ny, nx) µm, quality, valid, info.
+    The result: grid (µm), u (3, nz, ny, nx) µm, quality, valid, info, voxel_size,
+    volume_shape.
 sample_field(field, points_um) -> displacement at arbitrary points (trilinear, NaN outside).
 estimate_noise(volume), cramer_rao_bound(volume, noise_sd, starts, window)
     The image noise and the noise floor of subset correlation.
 """
 
-from dvcpipe.dvc.engine import PRESETS, correlate
+from dvcpipe.dvc.engine import correlate
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
 from dvcpipe.dvc.series import correlate_series, sample_field
+from dvcpipe.dvc.settings import (
+    MIN_GRID_POINTS,
+    MIN_WINDOW,
+    PRESETS,
+    Settings,
+    WindowChoice,
+    describe_presets,
+)
 
 __all__ = [
+    "MIN_GRID_POINTS",
+    "MIN_WINDOW",
     "PRESETS",
     "DisplacementField",
+    "Settings",
+    "WindowChoice",
     "correlate",
     "correlate_series",
     "cramer_rao_bound",
+    "describe_presets",
     "estimate_noise",
     "sample_field",
 ]

@@ -2,13 +2,13 @@
 
 Public surface
 --------------
-PRESETS : dict name -> settings ("fast", "balanced", "accurate")
-REFINEMENTS : the increment estimators after the first iterations ("fft", "hybrid",
-    "gauss-newton"; the `refine` option)
-correlate(reference, deformed, *, voxel_size, preset, ...) -> DisplacementField
+correlate(reference, deformed, *, voxel_size, settings, preset, workers, ...)
+    -> DisplacementField
 make_grid(shape, window, spacing) -> Grid, the subset layout correlate uses (voxels)
+PRESETS, REFINEMENTS : re-exported from `dvcpipe.dvc.settings`
 
-The method (one pass per window size, coarse to fine):
+The method (one pass per window size, coarse to fine; each iteration is `_predict`,
+`_warp_pair`, `_measure`, `_validate`, `_update`, then the convergence test):
 
 1. interpolate the (smoothed) grid field to every voxel (trilinear, linear beyond the outer
    points);
@@ -35,11 +35,14 @@ u_ref(X) = u_mid(X + u_ref/2), to first order in the displacement gradient.
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numba
 import numpy as np
 from tqdm.auto import tqdm
 
@@ -50,87 +53,22 @@ from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.noise import estimate_noise
+from dvcpipe.dvc.settings import (
+    PRESETS,
+    REFINEMENTS,
+    ResolvedSettings,
+    Settings,
+    resolve_for,
+    settings_from_arguments,
+)
 from dvcpipe.errors import InputError
 
 __all__ = ["PRESETS", "REFINEMENTS", "Grid", "correlate", "make_grid"]
-
-
-@dataclass(frozen=True)
-class Settings:
-    """Resolved correlation settings (windows and spacings in voxels, per axis z, y, x)."""
-
-    window: tuple[int, int, int]
-    spacing: tuple[int, int, int]
-    passes: tuple[int, ...]
-    coarse_iterations: int
-    max_iterations: int
-    tolerance: float
-    interpolation: str
-    subpixel: str
-    min_quality: float
-    texture: float
-    min_coverage: float
-    max_saturated: float
-    median_eps: float
-    median_threshold: float
-    memory_mb: float
-    refine: str
-    presmooth: tuple[float, float, float]
-
-
-_COMMON: dict[str, Any] = {
-    "coarse_iterations": 3,
-    "min_quality": 0.3,
-    "texture": 1.5,
-    "min_coverage": 0.5,
-    "max_saturated": 0.25,
-    "median_eps": 0.1,
-    "median_threshold": 2.0,
-    "memory_mb": 256.0,
-    "refine": "fft",
-    "presmooth": 0.0,
-}
-
-#: Increment estimators once the warp is within `_GN_CAPTURE` voxels: "gauss-newton", a step
-#: of the zero-lag ZNCC per subset from image gradients (no FFT, `dvcpipe.dvc.refine`);
-#: "fft" (the default), the FFT correlation in every iteration; "hybrid", Gauss-Newton until
-#: converged, then one FFT iteration. The FFT's sub-voxel fit undershoots (about 0.7 of the
-#: residual), so its result leans towards the smoothed predictor: that lowers the random
-#: error of a smooth field (Gauss-Newton's is 1.2x higher on 32^3 subsets, 1.7x on 16^3,
-#: measured) at the price of some spatial smoothing; Gauss-Newton costs a fraction of an
-#: FFT iteration, so the iterations after the first cost about one warp.
-REFINEMENTS = ("gauss-newton", "hybrid", "fft")
 
 # Largest increment (voxels, any axis, any valid point) of an iteration after which the
 # next one may use the Gauss-Newton step: its linearisation holds well within one voxel
 # for confocal images blurred over a voxel or more.
 _GN_CAPTURE = 0.5
-
-#: Named settings. Windows and spacings in voxels; `passes` are the window multiples of
-#: the coarse-to-fine passes (the last is 1, the final window); `tolerance` in voxels.
-PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {**_COMMON, "window": 24, "spacing": 12, "passes": (2, 1), "max_iterations": 3,
-             "tolerance": 0.02, "interpolation": "linear", "subpixel": "gaussian"},
-    "balanced": {**_COMMON, "window": 32, "spacing": 16, "passes": (2, 1),
-                 "max_iterations": 8, "tolerance": 0.005, "interpolation": "cubic",
-                 "subpixel": "gaussian"},
-    "accurate": {**_COMMON, "window": 32, "spacing": 8, "passes": (4, 2, 1),
-                 "max_iterations": 15, "tolerance": 0.001, "interpolation": "quintic",
-                 "subpixel": "quadratic"},
-}
-
-
-def _triple_int(value, name: str, minimum: int) -> tuple[int, int, int]:
-    arr = np.broadcast_to(np.asarray(value), (3,)) if np.ndim(value) <= 1 else None
-    if arr is None or arr.shape != (3,) or not np.all(np.isfinite(arr.astype(float))):
-        raise InputError(f"{name} must be an int or three ints (z, y, x), got {value!r}")
-    if np.any(arr.astype(float) != np.round(arr.astype(float))):
-        raise InputError(f"{name} must be whole voxels, got {value!r}")
-    out = tuple(int(v) for v in arr)
-    if min(out) < minimum:
-        raise InputError(f"{name} must be at least {minimum} voxel(s) on every axis, "
-                         f"got {out}")
-    return out
 
 
 def _volume(x, name: str) -> np.ndarray:
@@ -147,52 +85,6 @@ def _volume(x, name: str) -> np.ndarray:
     if bad:
         raise InputError(f"{name} holds {bad} NaN/Inf voxel(s); mask or repair them first")
     return vol
-
-
-def resolve_settings(shape: Sequence[int], preset: str, overrides: Mapping[str, Any]) -> Settings:
-    """Merge a preset with explicit overrides and check them against the volume shape."""
-    if preset not in PRESETS:
-        raise InputError(f"unknown preset {preset!r}; choose one of {sorted(PRESETS)}")
-    merged = {**PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    window = _triple_int(merged["window"], "window", 4)
-    spacing = _triple_int(merged["spacing"], "spacing", 1)
-    for axis, w, n in zip("zyx", window, shape, strict=True):
-        if w > n:
-            raise InputError(f"window {window} is larger than the volume {tuple(shape)} "
-                             f"along {axis}; pass a smaller window")
-    if merged["interpolation"] not in _warp.INTERPOLATIONS:
-        raise InputError(f"interpolation must be one of {sorted(_warp.INTERPOLATIONS)}, "
-                         f"got {merged['interpolation']!r}")
-    if merged["subpixel"] not in _subpixel.ESTIMATORS:
-        raise InputError(f"subpixel must be one of {_subpixel.ESTIMATORS}, "
-                         f"got {merged['subpixel']!r}")
-    if int(merged["max_iterations"]) < 1:
-        raise InputError(f"max_iterations must be >= 1, got {merged['max_iterations']}")
-    if not float(merged["tolerance"]) > 0:
-        raise InputError(f"tolerance must be > 0 voxels, got {merged['tolerance']}")
-    if not -1.0 <= float(merged["min_quality"]) <= 1.0:
-        raise InputError(f"min_quality must be in [-1, 1], got {merged['min_quality']}")
-    if merged["refine"] not in REFINEMENTS:
-        raise InputError(f"refine must be one of {REFINEMENTS}, got {merged['refine']!r}")
-    presmooth = np.broadcast_to(np.asarray(merged["presmooth"], dtype=float), (3,)) if (
-        np.ndim(merged["presmooth"]) <= 1 and np.size(merged["presmooth"]) in (1, 3)) else None
-    if presmooth is None or not np.all(np.isfinite(presmooth)) or np.any(presmooth < 0):
-        raise InputError(f"presmooth must be one or three Gaussian sds >= 0 (voxels, z, y, x), "
-                         f"got {merged['presmooth']!r}")
-    passes = tuple(int(p) for p in merged["passes"])
-    if not passes or min(passes) < 1 or passes[-1] != 1:
-        raise InputError(f"passes must be window multiples ending with 1, got {passes}")
-    return Settings(
-        window=window, spacing=spacing, passes=passes,
-        coarse_iterations=int(merged["coarse_iterations"]),
-        max_iterations=int(merged["max_iterations"]), tolerance=float(merged["tolerance"]),
-        interpolation=str(merged["interpolation"]), subpixel=str(merged["subpixel"]),
-        min_quality=float(merged["min_quality"]), texture=float(merged["texture"]),
-        min_coverage=float(merged["min_coverage"]),
-        max_saturated=float(merged["max_saturated"]), median_eps=float(merged["median_eps"]),
-        median_threshold=float(merged["median_threshold"]),
-        memory_mb=float(merged["memory_mb"]), refine=str(merged["refine"]),
-        presmooth=tuple(float(v) for v in presmooth))
 
 
 @dataclass(frozen=True)
@@ -228,7 +120,7 @@ def make_grid(shape: Sequence[int], window: Sequence[int], spacing: Sequence[int
     return Grid(tuple(int(w) for w in window), tuple(int(s) for s in spacing), tuple(starts))
 
 
-def _passes(shape, settings: Settings) -> list[Grid]:
+def _passes(shape, settings: ResolvedSettings) -> list[Grid]:
     grids: list[Grid] = []
     for f in settings.passes:
         window = tuple(min(f * w, n) for w, n in zip(settings.window, shape, strict=True))
@@ -303,11 +195,210 @@ def _initial_on(initial: DisplacementField, grid: Grid, voxel_size: np.ndarray) 
     return _warp.grid_to_points(u, origin, step, grid.centres).astype(np.float64)
 
 
+# --------------------------------------------------------------------- the numba kernels
+
+_KERNEL_MODULES = (_warp, _fft, _refine, _outliers)
+# Measured compile time of every kernel on an empty cache (docs/dvc.md).
+_COMPILE_ESTIMATE_S = 60
+_compile_notice_given = False
+
+
+def _kernels_cached() -> bool:
+    """Whether every kernel is compiled in this process or cached on disk for its source."""
+    for module in _KERNEL_MODULES:
+        for obj in vars(module).values():
+            if not isinstance(obj, numba.core.registry.CPUDispatcher) or obj.signatures:
+                continue
+            # Inlined helpers compile inside their callers and have no cache of their own.
+            if obj.targetoptions.get("inline", "never") != "never":
+                continue
+            try:
+                # numba keeps no public query for this; an index that is missing or stale
+                # (the source changed) loads empty.
+                if not obj._cache._cache_file._load_index():
+                    return False
+            except Exception:
+                continue
+    return True
+
+
+def _warm_up() -> float:
+    """Load or compile every kernel on tiny inputs; returns the seconds it took."""
+    global _compile_notice_given
+    if not _compile_notice_given and not _kernels_cached():
+        _compile_notice_given = True
+        print(f"compiling DVC kernels (first run only, about {_COMPILE_ESTIMATE_S} s)",
+              file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    z3 = np.zeros((2, 2, 2), dtype=np.float32)
+    f3 = np.zeros((3, 2, 2, 2), dtype=np.float32)
+    for name in _warp.INTERPOLATIONS:
+        _warp.warp(z3, f3, 0.5, interpolation=name)
+    _warp.grid_to_points(np.zeros((3, 1, 1, 1)), [0, 0, 0], [1, 1, 1],
+                         [np.zeros(2)] * 3)
+    _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
+    _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
+    _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
+    return time.perf_counter() - t0
+
+
+@contextlib.contextmanager
+def _threads(workers: int | None) -> Iterator[int]:
+    """numba's thread count inside the block (None: as it is); yields it for scipy.fft."""
+    if workers is None:
+        yield numba.get_num_threads()
+        return
+    before = numba.get_num_threads()
+    n = max(1, min(int(workers), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        numba.set_num_threads(before)
+
+
+# ------------------------------------------------------------------- one iteration's steps
+
+@dataclass
+class _Volumes:
+    """The prepared volumes of one correlation and what validation needs of them."""
+
+    ref: np.ndarray
+    dfm: np.ndarray
+    src_ref: np.ndarray  # interpolation coefficients of ref (the final pass)
+    src_dfm: np.ndarray
+    maskf: np.ndarray | None
+    noise: tuple[float, float]
+    floor: float  # smallest meaningful subset standard deviation
+    saturation: float  # detector maximum, inf when nothing is clipped
+
+
+@dataclass
+class _Measurement:
+    """Increments measured in one iteration, per subset (nb = subsets of the grid)."""
+
+    method: str  # "fft" or "gauss-newton"
+    measured: np.ndarray  # (nb, 3) voxels
+    sub_ok: np.ndarray  # (nb,) a sub-voxel estimate (or a Gauss-Newton step) exists
+    peak: np.ndarray  # (nb,) ZNCC
+    at_edge: np.ndarray  # (nb,) integer peak on the edge of the search region
+    stats: np.ndarray  # (nb, 4) see `dvcpipe.dvc.fft.extract_subsets`
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def _prepare(ref: np.ndarray, dfm: np.ndarray, maskf: np.ndarray | None,
+             settings: ResolvedSettings) -> _Volumes:
+    noise = (estimate_noise(ref), estimate_noise(dfm))
+    lo, hi = float(min(ref.min(), dfm.min())), float(max(ref.max(), dfm.max()))
+    # A clipped detector piles voxels up at its maximum; only then is "saturated" defined.
+    at_max = np.count_nonzero(ref == ref.max()) + np.count_nonzero(dfm == dfm.max())
+    order = _warp.INTERPOLATIONS[settings.interpolation]
+    return _Volumes(ref=ref, dfm=dfm, src_ref=_warp.prefilter(ref, order),
+                    src_dfm=_warp.prefilter(dfm, order), maskf=maskf, noise=noise,
+                    floor=1e-6 * (hi - lo),
+                    saturation=hi if at_max > 1e-3 * ref.size else np.inf)
+
+
+def _predict(u: np.ndarray, grid: Grid, smoothing: Sequence[int], shape) -> tuple:
+    """The smoothed grid field that warps the volumes, and its value at every voxel."""
+    # Overlapping subsets cannot see a grid-Nyquist error, which would otherwise random-walk
+    # from iteration to iteration (Schrijer & Scarano 2008), and noise varying inside one
+    # window would distort the subset. Smoothing over about one window keeps the warp of
+    # each subset close to its mean translation and gradient. The measurement stays
+    # unfiltered: predictor plus the increment against it.
+    predictor = _outliers.smooth(u, smoothing)
+    return predictor, _dense(predictor, grid, shape)
+
+
+def _warp_pair(vols: _Volumes, dense: np.ndarray, grid: Grid, final: bool,
+               interpolation: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Both volumes warped halfway, masked voxels NaN, and which grid centres are masked."""
+    # Coarse passes only seed the final one: trilinear warping is enough there.
+    if final:
+        interp, pair = interpolation, (vols.src_ref, vols.src_dfm)
+    else:
+        interp, pair = "linear", (vols.ref, vols.dfm)
+    a = _warp.warp(pair[0], dense, -0.5, interpolation=interp)
+    b = _warp.warp(pair[1], dense, 0.5, interpolation=interp)
+    centre_masked = np.zeros(grid.shape, dtype=bool)
+    if vols.maskf is not None:
+        mw = _warp.warp(vols.maskf, dense, -0.5, interpolation="linear")
+        # Any overlap with the mask excludes a voxel: the mask's edge blurs in the
+        # interpolated images. NaN (outside the volume) is excluded too.
+        excluded = ~(mw <= 0.0)
+        a[excluded] = np.nan
+        idx = np.ix_(*[np.clip(np.round(c).astype(int), 0, n - 1)
+                       for c, n in zip(grid.centres, vols.ref.shape, strict=True)])
+        centre_masked = excluded[idx]
+    return a, b, centre_masked
+
+
+def _search_radius(grid: Grid, first: bool) -> list[int]:
+    # Full search first; afterwards the increment is small and a narrow search keeps noise
+    # peaks far from the current estimate out.
+    return [max(1, min(w // 2, (f - 1) // 2)) if first else max(2, w // 4)
+            for w, f in zip(grid.window, _fft.fft_shape(grid.window), strict=True)]
+
+
+def _measure(a: np.ndarray, b: np.ndarray, grid: Grid, starts: np.ndarray, *,
+             use_gn: bool, max_lag: Sequence[int], saturation: float,
+             settings: ResolvedSettings, workers: int) -> _Measurement:
+    """Increment of every subset pair: FFT ZNCC peak plus sub-voxel, or a Gauss-Newton step."""
+    if use_gn:
+        res = _refine.gauss_newton(a, b, grid.starts, grid.window, saturation=saturation,
+                                   max_step=1.0)
+        return _Measurement("gauss-newton", res.du, res.ok, res.peak,
+                            np.zeros(len(starts), dtype=bool), res.stats, res.timings)
+    res = _fft.zncc_peaks(a, b, starts, grid.window, max_lag=max_lag, saturation=saturation,
+                          memory_mb=settings.memory_mb, workers=workers)
+    offset, sub_ok = _subpixel.subvoxel(res.neighbourhood, settings.subpixel)
+    at_edge = np.any(np.abs(res.lag) >= np.asarray(max_lag), axis=1)
+    return _Measurement("fft", res.lag + offset, sub_ok, res.peak, at_edge, res.stats,
+                        res.timings)
+
+
+def _validate(m: _Measurement, grid: Grid, vols: _Volumes, settings: ResolvedSettings,
+              centre_masked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Measured grid points (grid shape), and the subsets usable by texture and coverage."""
+    st = m.stats
+    n_used = st[:, _fft.N_USED]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sat_frac = st[:, _fft.N_SATURATED] / np.maximum(n_used, 1)
+    textured = ((st[:, _fft.STD_A] > max(settings.texture * vols.noise[0], vols.floor))
+                & (st[:, _fft.STD_B] > max(settings.texture * vols.noise[1], vols.floor)))
+    covered = n_used >= settings.min_coverage * float(np.prod(grid.window))
+    ok = (textured & m.sub_ok & ~m.at_edge & covered
+          & (sat_frac <= settings.max_saturated)
+          & (m.peak >= settings.min_quality))
+    usable = (textured & covered).reshape(grid.shape) & ~centre_masked
+    return ok.reshape(grid.shape) & ~centre_masked, usable
+
+
+def _update(predictor: np.ndarray, m: _Measurement, ok: np.ndarray, grid: Grid,
+            settings: ResolvedSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                 np.ndarray]:
+    """Predictor plus increment, outliers replaced, gaps filled: (u, du, valid, outlier)."""
+    du = np.where(ok[None], np.nan_to_num(m.measured).T.reshape(3, *grid.shape), 0.0)
+    u_new = predictor + du
+    # Far from convergence the measurements scatter more (peaks of partly overlapping
+    # subsets): the accepted fluctuation grows with the increment.
+    step = np.sqrt(np.sum(du[:, ok] ** 2, axis=0))
+    eps = max(settings.median_eps, 0.1 * float(np.median(step)) if ok.any() else 0)
+    outlier, med = _outliers.median_test(u_new, ok, eps=eps,
+                                         threshold=settings.median_threshold)
+    u_new = np.where(outlier[None], med, u_new)
+    valid = ok & ~outlier
+    return _outliers.fill_invalid(u_new, valid), du, valid, outlier
+
+
+# ------------------------------------------------------------------------------ correlate
+
 def correlate(
     reference: np.ndarray,
     deformed: np.ndarray,
     *,
     voxel_size: Sequence[float] = (1.0, 1.0, 1.0),
+    settings: Settings | None = None,
     preset: str = "balanced",
     window: int | Sequence[int] | None = None,
     spacing: int | Sequence[int] | None = None,
@@ -318,6 +409,7 @@ def correlate(
     mask: np.ndarray | None = None,
     initial: DisplacementField | None = None,
     min_quality: float | None = None,
+    workers: int | None = None,
     progress: bool = False,
     **options: Any,
 ) -> DisplacementField:
@@ -329,12 +421,15 @@ def correlate(
         The volumes, axis order (z, y, x), any real dtype (used as float32; never modified).
     voxel_size : (dz, dy, dx)
         Voxel size in µm.
+    settings : Settings, optional
+        All settings at once (`Settings.from_preset`); the keyword arguments below, when
+        given, replace its values. Without it, `preset` plus the keyword arguments.
     preset : {"fast", "balanced", "accurate"}
-        Default settings (see `PRESETS`); the arguments below override them.
+        Default settings (see `PRESETS`) when `settings` is not given.
     window : int or (wz, wy, wx), optional
-        Final subset edge in voxels (anisotropic voxels: choose wz smaller for cubic µm).
+        Final subset edge in voxels. Default: automatic (`Settings`), or ``window_um``.
     spacing : int or (sz, sy, sx), optional
-        Grid spacing in voxels.
+        Grid spacing in voxels. Default: half the window, or ``spacing_um``.
     subpixel : {"gaussian", "quadratic"}, optional
         Sub-voxel peak estimator: 3-point Gaussian per axis, or least-squares quadric over
         the 27-neighbourhood.
@@ -352,29 +447,35 @@ def correlate(
         Starting guess (µm, any regular grid); replaces the coarse passes.
     min_quality : float, optional
         Smallest accepted ZNCC peak height.
+    workers : int, optional
+        Threads of the compiled kernels and of scipy.fft together; None: numba's current
+        thread count (all cores unless the caller limited it).
     progress : bool
         Show a progress bar over iterations.
     **options
-        Advanced settings of `PRESETS` entries: passes, coarse_iterations, texture,
-        min_coverage, max_saturated, median_eps, median_threshold, memory_mb, refine
-        (one of `REFINEMENTS`: "fft", the default, "hybrid" or "gauss-newton"), and
-        presmooth (Gaussian sd in voxels, one or (z, y, x), applied to both volumes before
-        correlating; for images sampled more coarsely than about one voxel per PSF sd).
+        Any other field of `Settings`: window_um, spacing_um, target_error, passes,
+        coarse_iterations, texture, min_coverage, max_saturated, median_eps,
+        median_threshold, memory_mb, refine (one of `REFINEMENTS`), presmooth (Gaussian sd
+        in voxels, one or (z, y, x), applied to both volumes before correlating; for images
+        sampled more coarsely than about one voxel per PSF sd).
 
     Returns
     -------
     DisplacementField
         `grid` in µm (grid_z = iz * dz, subset centres), `u` (3, nz, ny, nx) in µm (position
         in `deformed` minus position in `reference`; NaN where invalid), `quality` (ZNCC
-        peak), `valid`, and `info` with "converged", "iterations", "history" (one dict per
-        iteration, with the increment "method" it used), "settings", "noise", "timings"
-        (seconds; "compile_s" is numba's load or compile time, kept apart from "total_s").
+        peak), `valid`, `voxel_size`, `volume_shape`, and `info` with "converged",
+        "iterations", "history" (one dict per iteration, with the increment "method" it
+        used), "settings" (the resolved values; "choice" is the `WindowChoice`), "noise",
+        "timings" (seconds; "compile_s" is numba's load or compile time, kept apart from
+        "total_s").
 
     Raises
     ------
     InputError
-        Shapes differ, an input is not 3D or holds NaN/Inf, the window exceeds the volume,
-        the spacing is below one voxel, or a setting is out of range.
+        Shapes differ, an input is not 3D or holds NaN/Inf, the volume is too small for the
+        window and spacing (the message names the option to change), or a setting is out
+        of range.
 
     Examples
     --------
@@ -397,55 +498,94 @@ def correlate(
     if vs.shape != (3,) or not np.all(np.isfinite(vs)) or np.any(vs <= 0):
         raise InputError(f"voxel_size must be three positive numbers (dz, dy, dx) µm, "
                          f"got {voxel_size!r}")
-    unknown = set(options) - set(_COMMON) - {"passes"}
-    if unknown:
-        raise InputError(f"unknown correlate option(s) {sorted(unknown)}")
-    settings = resolve_settings(ref.shape, preset, {
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers
+                                or workers < 1):
+        raise InputError(f"workers must be a positive integer or None, got {workers!r}")
+    requested = settings_from_arguments(settings, preset, {
         "window": window, "spacing": spacing, "subpixel": subpixel,
         "interpolation": interpolation, "max_iterations": max_iterations,
         "tolerance": tolerance, "min_quality": min_quality, **options})
-    maskf = None
+    maskf = mask_bool = None
     if mask is not None:
-        m = np.asarray(mask)
-        if m.shape != ref.shape:
-            raise InputError(f"mask shape {m.shape} differs from the volumes' {ref.shape}")
-        if m.dtype != bool:
-            raise InputError(f"mask must be boolean (True = excluded), got dtype {m.dtype}")
-        maskf = m.astype(np.float32)
+        mask_bool = np.asarray(mask)
+        if mask_bool.shape != ref.shape:
+            raise InputError(f"mask shape {mask_bool.shape} differs from the volumes' "
+                             f"{ref.shape}")
+        if mask_bool.dtype != bool:
+            raise InputError(f"mask must be boolean (True = excluded), got dtype "
+                             f"{mask_bool.dtype}")
+        maskf = mask_bool.astype(np.float32)
     if initial is not None and not isinstance(initial, DisplacementField):
         raise InputError("initial must be a DisplacementField or None")
 
-    compile_s = _warm_up()
-    t0 = time.perf_counter()
-    timings = dict.fromkeys(("prefilter_s", "field_s", "warp_s", "extract_s", "fft_s",
-                             "peak_s", "gn_s", "validate_s"), 0.0)
-    if any(settings.presmooth):
-        # Undersampled images (PSF sd below about one voxel) alias: a sub-voxel shift of the
-        # fibres is not a shift of the sampled image, and interpolating it biases sub-voxel
-        # displacements (the demo's 0.6-voxel PSF: 5 % high at 0.25 voxel). A Gaussian
-        # low-pass of both volumes moves the weight of the match to well-sampled
-        # frequencies, at some cost in random error. New arrays: the inputs stay untouched.
-        from scipy.ndimage import gaussian_filter
+    with _threads(workers) as n_threads:
+        compile_s = _warm_up()
+        t0 = time.perf_counter()
+        if any(requested.presmooth):
+            # Undersampled images (PSF sd below about one voxel) alias: a sub-voxel shift of
+            # the fibres is not a shift of the sampled image, and interpolating it biases
+            # sub-voxel displacements (docs/dvc.md). A Gaussian low-pass of both volumes
+            # moves the weight of the match to well-sampled frequencies, at some cost in
+            # random error. New arrays: the inputs stay untouched.
+            from scipy.ndimage import gaussian_filter
 
-        ref = gaussian_filter(ref, settings.presmooth, output=np.float32, mode="nearest")
-        dfm = gaussian_filter(dfm, settings.presmooth, output=np.float32, mode="nearest")
-    noise = (estimate_noise(ref), estimate_noise(dfm))
-    lo, hi = float(min(ref.min(), dfm.min())), float(max(ref.max(), dfm.max()))
-    floor = 1e-6 * (hi - lo)
-    # A clipped detector piles voxels up at its maximum; only then is "saturated" defined.
-    at_max = np.count_nonzero(ref == ref.max()) + np.count_nonzero(dfm == dfm.max())
-    saturation = hi if at_max > 1e-3 * ref.size else np.inf
-    order = _warp.INTERPOLATIONS[settings.interpolation]
-    src_ref, src_dfm = _warp.prefilter(ref, order), _warp.prefilter(dfm, order)
-    timings["prefilter_s"] = time.perf_counter() - t0
+            ref = gaussian_filter(ref, requested.presmooth, output=np.float32,
+                                  mode="nearest")
+            dfm = gaussian_filter(dfm, requested.presmooth, output=np.float32,
+                                  mode="nearest")
+        resolved, choice = resolve_for(requested, ref, vs, mask=mask_bool)
+        t_choose = time.perf_counter()
+        vols = _prepare(ref, dfm, maskf, resolved)
+        timings = dict.fromkeys(("prefilter_s", "field_s", "warp_s", "extract_s", "fft_s",
+                                 "peak_s", "gn_s", "validate_s"), 0.0)
+        timings["prefilter_s"] = time.perf_counter() - t0 - (t_choose - t0)
+        timings["choose_s"] = t_choose - t0
+        result = _iterate(vols, resolved, initial, vs, progress, n_threads)
+    grid, u, valid, quality, converged, history, grids, loop_timings = result
+    for key, value in loop_timings.items():
+        timings[key] += value
 
-    grids = _passes(ref.shape, settings)
+    u_ref = _midpoint_to_reference(u, grid)
+    u_um = (u_ref * vs[:, None, None, None]).astype(np.float32)
+    u_um[:, ~valid] = np.nan
+    grid_um = tuple(c * vs[a] for a, c in enumerate(grid.centres))
+    total = time.perf_counter() - t0
+    final_iterations = sum(1 for h in history if h["pass"] == len(grids) - 1)
+    info = {
+        "converged": bool(converged),
+        "iterations": final_iterations,
+        "total_iterations": len(history),
+        "history": history,
+        "settings": {**asdict(resolved), "preset": requested.preset,
+                     "target_error": requested.target_error,
+                     "window_um": requested.window_um, "spacing_um": requested.spacing_um,
+                     "voxel_size": vs.tolist(),
+                     "passes_windows": [list(g.window) for g in grids],
+                     "initial": initial is not None, "masked": maskf is not None,
+                     "workers": n_threads, "choice": choice},
+        "noise": {"reference": vols.noise[0], "deformed": vols.noise[1]},
+        "n_valid": int(valid.sum()),
+        "timings": {**timings, "compile_s": compile_s, "total_s": total,
+                    "wall_s": time.perf_counter() - t_start},
+    }
+    return DisplacementField(grid=grid_um, u=u_um, quality=quality, valid=valid, info=info,
+                             voxel_size=tuple(float(v) for v in vs),
+                             volume_shape=tuple(int(n) for n in ref.shape))
+
+
+def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementField | None,
+             vs: np.ndarray, progress: bool, workers: int):
+    """The coarse-to-fine passes: the field on the last grid (voxels, midpoint) and a log."""
+    shape = vols.ref.shape
+    grids = _passes(shape, settings)
     if initial is not None:
         grids = grids[-1:]
         u = _initial_on(initial, grids[0], vs)
     else:
         u = np.zeros((3, *grids[0].shape))
     caps = [settings.coarse_iterations] * (len(grids) - 1) + [settings.max_iterations]
+    timings = dict.fromkeys(("field_s", "warp_s", "extract_s", "fft_s", "peak_s", "gn_s",
+                             "validate_s"), 0.0)
     history: list[dict[str, Any]] = []
     converged = False
     bar = tqdm(total=sum(caps), desc="correlate", unit="it", disable=not progress)
@@ -464,88 +604,28 @@ def correlate(
             starts = grid.all_starts()
             smoothing = [max(1, round(w / sp))
                          for w, sp in zip(grid.window, grid.spacing, strict=True)]
-            n_window = float(np.prod(grid.window))
             for it in range(cap):
                 first = p == 0 and it == 0 and initial is None
-                # Full search first; afterwards the increment is small and a narrow search
-                # keeps noise peaks far from the current estimate out.
-                max_lag = [max(1, min(w // 2, (f - 1) // 2)) if first else max(2, w // 4)
-                           for w, f in zip(grid.window, _fft.fft_shape(grid.window),
-                                           strict=True)]
+                max_lag = _search_radius(grid, first)
                 ti = time.perf_counter()
-                # The warp uses a filtered predictor: overlapping subsets cannot see a
-                # grid-Nyquist error, which would otherwise random-walk from iteration to
-                # iteration (Schrijer & Scarano 2008), and noise varying inside one window
-                # would distort the subset. Smoothing over about one window keeps the warp
-                # of each subset close to its mean translation and gradient. The
-                # measurement stays unfiltered: predictor plus the increment against it.
-                predictor = _outliers.smooth(u, smoothing)
-                dense = _dense(predictor, grid, ref.shape)
+                predictor, dense = _predict(u, grid, smoothing, shape)
                 tw = time.perf_counter()
-                # Coarse passes only seed the final one: trilinear warping is enough there.
-                if final:
-                    interp, pair = settings.interpolation, (src_ref, src_dfm)
-                else:
-                    interp, pair = "linear", (ref, dfm)
-                a = _warp.warp(pair[0], dense, -0.5, interpolation=interp)
-                b = _warp.warp(pair[1], dense, 0.5, interpolation=interp)
-                centre_masked = np.zeros(grid.shape, dtype=bool)
-                if maskf is not None:
-                    mw = _warp.warp(maskf, dense, -0.5, interpolation="linear")
-                    # Any overlap with the mask excludes a voxel: the mask's edge blurs in
-                    # the interpolated images. NaN (outside the volume) is excluded too.
-                    excluded = ~(mw <= 0.0)
-                    a[excluded] = np.nan
-                    idx = np.ix_(*[np.clip(np.round(c).astype(int), 0, n - 1)
-                                   for c, n in zip(grid.centres, ref.shape, strict=True)])
-                    centre_masked = excluded[idx]
+                a, b, centre_masked = _warp_pair(vols, dense, grid, final,
+                                                 settings.interpolation)
                 tc = time.perf_counter()
-                method = "gauss-newton" if use_gn else "fft"
-                if use_gn:
-                    res = _refine.gauss_newton(a, b, grid.starts, grid.window,
-                                               saturation=saturation, max_step=1.0)
-                    measured, sub_ok, peak = res.du, res.ok, res.peak
-                    at_edge = np.zeros(len(starts), dtype=bool)
-                else:
-                    res = _fft.zncc_peaks(a, b, starts, grid.window, max_lag=max_lag,
-                                          saturation=saturation,
-                                          memory_mb=settings.memory_mb)
-                    offset, sub_ok = _subpixel.subvoxel(res.neighbourhood, settings.subpixel)
-                    measured, peak = res.lag + offset, res.peak
-                    at_edge = np.any(np.abs(res.lag) >= np.asarray(max_lag), axis=1)
+                m = _measure(a, b, grid, starts, use_gn=use_gn, max_lag=max_lag,
+                             saturation=vols.saturation, settings=settings, workers=workers)
                 tv = time.perf_counter()
                 del a, b, dense
-                st = res.stats
-                n_used = st[:, _fft.N_USED]
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    sat_frac = st[:, _fft.N_SATURATED] / np.maximum(n_used, 1)
-                textured = ((st[:, _fft.STD_A] > max(settings.texture * noise[0], floor))
-                            & (st[:, _fft.STD_B] > max(settings.texture * noise[1], floor)))
-                ok = (textured & sub_ok & ~at_edge
-                      & (n_used >= settings.min_coverage * n_window)
-                      & (sat_frac <= settings.max_saturated)
-                      & (peak >= settings.min_quality))
-                ok = ok.reshape(grid.shape) & ~centre_masked
-                du = np.where(ok[None], np.nan_to_num(measured).T.reshape(3, *grid.shape),
-                              0.0)
-                u_new = predictor + du
-                # Far from convergence the measurements scatter more (peaks of partly
-                # overlapping subsets): the accepted fluctuation grows with the increment.
-                step = np.sqrt(np.sum(du[:, ok] ** 2, axis=0))
-                eps = max(settings.median_eps, 0.1 * float(np.median(step)) if ok.any() else 0)
-                outlier, med = _outliers.median_test(u_new, ok, eps=eps,
-                                                     threshold=settings.median_threshold)
-                u_new = np.where(outlier[None], med, u_new)
-                valid = ok & ~outlier
-                u_new = _outliers.fill_invalid(u_new, valid)
+                ok, usable = _validate(m, grid, vols, settings, centre_masked)
+                u_new, du, valid, outlier = _update(predictor, m, ok, grid, settings)
                 change = u_new - u
                 u = u_new
-                quality = np.where(n_used > 0, peak, np.nan).reshape(grid.shape)
+                n_used = m.stats[:, _fft.N_USED]
+                quality = np.where(n_used > 0, m.peak, np.nan).reshape(grid.shape)
                 # A subset the Gauss-Newton step could not serve (ill-posed, or a step beyond
                 # its range) while textured asks for the FFT again.
-                lost = (use_gn and bool(np.any(
-                    (~sub_ok & textured & (n_used >= settings.min_coverage * n_window))
-                    .reshape(grid.shape) & ~centre_masked)))
+                lost = use_gn and bool(np.any(~m.sub_ok.reshape(grid.shape) & usable))
                 use_gn = (gn_possible and not lost and bool(ok.any())
                           and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE)
                 n_valid = int(valid.sum())
@@ -556,7 +636,7 @@ def correlate(
                 te = time.perf_counter()
                 timings["field_s"] += tw - ti
                 timings["warp_s"] += tc - tw
-                for key, value in res.timings.items():
+                for key, value in m.timings.items():
                     timings[key] += value
                 timings["validate_s"] += te - tv
                 history.append({
@@ -564,15 +644,15 @@ def correlate(
                     "spacing": list(grid.spacing), "rms_change_vox": rms,
                     "residual": residual, "n_valid": n_valid,
                     "n_outliers": int(outlier.sum()), "n_points": int(ok.size),
-                    "method": method, "warp_s": tc - tw,
-                    "fft_s": res.timings.get("fft_s", 0.0),
-                    "gn_s": res.timings.get("gn_s", 0.0),
+                    "method": m.method, "warp_s": tc - tw,
+                    "fft_s": m.timings.get("fft_s", 0.0),
+                    "gn_s": m.timings.get("gn_s", 0.0),
                 })
                 bar.update(1)
                 if n_valid == 0:
                     break
                 if rms < (settings.tolerance if final else 10 * settings.tolerance):
-                    if final and method == "gauss-newton" and settings.refine == "hybrid":
+                    if final and m.method == "gauss-newton" and settings.refine == "hybrid":
                         # One FFT measurement against the converged warp to finish (see
                         # REFINEMENTS); its change is not held to the tolerance.
                         use_gn, polish = False, True
@@ -585,25 +665,4 @@ def correlate(
                     break
     finally:
         bar.close()
-
-    grid = prev_grid
-    u_ref = _midpoint_to_reference(u, grid)
-    u_um = (u_ref * vs[:, None, None, None]).astype(np.float32)
-    u_um[:, ~valid] = np.nan
-    grid_um = tuple(c * vs[a] for a, c in enumerate(grid.centres))
-    total = time.perf_counter() - t0
-    final_iterations = sum(1 for h in history if h["pass"] == len(grids) - 1)
-    info = {
-        "converged": bool(converged),
-        "iterations": final_iterations,
-        "total_iterations": len(history),
-        "history": history,
-        "settings": {**asdict(settings), "preset": preset, "voxel_size": vs.tolist(),
-                     "passes_windows": [list(g.window) for g in grids],
-                     "initial": initial is not None, "masked": maskf is not None},
-        "noise": {"reference": noise[0], "deformed": noise[1]},
-        "n_valid": int(valid.sum()),
-        "timings": {**timings, "compile_s": compile_s, "total_s": total,
-                    "wall_s": time.perf_counter() - t_start},
-    }
-    return DisplacementField(grid=grid_um, u=u_um, quality=quality, valid=valid, info=info)
+    return prev_grid, u, valid, quality, converged, history, grids, timings

@@ -31,6 +31,10 @@ class DisplacementField:
     info : dict
         Iterations, convergence history, settings, timings; ``info["converged"]`` says
         whether the iteration met its criterion.
+    voxel_size : (dz, dy, dx) float, optional
+        Voxel size of the correlated volumes in µm (None for fields built elsewhere).
+    volume_shape : (nz, ny, nx) int, optional
+        Shape of the correlated volumes in voxels (None for fields built elsewhere).
     """
 
     grid: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -38,8 +42,22 @@ class DisplacementField:
     quality: np.ndarray
     valid: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
+    voxel_size: tuple[float, float, float] | None = None
+    volume_shape: tuple[int, int, int] | None = None
 
     def __post_init__(self) -> None:
+        if self.voxel_size is not None:
+            vs = tuple(float(v) for v in np.ravel(self.voxel_size))
+            if len(vs) != 3 or not all(np.isfinite(v) and v > 0 for v in vs):
+                raise ValueError(f"voxel_size must be three positive numbers (dz, dy, dx) "
+                                 f"µm, got {self.voxel_size!r}")
+            self.voxel_size = vs
+        if self.volume_shape is not None:
+            shape = tuple(int(n) for n in np.ravel(self.volume_shape))
+            if len(shape) != 3 or min(shape) < 1:
+                raise ValueError(f"volume_shape must be three positive ints (nz, ny, nx), "
+                                 f"got {self.volume_shape!r}")
+            self.volume_shape = shape
         self.grid = tuple(np.asarray(g, dtype=np.float64) for g in self.grid)
         shape = tuple(len(g) for g in self.grid)
         if len(shape) != 3:

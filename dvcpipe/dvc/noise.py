@@ -3,7 +3,8 @@
 Public surface
 --------------
 estimate_noise(volume) -> robust noise standard deviation (same units as the volume)
-cramer_rao_bound(volume, noise_sd, starts, window) -> (nb, 3) lower bound on the random
+cramer_rao_bound(volume, noise_sd, starts, window, *, noisy, gradients) -> (nb, 3) lower
+    bound on the random
     error of each subset's displacement, in voxels
 """
 
@@ -42,7 +43,8 @@ def estimate_noise(volume: np.ndarray) -> float:
 
 
 def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: np.ndarray,
-                     window: Sequence[int], *, noisy: bool = True) -> np.ndarray:
+                     window: Sequence[int], *, noisy: bool = True,
+                     gradients: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """Lower bound on the random displacement error of subset correlation, per axis.
 
     ``sigma_u = sqrt(2) * sigma / (sqrt(N) * g)`` (Pan et al. 2008, for noise sigma in both
@@ -62,14 +64,17 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: n
     noisy : bool
         True when `volume` carries the noise: its own contribution sigma^2 / 2 to the mean
         squared central difference is then subtracted. False for a noise-free rendering.
+    gradients : three ndarrays, shape (nz, ny, nx), optional
+        ``np.gradient(volume)`` when the caller already has it (several windows of one
+        volume); computed here otherwise.
 
     Returns
     -------
     ndarray, float64, shape (nb, 3)
         Bound per subset and axis (z, y, x), in voxels; inf where there is no gradient.
     """
-    v = np.asarray(volume, dtype=np.float64)
-    grads = np.gradient(v)
+    v = np.asarray(volume, dtype=np.float64 if gradients is None else None)
+    grads = np.gradient(v) if gradients is None else gradients
     window = tuple(int(w) for w in window)
     n = float(np.prod(window))
     var = np.broadcast_to(np.asarray(noise_sd, dtype=np.float64) ** 2, v.shape)
@@ -78,6 +83,7 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: n
         sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
         sigma2 = float(np.mean(var[sl]))
         for a in range(3):
-            g2 = np.mean(grads[a][sl] ** 2) - (0.5 * sigma2 if noisy else 0.0)
+            g2 = (np.mean(np.square(grads[a][sl], dtype=np.float64))
+                  - (0.5 * sigma2 if noisy else 0.0))
             out[k, a] = np.sqrt(2.0 * sigma2 / (n * g2)) if g2 > 0 else np.inf
     return out
