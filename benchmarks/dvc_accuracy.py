@@ -45,8 +45,14 @@ PSF = (1.5, 0.5, 0.5)
 PHOTONS = 200.0
 READ_NOISE = 2.0
 
+# The windows and spacings (voxels) the presets had before they became automatic: the
+# figures in docs/dvc.md were measured with them, so every run keeps them unless it says
+# otherwise ("automatic window" passes None: the window chosen from the data).
+PINNED = {"fast": {"window": 24, "spacing": 12}, "balanced": {"window": 32, "spacing": 16},
+          "accurate": {"window": 32, "spacing": 8}}
 PRESET_RUNS = [
     ("fast", {"preset": "fast"}),
+    ("balanced, automatic window", {"preset": "balanced", "window": None, "spacing": None}),
     ("balanced", {"preset": "balanced"}),
     ("accurate", {"preset": "accurate"}),
     ("one-pass FFT, no warp", {"preset": "balanced", "passes": (1,), "max_iterations": 1}),
@@ -57,7 +63,8 @@ PRESET_RUNS = [
 GRID_RUNS = [
     ("window 16", {"window": 16, "spacing": 8}),
     ("window 24", {"window": 24, "spacing": 12}),
-    ("window 48", {"window": 48, "spacing": 16}),
+    # 48 voxels along z too left 2 grid points of a 64-voxel volume, now refused.
+    ("window 24x48x48", {"window": (24, 48, 48), "spacing": (12, 16, 16)}),
     ("spacing 8", {"spacing": 8}),
     ("1 iteration", {"max_iterations": 1}),
     ("2 iterations", {"max_iterations": 2, "tolerance": 1e-6}),
@@ -192,13 +199,13 @@ def main(argv=None) -> int:
     p.add_argument("--fractions", type=float, nargs="+", default=(0.0, 0.25, 0.5, 0.75))
     p.add_argument("--bleach", type=float, default=0.0,
                    help="fraction of fibre signal lost in the deformed volume")
-    p.add_argument("--quick", action="store_true", help="48x64x64, two fractions, presets")
+    p.add_argument("--quick", action="store_true", help="64x64x64, two fractions, presets")
     args = p.parse_args(argv)
     shape = tuple(args.shape)
     fractions = args.fractions
     grid_runs = GRID_RUNS
     if args.quick:
-        shape, fractions, grid_runs = (48, 64, 64), (0.25, 0.5), []
+        shape, fractions, grid_runs = (64, 64, 64), (0.25, 0.5), []
     args.out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
@@ -219,6 +226,7 @@ def main(argv=None) -> int:
         for label, kw in runs:
             kw = dict(kw)
             preset = kw.pop("preset", "balanced")
+            kw = {**PINNED[preset], **kw}
             res = correlate(ref_c, dfm, voxel_size=VOXEL, preset=preset, **kw)
             rows.append(evaluate(res, disp, crb_ctx, label, case, kind, cell=exclude,
                                  fibres=fib))

@@ -220,7 +220,7 @@ def test_presets_run(fibres, reference, preset):
         ((np.zeros((40, 40)), np.zeros((40, 40))), {}, "3D"),
         ((np.full((20, 20, 20), np.nan), np.zeros((20, 20, 20))), {}, "NaN/Inf"),
         ((np.zeros((20, 20, 20)), np.full((20, 20, 20), np.inf)), {}, "NaN/Inf"),
-        ((np.zeros((12, 40, 40)),) * 2, {"window": 16}, "larger than the volume"),
+        ((np.zeros((12, 40, 40)),) * 2, {"window": 16}, "leave 0 grid point.*--window"),
         ((np.zeros((20, 20, 20)),) * 2, {"window": 8, "spacing": 0}, "spacing"),
         ((np.zeros((20, 20, 20)),) * 2, {"window": 8, "spacing": 2.5}, "whole voxels"),
         ((np.zeros((20, 20, 20)),) * 2, {"voxel_size": (1, -1, 1), "window": 8}, "voxel_size"),

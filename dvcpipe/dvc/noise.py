@@ -4,8 +4,7 @@ Public surface
 --------------
 estimate_noise(volume) -> robust noise standard deviation (same units as the volume)
 cramer_rao_bound(volume, noise_sd, starts, window, *, noisy, gradients) -> (nb, 3) lower
-    bound on the random
-    error of each subset's displacement, in voxels
+    bound on the random error of each subset's displacement, in voxels
 """
 
 from __future__ import annotations

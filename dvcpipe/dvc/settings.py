@@ -62,11 +62,15 @@ MIN_WINDOW = 4
 #: sides (the median test, the field's gradient in the midpoint mapping, sampling along
 #: paths). A volume that cannot hold that many is an error, never a coarser grid.
 MIN_GRID_POINTS = 3
-#: Smallest automatic subset edge along the coarsest voxel axis (voxels): below it the
-#: engine's random error departs from its usual multiple of the Cramér–Rao bound.
+#: Smallest automatic subset edge along the coarsest voxel axis (voxels). Measured
+#: (docs/dvc.md): at 8 voxels at least 88 % of the grid points stay valid on fibre volumes
+#: of 0.6 and 1.5 voxels per PSF sd at 30 and 200 photons, at 6 voxels down to 78 %.
 AUTO_MIN_EDGE = 8
-#: Measured random error of `correlate` (FFT increments) over the Cramér–Rao bound, for the
-#: bound as `predicted_error` computes it (global noise estimate, median over subsets).
+#: Random error of `correlate` (FFT increments, worst axis, RMS over grid points) over the
+#: Cramér–Rao bound as `predicted_error` computes it (global noise estimate, median over
+#: subsets): measured 0.7-1.47 over windows of 6-20 voxels on those volumes
+#: (docs/dvc.md). The upper end makes the predicted error an upper estimate, so an
+#: automatic window meets its target.
 EFFICIENCY = 1.5
 # Subsets of the reference on which the error is predicted (spread evenly over the grid).
 _MAX_SUBSETS = 256
