@@ -199,7 +199,7 @@ def _initial_on(initial: DisplacementField, grid: Grid, voxel_size: np.ndarray) 
 
 _KERNEL_MODULES = (_warp, _fft, _refine, _outliers)
 # Measured compile time of every kernel on an empty cache (docs/dvc.md).
-_COMPILE_ESTIMATE_S = 60
+_COMPILE_ESTIMATE_S = 120
 _compile_notice_given = False
 
 

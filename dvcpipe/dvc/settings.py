@@ -68,9 +68,9 @@ MIN_GRID_POINTS = 3
 AUTO_MIN_EDGE = 8
 #: Random error of `correlate` (FFT increments, worst axis, RMS over grid points) over the
 #: Cramér–Rao bound as `predicted_error` computes it (global noise estimate, median over
-#: subsets): measured 0.7-1.47 over windows of 6-20 voxels on those volumes
-#: (docs/dvc.md). The upper end makes the predicted error an upper estimate, so an
-#: automatic window meets its target.
+#: subsets): measured 0.7-1.47 over windows of 6-16 voxels on those volumes, up to 1.84 at
+#: 20 voxels on the most blurred, dimmest one (docs/dvc.md). The top of the common range
+#: makes the predicted error an upper estimate in all but that case.
 EFFICIENCY = 1.5
 # Subsets of the reference on which the error is predicted (spread evenly over the grid).
 _MAX_SUBSETS = 256
