@@ -234,3 +234,15 @@ def test_field_voxel_size_and_volume_shape_are_optional_and_checked():
         DisplacementField(**parts, voxel_size=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="volume_shape"):
         DisplacementField(**parts, volume_shape=(8, 9))
+
+
+def test_automatic_window_warns_when_the_volume_caps_it():
+    # Dim, blurred and thin along z: the target needs more than the 3 grid points allow.
+    shape, vs = (20, 64, 64), (1.0, 1.0, 1.0)
+    _, ref = _volume(shape, vs, psf=1.5, photons=5.0)
+    resolved, choice = Settings().resolve(ref, vs)
+    assert not choice.met and "target NOT met" in choice.reason
+    assert grid_points(shape[0], resolved.window[0], resolved.spacing[0]) >= MIN_GRID_POINTS
+    assert choice.predicted_error > choice.target_error
+    with pytest.warns(UserWarning, match="target NOT met"):
+        correlate(ref, ref, voxel_size=vs, max_iterations=1)

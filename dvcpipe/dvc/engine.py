@@ -38,6 +38,7 @@ from __future__ import annotations
 import contextlib
 import sys
 import time
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -477,6 +478,11 @@ def correlate(
         window and spacing (the message names the option to change), or a setting is out
         of range.
 
+    Warns
+    -----
+    UserWarning
+        An automatic window missed its error target (capped by the volume, or no texture).
+
     Examples
     --------
     >>> from dvcpipe import synthetic
@@ -534,6 +540,8 @@ def correlate(
             dfm = gaussian_filter(dfm, requested.presmooth, output=np.float32,
                                   mode="nearest")
         resolved, choice = resolve_for(requested, ref, vs, mask=mask_bool)
+        if choice.source == "automatic" and not choice.met:
+            warnings.warn(f"automatic DVC window: {choice}", UserWarning, stacklevel=2)
         t_choose = time.perf_counter()
         vols = _prepare(ref, dfm, maskf, resolved)
         timings = dict.fromkeys(("prefilter_s", "field_s", "warp_s", "extract_s", "fft_s",
