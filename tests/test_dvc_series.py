@@ -57,6 +57,22 @@ def test_done_entries_are_skipped_and_used(series):
     assert np.abs(err).max() < 0.05
 
 
+def test_incremental_mode_keeps_the_first_automatic_window(series, monkeypatch):
+    import dvcpipe.dvc.series as series_module
+
+    stacks = series[0]
+    calls = []
+    real = series_module.correlate
+    monkeypatch.setattr(series_module, "correlate",
+                        lambda *a, **kw: calls.append(kw) or real(*a, **kw))
+    fields = correlate_series(stacks, mode="incremental", voxel_size=VS, max_iterations=2)
+    first = fields[0].info["settings"]
+    assert first["choice"].source == "automatic" and "window" not in calls[0]
+    assert calls[1]["window"] == first["window"] and calls[1]["spacing"] == first["spacing"]
+    # The composed field keeps the volumes' voxel size and shape.
+    assert fields[1].voxel_size == VS and fields[1].volume_shape == SHAPE
+
+
 def test_sample_field_is_trilinear_and_honest():
     grid = (np.array([0.0, 2.0]), np.array([0.0, 1.0, 2.0]), np.array([0.0, 4.0]))
     z, y, x = np.meshgrid(*grid, indexing="ij")

@@ -99,7 +99,8 @@ def _compose(total: DisplacementField, increment: DisplacementField) -> Displace
     info = {**increment.info,
             "converged": total.converged and increment.converged,
             "increment_n_valid": int(increment.valid.sum())}
-    return DisplacementField(grid=total.grid, u=u, quality=quality, valid=valid, info=info)
+    return DisplacementField(grid=total.grid, u=u, quality=quality, valid=valid, info=info,
+                             voxel_size=total.voxel_size, volume_shape=total.volume_shape)
 
 
 def correlate_series(
@@ -136,7 +137,8 @@ def correlate_series(
     -------
     list of DisplacementField, length N - 1
         Entry k is the displacement of stack k+1 relative to stack 0, on the grid of the
-        first stack; ``info["time_index"] = k + 1`` and ``info["mode"]``.
+        first stack; ``info["time_index"] = k + 1`` and ``info["mode"]``. In incremental
+        mode every increment uses the window and spacing resolved for the first pair.
     """
     if mode not in MODES:
         raise InputError(f"mode must be one of {MODES}, got {mode!r}")
@@ -161,6 +163,13 @@ def correlate_series(
             else:
                 increment = correlate(stacks[k], stacks[k + 1], initial=previous_increment,
                                       progress=progress, **correlate_kwargs)
+                if k == 0 or "window" not in correlate_kwargs:
+                    # Every increment on the window and spacing chosen for the first pair
+                    # (an automatic window would otherwise follow each stack's texture).
+                    chosen = increment.info["settings"]
+                    correlate_kwargs = {**correlate_kwargs, "window": chosen["window"],
+                                        "spacing": chosen["spacing"], "window_um": None,
+                                        "spacing_um": None}
                 field = increment if previous is None else _compose(previous, increment)
                 previous_increment = increment
             if k not in done:
