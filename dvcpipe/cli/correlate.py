@@ -28,16 +28,15 @@ def _channel(text: str) -> int | str:
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from dvcpipe.dvc import PRESETS
+    from dvcpipe.dvc import PRESETS, describe_presets
 
-    presets = "; ".join(
-        f"{name}: window {v['window']}, spacing {v['spacing']} voxels, "
-        f"{v['interpolation']} interpolation, {v['max_iterations']} iterations"
-        for name, v in PRESETS.items())
     p = sub.add_parser(
         "correlate", help=HELP, description=HELP[0].upper() + HELP[1:] + ".",
-        epilog=f"Presets: {presets}. --window/--spacing (voxels) or --window-um/--spacing-um "
-        "(µm, near-cubic for anisotropic voxels) override them.",
+        epilog="Presets and the automatic window:\n" + describe_presets() + "\n"
+        "--window/--spacing (voxels) or --window-um/--spacing-um (µm, near-cubic for "
+        "anisotropic voxels) override the automatic window; the window chosen and why are "
+        "printed and stored with the run.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("stacks", nargs="+", type=Path, metavar="STACK",
                    help="one multi-time file (TZYX / TCZYX), or one file per time point in "

@@ -32,12 +32,14 @@ import dataclasses
 import os
 import shutil
 import tempfile
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 
+from dvcpipe.dvc import Settings
 from dvcpipe.errors import InputError
 from dvcpipe.fit import FitOptions
 from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
@@ -73,36 +75,33 @@ class InputConfig:
     axes: str | None = None
 
 
-@dataclass(frozen=True)
-class DVCConfig:
-    """Correlation settings (`dvcpipe.dvc.correlate`; None: the preset's or automatic).
+def _settings(self) -> Settings:
+    """The `dvcpipe.dvc.Settings` these options give (the preset plus what is set)."""
+    given = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+             if f.name not in ("preset", "mode", "mask_cells") and getattr(self, f.name)
+             is not None}
+    return Settings.from_preset(self.preset, **given)
 
-    ``window``/``spacing`` in voxels (one number or z, y, x), or ``window_um``/``spacing_um``
-    in µm. ``mode``: cumulative or incremental. ``mask_cells`` leaves the segmented or
-    given cell bodies out of the subsets.
-    """
 
-    preset: str = "balanced"
-    window: int | tuple[int, int, int] | None = None
-    spacing: int | tuple[int, int, int] | None = None
-    window_um: float | None = None
-    spacing_um: float | None = None
-    subpixel: str | None = None
-    interpolation: str | None = None
-    max_iterations: int | None = None
-    tolerance: float | None = None
-    min_quality: float | None = None
-    refine: str | None = None
-    presmooth: float | tuple[float, float, float] | None = None
-    passes: tuple[int, ...] | None = None
-    mode: Literal["cumulative", "incremental"] = "cumulative"
-    mask_cells: bool = True
-
-    def correlate_kwargs(self) -> dict[str, Any]:
-        """The settings as keyword arguments of `dvcpipe.dvc.correlate` (None left out)."""
-        skip = {"mode", "mask_cells"}
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
-                if f.name not in skip and getattr(self, f.name) is not None}
+# Every field of `dvcpipe.dvc.Settings` is a key of [dvc] (unset: the preset's value, and an
+# automatic window), so the file reaches every setting the API does; windows, spacings and
+# presmoothing take one number or three (z, y, x).
+_ONE_OR_THREE = {"window": int | tuple[int, int, int], "spacing": int | tuple[int, int, int],
+                 "presmooth": float | tuple[float, float, float],
+                 "passes": tuple[int, ...]}
+_SETTING_TYPES = typing.get_type_hints(Settings)
+DVCConfig = dataclasses.make_dataclass(
+    "DVCConfig",
+    [("preset", str, field(default="balanced")),
+     *[(f.name, _ONE_OR_THREE.get(f.name, _SETTING_TYPES[f.name]) | None, field(default=None))
+       for f in dataclasses.fields(Settings) if f.name != "preset"],
+     ("mode", Literal["cumulative", "incremental"], field(default="cumulative")),
+     ("mask_cells", bool, field(default=True))],
+    frozen=True, namespace={"settings": _settings, "__module__": __name__},
+)
+DVCConfig.__doc__ = """The [dvc] section: a preset, any `dvcpipe.dvc.Settings` field to override it,
+the series ``mode`` ("cumulative" or "incremental") and ``mask_cells`` (leave the segmented or
+given cell bodies out of the subsets). ``.settings()`` gives the `Settings`."""
 
 
 @dataclass(frozen=True)
@@ -224,7 +223,7 @@ def _correlate(config: Config, plan: _Plan, out_dir: Path, *, overwrite, schedul
 
     if plan.source is None:
         return plan.fields, None
-    settings = config.dvc.correlate_kwargs()
+    settings = config.dvc.settings()
     fields = correlate_to_store(plan.source, out_dir / STORE, settings=settings,
                                 mode=config.dvc.mode, mask=plan.mask, workers=workers,
                                 scheduler=scheduler, progress=progress, overwrite=overwrite)

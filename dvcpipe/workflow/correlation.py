@@ -7,10 +7,12 @@ Public surface
 --------------
 SeriesSource(files, channel=None, voxel_size=None, axes=None)
     Where the stacks are and how to read them; ``.open()`` reads them lazily.
-correlate_to_store(source, out, *, settings, mode, mask, cell, workers, threads, scheduler,
-                   progress, overwrite, log) -> list[DisplacementField]
+correlate_to_store(source, out, *, settings, mode, mask, provenance, workers, threads,
+                   scheduler, progress, overwrite, log) -> list[DisplacementField]
     Every later stack against the first (or each against the one before), each time point
-    written to the store the moment it finishes; a rerun keeps the finished ones.
+    written to the store the moment it finishes; a rerun keeps the finished ones. The window
+    and spacing are resolved once, from the reference (`dvcpipe.dvc.Settings.resolve`),
+    printed with the reason, and recorded in the store.
 correlate_pair(source, i, j, mask, settings, threads) -> DisplacementField
     One pair of time points of a series (the batch task; reads both stacks itself).
 file_id(path) -> dict
@@ -19,6 +21,7 @@ file_id(path) -> dict
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import sys
 from collections.abc import Callable, Mapping
@@ -31,7 +34,7 @@ import numpy as np
 from dvcpipe.batch import BatchError, Task, run_tasks, thread_limit, threads_per_worker
 from dvcpipe.errors import InputError
 
-__all__ = ["SeriesSource", "correlate_pair", "correlate_to_store", "file_id"]
+__all__ = ["SeriesSource", "as_settings", "correlate_pair", "correlate_to_store", "file_id"]
 
 MODES = ("cumulative", "incremental")
 _DIGEST_BYTES = 1 << 20
@@ -81,7 +84,7 @@ def file_id(path: str | Path) -> dict[str, Any]:
 
 
 def correlate_pair(source: SeriesSource, i: int, j: int, mask: np.ndarray | None,
-                   settings: Mapping[str, Any], threads: int | None = None):
+                   settings, threads: int | None = None):
     """Correlate time point `j` against time point `i` of `source` (a batch task).
 
     Parameters
@@ -91,17 +94,16 @@ def correlate_pair(source: SeriesSource, i: int, j: int, mask: np.ndarray | None
         Time points (0 = the first stack).
     mask : ndarray of bool, shape (nz, ny, nx), or None
         Reference voxels left out of every subset (the cells).
-    settings : mapping
-        Keyword arguments of `dvcpipe.dvc.correlate`.
+    settings : dvcpipe.dvc.Settings
     threads : int, optional
-        Compute threads of this task (local workers share the machine's cores).
+        Compute threads of this task, numba and scipy.fft (local workers share the
+        machine's cores).
     """
     from dvcpipe.dvc import correlate
 
-    with thread_limit(threads):
-        stack = source.open()
-        return correlate(stack.data[i], stack.data[j], voxel_size=stack.voxel_size,
-                         mask=mask, **settings)
+    stack = source.open()
+    return correlate(stack.data[i], stack.data[j], voxel_size=stack.voxel_size, mask=mask,
+                     settings=settings, workers=threads)
 
 
 def _run(tasks, **kwargs) -> dict[str, Any]:
@@ -117,32 +119,21 @@ def _run(tasks, **kwargs) -> dict[str, Any]:
         raise
 
 
-def _describe(field) -> str:
-    s = field.info.get("settings", {})
-    vs = np.asarray(s.get("voxel_size", (1.0, 1.0, 1.0)), dtype=float)
-    w, sp = np.asarray(s.get("window", (0, 0, 0))), np.asarray(s.get("spacing", (0, 0, 0)))
-    text = (f"window {'x'.join(map(str, w))} voxels ({'x'.join(f'{v:.3g}' for v in w * vs)} "
-            f"µm), spacing {'x'.join(map(str, sp))} voxels, grid "
-            f"{'x'.join(map(str, field.shape))}")
-    reason = s.get("choice") or s.get("reason")
-    if isinstance(reason, Mapping):
-        reason = reason.get("reason")
-    return text + (f"; {reason}" if reason else "")
+def as_settings(settings) -> Any:
+    """A `dvcpipe.dvc.Settings` from one, or from a mapping of a preset and overrides."""
+    from dvcpipe.dvc import Settings
 
-
-def _check_settings(shape, settings: Mapping[str, Any]) -> None:
-    """Refuse bad settings before the store exists (the engine's own one check)."""
-    from dvcpipe.dvc.engine import resolve_settings
-
-    options = dict(settings)
-    resolve_settings(shape, options.pop("preset", "balanced"), options)
+    if settings is None or isinstance(settings, Settings):
+        return settings or Settings.from_preset("balanced")
+    options = {k: v for k, v in dict(settings).items() if v is not None}
+    return Settings.from_preset(options.pop("preset", "balanced"), **options)
 
 
 def correlate_to_store(
     source: SeriesSource,
     out: str | Path,
     *,
-    settings: Mapping[str, Any] | None = None,
+    settings=None,
     mode: str = "cumulative",
     mask: np.ndarray | None = None,
     provenance: Mapping[str, Any] | None = None,
@@ -162,8 +153,9 @@ def correlate_to_store(
     out : path-like
         A ``.zarr`` directory or ``.npz`` file (`dvcpipe.io.DisplacementStore`). A store of
         the same inputs and settings is resumed; another is refused unless `overwrite`.
-    settings : mapping, optional
-        Keyword arguments of `dvcpipe.dvc.correlate` (preset, window, spacing, ...).
+    settings : dvcpipe.dvc.Settings or mapping, optional
+        The correlation settings, or a preset name and overrides (``{"preset": "fast",
+        "window_um": 8.0}``); default the "balanced" preset with an automatic window.
     mode : {"cumulative", "incremental"}
         "cumulative": every stack against the first; the time points are independent tasks,
         run in parallel (local processes or dask) and resumable in any order.
@@ -208,7 +200,7 @@ def correlate_to_store(
 
     if mode not in MODES:
         raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
-    settings = {k: v for k, v in dict(settings or {}).items() if v is not None}
+    settings = as_settings(settings)
     stack = source.open()
     if len(stack) < 2:
         raise InputError(f"{stack.source}: {len(stack)} time point; correlation needs a "
@@ -218,6 +210,10 @@ def correlate_to_store(
         raise InputError(f"cell mask has shape {tuple(mask.shape)}, the stacks "
                          f"{tuple(stack.shape[1:])}")
     n_times = len(stack) - 1
+    # The window is chosen once, from the reference, and every time point uses it.
+    resolved, choice = settings.resolve(stack.data[0], stack.voxel_size, mask=mask)
+    fixed = settings.replace(window=resolved.window, spacing=resolved.spacing, window_um=None,
+                             spacing_um=None)
     attrs = {
         "dvcpipe_version": __version__,
         "voxel_size": [float(v) for v in stack.voxel_size],
@@ -227,47 +223,39 @@ def correlate_to_store(
         "channel": source.channel,
         "axes": stack.axes,
         "stack_shape": list(stack.shape),
-        "settings": {**settings, "mode": mode},
+        "settings": {**dataclasses.asdict(settings), "mode": mode},
+        "window_choice": dataclasses.asdict(choice),
         "cell_mask_voxels": int(mask.sum()) if mask is not None else 0,
         **dict(provenance or {}),
     }
-    _check_settings(tuple(stack.shape[1:]), settings)
     store = DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite)
     log(f"dvcpipe {__version__} correlate: {n_times} time point(s) from {stack.source}; "
         f"volume {tuple(stack.shape[1:])} voxels of {tuple(stack.voxel_size)} µm "
         f"({stack.info['voxel_size_source']})"
         + (f"; {int(mask.sum())} cell voxels left out of the subsets" if mask is not None
            else ""))
+    log("  " + str(choice).replace("\n", "\n  "))
     done = store.finished()
     if done:
         log(f"  resuming {out}: {len(done)} of {n_times} time point(s) already done")
-    announced = []
-
-    def on_result(k: int, field) -> None:
-        store.write(k, field)
-        if not announced:
-            announced.append(True)
-            log("  " + _describe(field))
 
     if not store.complete:
         if mode == "cumulative":
             tasks = [Task(f"time point {k + 1}", correlate_pair,
-                          (source, 0, k + 1, mask, settings,
+                          (source, 0, k + 1, mask, fixed,
                            threads if threads is not None
                            else threads_per_worker(workers, n_times - len(done))))
                      for k in range(n_times)]
             _run(tasks, is_done=lambda key: store.is_done(int(key.split()[-1]) - 1),
-                 on_result=lambda key, f: on_result(int(key.split()[-1]) - 1, f),
+                 on_result=lambda key, f: store.write(int(key.split()[-1]) - 1, f),
                  scheduler=scheduler, workers=workers, progress=progress,
                  desc="time points")
         else:
             with thread_limit(threads):
-                correlate_series(stack.data, mode=mode, done=done, on_result=on_result,
+                correlate_series(stack.data, mode=mode, done=done, on_result=store.write,
                                  progress=progress, voxel_size=stack.voxel_size, mask=mask,
-                                 **settings)
+                                 settings=fixed)
     fields = [store.read(k) for k in range(n_times)]
-    if not announced:
-        log("  " + _describe(fields[0]))
     for k, f in enumerate(fields):
         valid = float(np.mean(f.valid)) if f.valid.size else 0.0
         mag = f.magnitude[f.valid]
