@@ -41,7 +41,7 @@ import pandas as pd
 
 from dvcpipe import synthetic as sy
 from dvcpipe.dvc import correlate
-from dvcpipe.dvc.engine import make_grid
+from dvcpipe.dvc.grid import make_grid
 from dvcpipe.io.atomic import atomic_path
 
 VOXEL = (1.0, 0.5, 0.5)

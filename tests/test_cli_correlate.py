@@ -184,7 +184,9 @@ def test_translation_recovered_in_um_with_vtk(tmp_path, multi_time, capsys):
         assert attrs["voxel_size"] == list(VOXEL)
         assert attrs["voxel_size_source"].startswith("OME")
         assert attrs["inputs"][0]["name"] == multi_time.name
-        assert attrs["settings"]["window"] == 16 and attrs["settings"]["preset"] == "balanced"
+        assert attrs["settings"]["window"] == [16, 16, 16]
+        assert attrs["settings"]["preset"] == "balanced"
+        assert attrs["window_choice"]["source"] == "voxels"
         vectors = parse_vti_vectors(vtk / f"displacement_{k:04d}.vti")
         np.testing.assert_array_equal(vectors[:, 0], field.u[2].ravel())
     assert (vtk / "displacement.pvd").exists()
@@ -285,10 +287,10 @@ def test_store_of_other_settings_is_refused_then_overwritten(tmp_path, multi_tim
     other = ["--preset", "balanced", "--window", "16", "--spacing", "6", "--no-progress",
              "--workers", "1"]
     assert run_cli(multi_time, "--out", out, *other) == 2
-    assert "different run (differs in: settings.spacing)" in one_line_error(capsys)
+    assert "different run (differs in: settings.spacing, window_choice" in one_line_error(capsys)
     assert out.read_bytes() == before
     assert run_cli(multi_time, "--out", out, *other, "--overwrite") == 0
-    assert read_displacements(out)[0].info["attrs"]["settings"]["spacing"] == 6
+    assert read_displacements(out)[0].info["attrs"]["settings"]["spacing"] == [6, 6, 6]
 
 
 def test_window_larger_than_volume_writes_nothing(tmp_path, multi_time, capsys):

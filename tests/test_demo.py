@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dvcpipe.cli import main
-from dvcpipe.pipelines import load_pipeline
 from dvcpipe.io.atomic import json_safe
+from dvcpipe.pipelines import load_pipeline
 from dvcpipe.pipelines.config import to_toml
 from dvcpipe.pipelines.experiment import demo_sections
 

@@ -221,8 +221,8 @@ def test_changed_settings_do_not_resume(tmp_path, fake_correlate):
     with pytest.raises(KeyboardInterrupt):
         run_pipeline(_toml(tmp_path / "data", names), out, workers=1, progress=False)
     fake_correlate["fail_at"] = None
-    changed = _toml(tmp_path / "data", names, dvc={"preset": "fast", "window": 8,
-                                                    "spacing": 3})
+    changed = _toml(tmp_path / "data", names, dvc={"preset": "fast", "window": 6,
+                                                    "spacing": 2})
     with pytest.raises(InputError, match="different run"):
         run_pipeline(changed, out, workers=1, progress=False)
 

@@ -53,6 +53,7 @@ from dvcpipe.dvc import refine as _refine
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.grid import Grid, make_grid
 from dvcpipe.dvc.noise import estimate_noise
 from dvcpipe.dvc.settings import (
     PRESETS,
@@ -86,39 +87,6 @@ def _volume(x, name: str) -> np.ndarray:
     if bad:
         raise InputError(f"{name} holds {bad} NaN/Inf voxel(s); mask or repair them first")
     return vol
-
-
-@dataclass(frozen=True)
-class Grid:
-    """Subset layout of one pass: first voxel of the subsets and their centres (voxels)."""
-
-    window: tuple[int, int, int]
-    spacing: tuple[int, int, int]
-    starts: tuple[np.ndarray, np.ndarray, np.ndarray]
-
-    @property
-    def centres(self) -> tuple[np.ndarray, ...]:
-        # The geometric centre of an even window lies between two voxels.
-        return tuple(s + (w - 1) / 2.0 for s, w in zip(self.starts, self.window, strict=True))
-
-    @property
-    def shape(self) -> tuple[int, int, int]:
-        return tuple(len(s) for s in self.starts)
-
-    def all_starts(self) -> np.ndarray:
-        z, y, x = np.meshgrid(*self.starts, indexing="ij")
-        return np.stack([z.ravel(), y.ravel(), x.ravel()], axis=1).astype(np.int64)
-
-
-def make_grid(shape: Sequence[int], window: Sequence[int], spacing: Sequence[int]) -> Grid:
-    """Subsets of `window` every `spacing` voxels, inside the volume, centred in it."""
-    starts = []
-    for n, w, s in zip(shape, window, spacing, strict=True):
-        span = n - w
-        m = span // s + 1
-        offset = (span - (m - 1) * s) // 2
-        starts.append(offset + s * np.arange(m, dtype=np.int64))
-    return Grid(tuple(int(w) for w in window), tuple(int(s) for s in spacing), tuple(starts))
 
 
 def _passes(shape, settings: ResolvedSettings) -> list[Grid]:

@@ -215,7 +215,7 @@ def subset_sums(a: np.ndarray, b: np.ndarray, starts: Sequence[np.ndarray],
         Warped reference-side and deformed-side volumes (NaN = left out).
     starts : three 1D int arrays
         First voxel of the subsets along z, y and x (the subsets are their tensor product,
-        as in `dvcpipe.dvc.engine.Grid.starts`); subsets are clipped to the volume.
+        as in `dvcpipe.dvc.grid.Grid.starts`); subsets are clipped to the volume.
     window : (wz, wy, wx)
         Subset shape in voxels.
     saturation : float

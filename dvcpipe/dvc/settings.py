@@ -38,6 +38,7 @@ import numpy as np
 
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
+from dvcpipe.dvc.grid import make_grid
 from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
 from dvcpipe.errors import InputError
 
@@ -458,7 +459,6 @@ def predicted_error(volume: np.ndarray, noise_sd: float, window: Sequence[int],
     n_subsets : int
         Subsets used.
     """
-    from dvcpipe.dvc.engine import make_grid
 
     v = np.asarray(volume)
     starts = make_grid(v.shape, window, spacing).all_starts()
