@@ -92,6 +92,7 @@ def test_incremental_store_resumes(tmp_path, fmt):
     store = DisplacementStore(path, 3, attrs=attrs)
     assert store.done == () and not path.exists()  # nothing is written before a result
     store.write(1, fields[1])
+    store.close()
     # An interrupted run: a fresh store object sees exactly what was finished.
     again = DisplacementStore(path, 3, attrs=attrs)
     assert again.done == (1,) and not again.complete
@@ -103,6 +104,7 @@ def test_incremental_store_resumes(tmp_path, fmt):
     again.write(0, fields[0])
     again.write(2, fields[2])
     assert again.complete
+    again.close()
     for a, b in zip(fields, read_displacements(path), strict=True):
         assert_same(a, b)
     assert sorted(DisplacementStore(path, 3, attrs=attrs).finished()) == [0, 1, 2]
@@ -113,6 +115,7 @@ def test_store_of_another_run_is_not_mixed(tmp_path, fmt):
     path = tmp_path / f"s.{fmt}"
     store = DisplacementStore(path, 2, attrs={"settings": {"window": 32}})
     store.write(0, make_field(0))
+    store.close()
     with pytest.raises(InputError, match=r"different run.*settings"):
         DisplacementStore(path, 2, attrs={"settings": {"window": 16}})
     with pytest.raises(InputError, match="n_times"):

@@ -4,7 +4,8 @@ Public surface
 --------------
 DisplacementStore(path, n_times, *, attrs=None, overwrite=False)
     Incremental, resumable writing: ``store.write(k, field)`` as each time point finishes;
-    ``store.done`` / ``store.finished()`` on a rerun say what is already there.
+    ``store.done`` / ``store.finished()`` on a rerun say what is already there. Holds the
+    store's write lock until ``close()`` (or the end of a ``with`` block).
 write_displacements(path, fields, *, attrs=None, overwrite=False) -> Path
     Write a whole series at once, atomically.
 read_displacements(path, *, partial=False) -> list[DisplacementField]
@@ -24,8 +25,22 @@ quality        (T, Z, Y, X) f4         correlation peak height
 Attributes (zarr: the root group's attributes; npz: the JSON string ``attrs_json``) hold the
 caller's `attrs` (voxel size, settings, input files, ...) plus ``dvcpipe`` (format and
 package version), ``n_times``, ``stack_index`` (k -> k + 1), ``done`` (finished k),
-``converged`` and ``iterations`` per time point (None until done), and ``time_info`` (each
-field's own ``info``, made JSON-safe: non-finite floats become null).
+``converged`` and ``iterations`` per time point (None until done), ``time_info`` (each
+field's own ``info``, made JSON-safe: non-finite floats become null), ``checksums`` (per
+finished time point, the sha256 of the little-endian bytes of its ``u``, ``valid`` and
+``quality``) and ``geometry`` (per time point, the field's ``voxel_size`` (dz, dy, dx) µm
+and ``volume_shape`` (nz, ny, nx) voxels, or None where the field carried none). Stores
+written before checksums and geometry existed (format ``dvcpipe.displacements/1``) are
+read without them.
+
+Safety
+------
+One writer at a time: a `DisplacementStore` holds ``<path>.lock`` (`dvcpipe.io.lock`) from
+construction to `DisplacementStore.close`; a second writer on the same path gets an
+`InputError` naming the process that holds it, and a lock left by a killed run is taken
+over. Readers take no lock. Every read checks the time points it returns against their
+checksums: a missing, truncated or altered chunk raises `InputError` ("store ... is
+damaged: time point k ...") instead of coming back as NaN.
 
 A time point counts as finished only once ``done`` lists it, which is written after its data:
 the zarr attributes file and the npz file are each replaced atomically, so an interrupted
@@ -35,6 +50,7 @@ the new run's is never extended (InputError unless ``overwrite``).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from collections.abc import Mapping, Sequence
@@ -46,6 +62,7 @@ import numpy as np
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.errors import InputError
 from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free, json_safe
+from dvcpipe.io.lock import StoreLock
 
 __all__ = [
     "DisplacementStore",
@@ -53,9 +70,12 @@ __all__ = [
     "write_displacements",
 ]
 
-_FORMAT = "dvcpipe.displacements/1"
+_FORMAT = "dvcpipe.displacements/2"
+_OLD_FORMATS = ("dvcpipe.displacements/1",)  # no checksums, no geometry
 _RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iterations",
-             "time_info")
+             "time_info", "checksums", "geometry")
+_REQUIRED = _RESERVED[:7]  # what every format version has
+_DATA = (("u", "<f4"), ("valid", "|b1"), ("quality", "<f4"))
 _GRID = ("grid_z", "grid_y", "grid_x")
 
 
@@ -111,7 +131,18 @@ class DisplacementStore:
     ------
     InputError
         Unsupported suffix; an existing store (or other file) at `path` that belongs to a
-        different run, unless `overwrite`.
+        different run, unless `overwrite`; another process writing to `path`; a damaged
+        npz file.
+
+    Notes
+    -----
+    The store holds the write lock of `path` from construction until `close` (also called
+    on leaving a ``with`` block, on garbage collection and at exit). Use it as a context
+    manager so an error releases the lock at once::
+
+        with DisplacementStore("run.zarr", n_times, attrs=attrs) as store:
+            for k, field in results:
+                store.write(k, field)
     """
 
     def __init__(self, path: str | os.PathLike, n_times: int, *,
@@ -128,12 +159,27 @@ class DisplacementStore:
             raise ValueError(f"attribute names reserved by the store: {clash}")
         self._meta: dict[str, Any] | None = None
         self._arrays: dict[str, np.ndarray] | None = None  # npz: the whole file in memory
-        if self.path.exists() and not overwrite:
-            meta = _read_meta(self.path, self.format)
-            self._check_same_run(meta)
-            self._meta = meta
-            if self.format == "npz":
-                self._arrays = _load_npz_arrays(self.path)
+        self._lock = StoreLock(self.path).acquire()
+        try:
+            if self.path.exists() and not overwrite:
+                meta = _read_meta(self.path, self.format)
+                self._check_same_run(meta)
+                self._meta = meta
+                if self.format == "npz":
+                    self._arrays = _load_npz_arrays(self.path, meta)
+        except BaseException:
+            self._lock.release()
+            raise
+
+    def close(self) -> None:
+        """Release the write lock. Reading stays possible; writing does not."""
+        self._lock.release()
+
+    def __enter__(self) -> DisplacementStore:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def _check_same_run(self, meta: dict[str, Any]) -> None:
         from dvcpipe import __version__
@@ -180,6 +226,8 @@ class DisplacementStore:
         k = int(k)
         if not 0 <= k < self.n_times:
             raise IndexError(f"time point {k} out of range 0..{self.n_times - 1}")
+        if not self._lock.held:
+            raise ValueError(f"{self.path}: the store is closed for writing")
         if self._meta is None:
             self._create(field)
         else:
@@ -248,16 +296,17 @@ def write_displacements(path: str | os.PathLike, fields: Sequence[DisplacementFi
                 np.allclose(a, b) for a, b in zip(f.grid, fields[0].grid, strict=True)):
             raise ValueError(f"field {k} is on a different grid than field 0")
         meta = _with_time(meta, k, f)
-    if fmt == "zarr":
-        with atomic_dir(path) as tmp:
-            _zarr_create(tmp, len(fields), fields[0].grid, meta)
+    with StoreLock(path):
+        if fmt == "zarr":
+            with atomic_dir(path) as tmp:
+                _zarr_create(tmp, len(fields), fields[0].grid, meta)
+                for k, f in enumerate(fields):
+                    _zarr_write_time(tmp, k, f)
+        else:
+            arrays = _npz_empty(len(fields), fields[0].grid)
             for k, f in enumerate(fields):
-                _zarr_write_time(tmp, k, f)
-    else:
-        arrays = _npz_empty(len(fields), fields[0].grid)
-        for k, f in enumerate(fields):
-            arrays = _npz_put(arrays, k, f)
-        _npz_save(path, arrays, meta)
+                arrays = _npz_put(arrays, k, f)
+            _npz_save(path, arrays, meta)
     return path
 
 
@@ -295,7 +344,7 @@ def read_displacements(path: str | os.PathLike, *,
     if len(done) < meta["n_times"] and not partial:
         raise InputError(f"{path}: holds {len(done)} of {meta['n_times']} time points (an "
                          "interrupted run?); rerun it to finish, or read with partial=True")
-    arrays = _load_npz_arrays(path) if fmt == "npz" else None
+    arrays = _load_npz_arrays(path, meta) if fmt == "npz" else None
     return _read_fields(path, fmt, done, meta, arrays) if done else []
 
 
@@ -313,7 +362,25 @@ def _new_meta(attrs: dict[str, Any], n_times: int) -> dict[str, Any]:
         "converged": [None] * n_times,
         "iterations": [None] * n_times,
         "time_info": {},
+        "checksums": {},
+        "geometry": [None] * n_times,
     }
+
+
+def _digests(arrays: Mapping[str, np.ndarray]) -> dict[str, str]:
+    """sha256 of each data array's bytes in a fixed (little-endian, C-order) layout."""
+    return {name: hashlib.sha256(np.ascontiguousarray(arrays[name], dtype=dtype)).hexdigest()
+            for name, dtype in _DATA}
+
+
+def _geometry(field: DisplacementField) -> dict[str, Any] | None:
+    # Fields from before DisplacementField carried its geometry have neither attribute.
+    vs = getattr(field, "voxel_size", None)
+    shape = getattr(field, "volume_shape", None)
+    if vs is None and shape is None:
+        return None
+    return {"voxel_size": None if vs is None else [float(v) for v in vs],
+            "volume_shape": None if shape is None else [int(n) for n in shape]}
 
 
 def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[str, Any]:
@@ -324,13 +391,16 @@ def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[s
     meta["converged"][k] = bool(field.converged)
     meta["iterations"][k] = iterations if isinstance(iterations, int) else None
     meta["time_info"][str(k)] = info
+    meta["checksums"][str(k)] = _digests(
+        {"u": field.u, "valid": field.valid, "quality": field.quality})
+    meta["geometry"][k] = _geometry(field)
     return meta
 
 
 def _check_meta(meta: Any, path: Path) -> dict[str, Any]:
     ok = (isinstance(meta, dict) and isinstance(meta.get("dvcpipe"), dict)
-          and meta["dvcpipe"].get("format") == _FORMAT
-          and all(k in meta for k in _RESERVED))
+          and meta["dvcpipe"].get("format") in (_FORMAT, *_OLD_FORMATS)
+          and all(k in meta for k in _REQUIRED))
     if not ok:
         raise InputError(f"{path}: not a dvcpipe displacement store "
                          "(pass --overwrite to replace it)")
@@ -357,6 +427,11 @@ def _read_meta(path: Path, fmt: str) -> dict[str, Any]:
     return _check_meta(meta, path)
 
 
+def _damaged(path: Path, k: int | str, detail: str) -> InputError:
+    return InputError(f"store {path} is damaged: time point {k} ({detail}); rerun with "
+                      "--overwrite or delete it")
+
+
 def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
     info = dict(meta["time_info"].get(str(k), {}))
     info.update(stack_index=meta["stack_index"][k],
@@ -365,21 +440,58 @@ def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
     return info
 
 
+def _make_field(grid, data: dict[str, np.ndarray], info: dict[str, Any],
+                geometry: dict[str, Any] | None) -> DisplacementField:
+    field = DisplacementField(grid=grid, u=data["u"], quality=data["quality"],
+                              valid=data["valid"], info=info)
+    # Set after construction so this works whether or not DisplacementField declares them.
+    for name in ("voxel_size", "volume_shape"):
+        value = (geometry or {}).get(name)
+        if value is not None:
+            setattr(field, name, tuple(value))
+    return field
+
+
+def _verify(path: Path, k: int, data: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    expected = meta.get("checksums", {}).get(str(k))
+    if expected is None:  # a store from before checksums: nothing to compare with
+        return
+    got = _digests(data)
+    bad = [name for name, _ in _DATA if got[name] != expected.get(name)]
+    if bad:
+        raise _damaged(path, k, f"{', '.join(bad)} differ{'s' if len(bad) == 1 else ''} from "
+                       "the checksum recorded when it was written: a chunk file is missing "
+                       "or altered")
+
+
 def _read_fields(path: Path, fmt: str, ks: list[int], meta: dict[str, Any],
                  arrays: dict[str, np.ndarray] | None) -> list[DisplacementField]:
     if fmt == "zarr":
         import zarr
 
         group = zarr.open_group(path, mode="r")
-        grid = tuple(np.asarray(group[name][...]) for name in _GRID)
-        data = {name: [np.asarray(group[name][k]) for k in ks]
-                for name in ("u", "quality", "valid")}
+        try:
+            grid = tuple(np.asarray(group[name][...]) for name in _GRID)
+        except Exception as exc:  # a grid array removed or unreadable
+            raise _damaged(path, ks[0], f"cannot read the grid: {type(exc).__name__}") from None
     else:
         grid = tuple(arrays[name] for name in _GRID)
-        data = {name: [arrays[name][k] for k in ks] for name in ("u", "quality", "valid")}
-    return [DisplacementField(grid=grid, u=data["u"][i], quality=data["quality"][i],
-                              valid=data["valid"][i], info=_field_info(meta, k))
-            for i, k in enumerate(ks)]
+    geometry = meta.get("geometry") or [None] * meta["n_times"]
+    fields = []
+    for k in ks:
+        data = {}
+        for name, _ in _DATA:
+            if fmt == "npz":
+                data[name] = arrays[name][k]
+                continue
+            try:
+                data[name] = np.asarray(group[name][k])
+            except Exception as exc:  # a truncated or overwritten chunk fails to decode
+                raise _damaged(path, k, f"cannot read {name}: {type(exc).__name__}: "
+                               f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+        _verify(path, k, data, meta)
+        fields.append(_make_field(grid, data, _field_info(meta, k), geometry[k]))
+    return fields
 
 
 def _read_grid(path: Path, fmt: str, arrays: dict[str, np.ndarray] | None):
@@ -453,6 +565,22 @@ def _npz_save(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -
         np.savez_compressed(tmp, attrs_json=np.array(json.dumps(meta)), **arrays)
 
 
-def _load_npz_arrays(path: Path) -> dict[str, np.ndarray]:
-    with np.load(path, allow_pickle=False) as npz:
-        return {name: npz[name] for name in ("u", "quality", "valid", *_GRID)}
+def _load_npz_arrays(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
+    names = ("u", "quality", "valid", *_GRID)
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [name for name in names if name not in npz.files]
+            arrays = {name: npz[name] for name in names if name not in missing}
+    except Exception as exc:  # a member whose bytes fail their zip CRC, or a cut-off file
+        first = sorted(meta["done"])[0] if meta["done"] else 0
+        raise _damaged(path, first, f"cannot read its arrays: {type(exc).__name__}: "
+                       f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
+    if missing:
+        first = sorted(meta["done"])[0] if meta["done"] else 0
+        raise _damaged(path, first, f"array(s) {', '.join(missing)} missing from the file")
+    shape = (meta["n_times"], *(len(arrays[g]) for g in _GRID))
+    if arrays["u"].shape != (shape[0], 3, *shape[1:]) or arrays["valid"].shape != shape \
+            or arrays["quality"].shape != shape:
+        raise _damaged(path, sorted(meta["done"])[0] if meta["done"] else 0,
+                       "array shapes do not match the grid and n_times")
+    return arrays
