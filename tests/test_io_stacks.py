@@ -183,6 +183,38 @@ def test_read_mask(tmp_path, tczyx):
         read_mask(path, (5, 6, 8))
 
 
+def test_read_mask_numpy_formats_and_errors(tmp_path):
+    mask = np.zeros((4, 5, 6), np.int16)
+    mask[1, 2:4, 0] = -3  # nonzero, negative too, counts as masked
+    np.save(tmp_path / "m.npy", mask[np.newaxis])  # a leading singleton axis is dropped
+    np.savez(tmp_path / "one.npz", anything=mask)
+    np.savez(tmp_path / "named.npz", other=np.ones(3), mask=mask)
+    for name in ("m.npy", "one.npz", "named.npz"):
+        got = read_mask(tmp_path / name, (4, 5, 6))
+        assert got.dtype == bool and got.sum() == 2
+        np.testing.assert_array_equal(got, mask != 0)
+    assert read_mask(tmp_path / "m.npy").shape == (4, 5, 6)  # the shape check is optional
+    np.savez(tmp_path / "two.npz", a=mask, b=mask)
+    with pytest.raises(InputError, match="none is named 'mask'"):
+        read_mask(tmp_path / "two.npz")
+    with pytest.raises(InputError, match="not found"):
+        read_mask(tmp_path / "missing.npy")
+    (tmp_path / "m.txt").write_text("1")
+    with pytest.raises(InputError, match="unknown format"):
+        read_mask(tmp_path / "m.txt")
+    np.save(tmp_path / "flat.npy", np.ones((4, 5), bool))
+    with pytest.raises(InputError, match="3D"):
+        read_mask(tmp_path / "flat.npy")
+    np.save(tmp_path / "obj.npy", np.array([None, 1], dtype=object), allow_pickle=True)
+    with pytest.raises(InputError, match="cannot read mask"):  # no pickle, ever
+        read_mask(tmp_path / "obj.npy")
+    bad = np.zeros((4, 5, 6), np.float32)
+    bad[0, 0, 0] = np.nan
+    np.save(tmp_path / "nan.npy", bad)
+    with pytest.raises(InputError, match="NaN"):
+        read_mask(tmp_path / "nan.npy")
+
+
 @pytest.mark.parametrize("compression", [None, "zlib"])
 def test_one_time_point_is_read_without_loading_the_series(tmp_path, compression):
     import tracemalloc

@@ -6,11 +6,11 @@ import tifffile
 from scipy.ndimage import gaussian_filter
 
 from dvcpipe.errors import InputError
+from dvcpipe.io import read_mask
 from dvcpipe.paths import (
     centre_from_channel,
     centre_from_coordinates,
     centre_from_mask,
-    read_mask,
 )
 
 VS = (2.0, 0.5, 0.5)  # anisotropic voxels, z 4x coarser, as on a confocal
@@ -97,18 +97,14 @@ def test_mask_array_and_files(tmp_path):
     np.save(tmp_path / "m.npy", m)
     tifffile.imwrite(tmp_path / "m.tif", m.astype(np.uint8) * 255)
     for name in ("m.npy", "m.tif"):
-        np.testing.assert_allclose(centre_from_mask(tmp_path / name, VS).centre_um, expect)
-    assert read_mask(tmp_path / "m.tif").dtype == bool
+        np.testing.assert_allclose(centre_from_mask(read_mask(tmp_path / name), VS).centre_um,
+                                   expect)
+    with pytest.raises(TypeError, match="read_mask"):
+        centre_from_mask(tmp_path / "m.npy", VS)
 
 
-def test_mask_errors(tmp_path):
+def test_mask_errors():
     with pytest.raises(InputError, match="empty"):
         centre_from_mask(np.zeros(SHAPE, bool), VS)
-    with pytest.raises(InputError, match="not found"):
-        centre_from_mask(tmp_path / "missing.npy", VS)
-    (tmp_path / "m.txt").write_text("1")
-    with pytest.raises(InputError, match="unknown format"):
-        read_mask(tmp_path / "m.txt")
-    np.save(tmp_path / "flat.npy", np.ones((4, 5), bool))
     with pytest.raises(InputError, match="3D"):
-        read_mask(tmp_path / "flat.npy")
+        centre_from_mask(np.ones((4, 5), bool), VS)

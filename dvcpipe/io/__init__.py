@@ -9,8 +9,9 @@ read_stack(path, *, channel=None, voxel_size=None, axes=None) → Stack
     with its voxel size (dz, dy, dx) in µm.
 read_stacks(paths, ...) → Stack
     One file per time point, concatenated along T.
-read_mask(path, shape) → bool ndarray
-    A ZYX mask TIFF, nonzero = excluded from correlation.
+read_mask(path, shape=None) → bool ndarray
+    The one mask reader (``.npy``, ``.npz``, TIFF; nonzero = True; optional shape check):
+    correlation masks and cell masks alike.
 DisplacementStore(path, n_times, *, attrs, overwrite)
     Incremental, resumable writing of a displacement series (``.zarr`` v3 or ``.npz``).
 write_displacements(path, fields, *, attrs, overwrite), read_displacements(path)

@@ -100,11 +100,6 @@ def _store_format(path: Path, *, any_dir: bool = False) -> str:
     """"zarr" or "npz" from the suffix (or, with `any_dir`, any directory is zarr)."""
     suffix = path.suffix.lower()
     if suffix == ".zarr" or (any_dir and path.is_dir()):
-        try:
-            import zarr  # noqa: F401
-        except ImportError:
-            raise InputError(f"{path}: .zarr stores need zarr >= 3: pip install "
-                             "'dvcpipe[zarr]', or use an .npz output") from None
         return "zarr"
     if suffix == ".npz":
         return "npz"

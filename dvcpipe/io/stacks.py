@@ -9,8 +9,9 @@ read_stack(path, *, channel=None, voxel_size=None, axes=None) -> Stack
     One file holding one volume (ZYX, CZYX) or a time series (TZYX, TCZYX).
 read_stacks(paths, *, channel=None, voxel_size=None, axes=None) -> Stack
     One file per time point (or several multi-time files), concatenated along T.
-read_mask(path, shape) -> ndarray of bool
-    A ZYX mask TIFF (nonzero = excluded), checked against the stack's volume shape.
+read_mask(path, shape=None) -> ndarray of bool
+    The package's one mask reader: ``.npy``, ``.npz`` or TIFF, nonzero = True, optionally
+    checked against the stack's volume shape.
 StackData
     The (T, Z, Y, X) array-like behind ``Stack.data``.
 unit_to_um(unit, where) -> float
@@ -23,7 +24,7 @@ ImageJ ``spacing`` plus the X/YResolution tags in ImageJ's ``unit``, else from `
 An explicit `voxel_size` overrides the file's, and ``info["voxel_size_source"]`` says so.
 
 Data are memory-mapped when the file is uncompressed and contiguous, read through a zarr view
-of the TIFF otherwise (zarr installed), so indexing one time point reads only that volume.
+of the TIFF otherwise, so indexing one time point reads only that volume.
 """
 
 from __future__ import annotations
@@ -142,7 +143,7 @@ class Stack:
         Axes of the source file(s) as read (e.g. ``"TCZYX"``).
     info : dict
         ``voxel_size_source`` (where the voxel size came from), ``files``, ``channel``,
-        ``reader`` per file (``"memmap"``, ``"zarr"`` or ``"loaded"``), ``dtype``.
+        ``reader`` per file (``"memmap"`` or ``"zarr"``), ``dtype``.
     """
 
     data: StackData
@@ -278,31 +279,70 @@ def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | None = Non
                  axes=first.axes, info=info)
 
 
-def read_mask(path: str | os.PathLike, shape: Sequence[int]) -> np.ndarray:
-    """Read a ZYX mask TIFF: True (nonzero) marks voxels excluded from correlation.
+def read_mask(path: str | os.PathLike, shape: Sequence[int] | None = None) -> np.ndarray:
+    """Read a 3D mask: nonzero voxels are True ("masked"; what that means is the caller's).
+
+    The one mask reader of the package: the correlation mask (True = excluded from
+    correlation) and the cell mask (True = inside the cell) are both read here.
 
     Parameters
     ----------
     path : path-like
-        A single-volume, single-channel TIFF.
-    shape : sequence of 3 int
-        The (Z, Y, X) shape of the stack it belongs to.
+        ``.npy``; ``.npz`` (its only array, or the one named ``mask``); or a single-volume,
+        single-channel TIFF (``.tif``, ``.tiff``; axes from its metadata as in
+        `read_stack`). Singleton axes are dropped.
+    shape : sequence of 3 int, optional
+        The (Z, Y, X) shape the mask must have (the stack's volume shape).
 
     Returns
     -------
-    ndarray of bool, shape `shape`
+    ndarray of bool, shape (Z, Y, X)
+
+    Raises
+    ------
+    InputError
+        Missing file, unknown suffix, unreadable content, not one 3D volume, NaN/Inf
+        values, or a shape other than `shape`.
     """
-    part = _open_volumes(Path(path), channel=None, axes=None)
-    if len(part.loaders) != 1:
-        raise InputError(f"{path}: a mask must be one ZYX volume, found "
-                         f"{len(part.loaders)} time points")
-    mask = np.asarray(part.loaders[0]())
-    if mask.shape != tuple(shape):
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"mask not found: {path}")
+    suffix = path.suffix.lower()
+    if suffix in (".tif", ".tiff"):
+        part = _open_volumes(path, channel=None, axes=None)
+        if len(part.loaders) != 1:
+            raise InputError(f"{path}: a mask must be one ZYX volume, found "
+                             f"{len(part.loaders)} time points")
+        mask = np.asarray(part.loaders[0]())
+    elif suffix in (".npy", ".npz"):
+        mask = np.squeeze(_load_numpy_mask(path))
+    else:
+        raise InputError(f"mask {path}: unknown format (use .npy, .npz or .tif)")
+    if mask.ndim != 3:
+        raise InputError(f"mask {path} must be 3D (z, y, x), got shape {mask.shape}")
+    if shape is not None and mask.shape != tuple(shape):
         raise InputError(f"{path}: mask shape {mask.shape} differs from the stack's "
                          f"{tuple(shape)}")
     if mask.dtype.kind in "fc" and not np.isfinite(mask).all():
         raise InputError(f"{path}: mask contains NaN or Inf values")
     return mask != 0
+
+
+def _load_numpy_mask(path: Path) -> np.ndarray:
+    try:
+        if path.suffix.lower() == ".npy":
+            return np.load(path, allow_pickle=False)
+        with np.load(path, allow_pickle=False) as npz:
+            if not npz.files:
+                raise InputError(f"mask {path} holds no array")
+            if len(npz.files) > 1 and "mask" not in npz.files:
+                raise InputError(f"mask {path} holds several arrays ({', '.join(npz.files)}) "
+                                 "and none is named 'mask'")
+            return npz["mask" if "mask" in npz.files else npz.files[0]]
+    except InputError:
+        raise
+    except Exception as exc:  # not a numpy file, a pickled object array, a damaged zip
+        raise InputError(f"cannot read mask {path}: {type(exc).__name__}: {exc}") from None
 
 
 def _fmt(vs: Sequence[float]) -> str:
@@ -439,11 +479,11 @@ def _resolve_axes(path: Path, file_axes: str, shape: tuple[int, ...], axes: str 
 def _array_source(path: Path, series_shape: tuple[int, ...]):
     """A function ``read(index)`` returning ``series0[index]``, and the reader's name.
 
-    A memory map when the data are uncompressed and contiguous; else a zarr view of the TIFF
-    opened per read (so no file handle outlives the call); else, without zarr, the whole
-    series loaded once.
+    A memory map when the data are uncompressed and contiguous, else a zarr view of the TIFF
+    opened per read (so no file handle outlives the call).
     """
     import tifffile
+    import zarr
 
     try:
         mm = tifffile.memmap(path, series=0, mode="r")
@@ -451,11 +491,6 @@ def _array_source(path: Path, series_shape: tuple[int, ...]):
         mm = None
     if mm is not None and mm.shape == series_shape:
         return (lambda index: mm[index]), "memmap"
-    try:
-        import zarr
-    except ImportError:
-        data = tifffile.imread(path, series=0)
-        return (lambda index: data[index]), "loaded"
 
     def read(index):
         with tifffile.TiffFile(path) as tif, tif.series[0].aszarr(level=0) as store:

@@ -2,8 +2,9 @@
 
 Public surface
 --------------
-CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask, read_mask
-    Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask.
+CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask
+    Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask
+    array (files are read by `dvcpipe.io.read_mask`).
 RadialPaths, RadialProfile, make_paths, choose_directions, fibonacci_directions,
 sample_paths, radial_profile
     Straight paths from the centre, |u| along them, averaged into a u(r) table with columns
@@ -20,7 +21,6 @@ from dvcpipe.paths.centre import (
     centre_from_channel,
     centre_from_coordinates,
     centre_from_mask,
-    read_mask,
 )
 from dvcpipe.paths.sample import (
     TABLE_COLUMNS,
@@ -51,6 +51,5 @@ __all__ = [
     "make_paths",
     "profile_noise",
     "radial_profile",
-    "read_mask",
     "sample_paths",
 ]

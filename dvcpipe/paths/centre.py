@@ -7,7 +7,8 @@ CellBody
 centre_from_coordinates(centre, voxel_size, shape, *, units="um")
 centre_from_channel(volume, voxel_size, *, sigma_um=1.0)
 centre_from_mask(mask, voxel_size)
-read_mask(path)
+
+A mask file is read with `dvcpipe.io.read_mask` (paths imports no io).
 
 Positions are in µm measured from the centre of voxel (0, 0, 0), like the grid of a
 `DisplacementField`: a voxel index ``(iz, iy, ix)`` is at ``(iz * dz, iy * dy, ix * dx)``.
@@ -17,7 +18,6 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Literal
 
 import numpy as np
@@ -29,7 +29,6 @@ __all__ = [
     "centre_from_channel",
     "centre_from_coordinates",
     "centre_from_mask",
-    "read_mask",
 ]
 
 
@@ -172,49 +171,13 @@ def centre_from_channel(volume: np.ndarray, voxel_size, *, sigma_um: float = 1.0
     return _body(body, vs, "channel")
 
 
-def read_mask(path: str | os.PathLike) -> np.ndarray:
-    """Read a cell mask from ``.npy``, ``.npz`` (first array) or TIFF; nonzero = cell.
-
-    Raises
-    ------
-    InputError
-        Missing file, unknown suffix, unreadable content, or not 3D.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(f"cell mask not found: {path}")
-    suffix = path.suffix.lower()
-    try:
-        if suffix == ".npy":
-            arr = np.load(path, allow_pickle=False)
-        elif suffix == ".npz":
-            with np.load(path, allow_pickle=False) as z:
-                if not z.files:
-                    raise InputError(f"cell mask {path} holds no array")
-                arr = z[z.files[0]]
-        elif suffix in (".tif", ".tiff"):
-            import tifffile
-
-            arr = tifffile.imread(path)
-        else:
-            raise InputError(f"cell mask {path}: unknown format (use .npy, .npz or .tif)")
-    except (OSError, ValueError) as exc:
-        if isinstance(exc, InputError):
-            raise
-        raise InputError(f"cannot read cell mask {path}: {exc}") from None
-    arr = np.squeeze(arr)
-    if arr.ndim != 3:
-        raise InputError(f"cell mask {path} must be 3D (z, y, x), got shape {arr.shape}")
-    return arr != 0
-
-
 def centre_from_mask(mask, voxel_size) -> CellBody:
     """Centroid of the largest connected component of a cell mask.
 
     Parameters
     ----------
-    mask : ndarray of bool, shape (Z, Y, X), or path-like
-        True (nonzero) inside the cell; a path is read with `read_mask`.
+    mask : ndarray of bool, shape (Z, Y, X)
+        True (nonzero) inside the cell; read a mask file with `dvcpipe.io.read_mask`.
     voxel_size : sequence of 3 floats
         (dz, dy, dx) in µm.
 
@@ -225,7 +188,8 @@ def centre_from_mask(mask, voxel_size) -> CellBody:
     """
     vs = _voxel_size(voxel_size)
     if isinstance(mask, str | os.PathLike):
-        mask = read_mask(mask)
+        raise TypeError("centre_from_mask takes an array; read the file with "
+                        "dvcpipe.io.read_mask first")
     m = np.asarray(mask)
     if m.ndim != 3:
         raise InputError(f"cell mask must be 3D (z, y, x), got shape {m.shape}")
