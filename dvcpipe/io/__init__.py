@@ -4,16 +4,22 @@ Public surface
 --------------
 read_decay_table(path) → DataFrame
     A tidy ``cell, r_um, u_um`` decay table, validated, indexed by line number.
-read_stack(path, *, channel=None, voxel_size=None, axes=None) → Stack
-    One TIFF (ZYX, CZYX, TZYX, TCZYX; OME, ImageJ or plain) as a lazy (T, Z, Y, X) series
-    with its voxel size (dz, dy, dx) in µm.
+read_stack(path, *, channel=None, voxel_size=None, axes=None, scene=None) → Stack
+    One TIFF (ZYX, CZYX, TZYX, TCZYX; OME, ImageJ or plain), or an ``.nd2``, ``.czi``,
+    ``.lif`` file or OME-Zarr directory (extra ``formats``), as a lazy (T, Z, Y, X) series
+    with its voxel size (dz, dy, dx) in µm; `channel` by index or name.
 read_stacks(paths, ...) → Stack
     One file per time point, concatenated along T.
+parse_channel(text) → int | str
+    A ``--channel`` value: index or channel name.
 read_mask(path, shape=None) → bool ndarray
     The one mask reader (``.npy``, ``.npz``, TIFF; nonzero = True; optional shape check):
     correlation masks and cell masks alike.
 DisplacementStore(path, n_times, *, attrs, overwrite)
-    Incremental, resumable writing of a displacement series (``.zarr`` v3 or ``.npz``).
+    Incremental, resumable writing of a displacement series (``.zarr`` v3 or ``.npz``),
+    one writer at a time (``<path>.lock``), checksummed per time point.
+StoreLock(target), lock_path(target)
+    The write lock behind the store.
 write_displacements(path, fields, *, attrs, overwrite), read_displacements(path)
     A whole displacement series to / from disk as `DisplacementField` objects.
 write_vtk(directory, fields, ...)
@@ -23,8 +29,9 @@ atomic_path(path), atomic_dir(path), check_outputs_free(paths, overwrite)
 """
 
 from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
+from dvcpipe.io.lock import StoreLock, lock_path
 from dvcpipe.io.results import DisplacementStore, read_displacements, write_displacements
-from dvcpipe.io.stacks import Stack, read_mask, read_stack, read_stacks
+from dvcpipe.io.stacks import Stack, parse_channel, read_mask, read_stack, read_stacks
 from dvcpipe.io.tables import DECAY_COLUMNS, read_decay_table
 from dvcpipe.io.vtk import write_vtk
 
@@ -32,9 +39,12 @@ __all__ = [
     "DECAY_COLUMNS",
     "DisplacementStore",
     "Stack",
+    "StoreLock",
     "atomic_dir",
     "atomic_path",
     "check_outputs_free",
+    "lock_path",
+    "parse_channel",
     "read_decay_table",
     "read_displacements",
     "read_mask",

@@ -1,21 +1,29 @@
-"""Confocal stacks from TIFF files: axes, channel, voxel size, lazy per-time-point reading.
+"""Confocal stacks: axes, channel, scene, voxel size, lazy per-time-point reading.
 
 Public surface
 --------------
 Stack
     A time series of ZYX volumes: ``data`` (T, Z, Y, X), read one volume at a time,
     ``voxel_size`` (dz, dy, dx) in µm, ``source``, ``axes``, ``info``.
-read_stack(path, *, channel=None, voxel_size=None, axes=None) -> Stack
-    One file holding one volume (ZYX, CZYX) or a time series (TZYX, TCZYX).
-read_stacks(paths, *, channel=None, voxel_size=None, axes=None) -> Stack
+read_stack(path, *, channel=None, voxel_size=None, axes=None, scene=None) -> Stack
+    One file holding one volume (ZYX, CZYX) or a time series (TZYX, TCZYX): TIFF (tifffile),
+    or ``.nd2`` / ``.czi`` / ``.lif`` / OME-Zarr through bioio (`dvcpipe.io.formats`).
+read_stacks(paths, *, channel=None, voxel_size=None, axes=None, scene=None) -> Stack
     One file per time point (or several multi-time files), concatenated along T.
 read_mask(path, shape=None) -> ndarray of bool
     The package's one mask reader: ``.npy``, ``.npz`` or TIFF, nonzero = True, optionally
     checked against the stack's volume shape.
+parse_channel(text) -> int | str
+    A ``--channel`` argument: an index ("1") or a channel name ("fibrin").
 StackData
     The (T, Z, Y, X) array-like behind ``Stack.data``.
 unit_to_um(unit, where) -> float
     Length-unit names (µm, um, micron, nm, mm, ...) to a factor to µm.
+
+`channel` is an index or a channel name from the file's metadata (OME ``Channel/@Name``,
+or the reader's channel names); an unknown name is an `InputError` listing the names.
+`scene` picks one OME image (a position) of a multi-image OME-TIFF, or one scene of a
+microscope file; a file with several needs it.
 
 Axes come from the file (OME-XML or ImageJ hyperstack metadata, or a tifffile ``axes``
 description); a bare 3D TIFF is ZYX; anything else without axis metadata needs `axes`.
@@ -45,7 +53,8 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["Stack", "StackData", "read_mask", "read_stack", "read_stacks", "unit_to_um"]
+__all__ = ["Stack", "StackData", "parse_channel", "read_mask", "read_stack", "read_stacks",
+           "unit_to_um"]
 
 # Length units as written by OME, ImageJ and microscope software, in µm. Keys are lower case.
 _UNIT_UM = {
@@ -142,8 +151,10 @@ class Stack:
     axes : str
         Axes of the source file(s) as read (e.g. ``"TCZYX"``).
     info : dict
-        ``voxel_size_source`` (where the voxel size came from), ``files``, ``channel``,
-        ``reader`` per file (``"memmap"`` or ``"zarr"``), ``dtype``.
+        ``voxel_size_source`` (where the voxel size came from), ``files``, ``channel`` (the
+        index read), ``channel_name`` (its name in the file, or None), ``scene`` (the name of
+        the scene read, or None), ``reader`` per file (``"memmap"``, ``"zarr"`` or
+        ``"bioio:<plugin>"``), ``dtype``.
     """
 
     data: StackData
@@ -178,26 +189,35 @@ class _FileVolumes:
     voxel_size: tuple[float, float, float] | None
     voxel_note: str
     reader: str
+    channel: int = 0
+    channel_name: str | None = None
+    scene: str | None = None
 
 
-def read_stack(path: str | os.PathLike, *, channel: int | None = None,
+def read_stack(path: str | os.PathLike, *, channel: int | str | None = None,
                voxel_size: Sequence[float] | None = None,
-               axes: str | None = None) -> Stack:
-    """Read one TIFF file (ZYX, CZYX, TZYX or TCZYX) as a lazy `Stack`.
+               axes: str | None = None, scene: int | str | None = None) -> Stack:
+    """Read one image file (ZYX, CZYX, TZYX or TCZYX) as a lazy `Stack`.
 
     Parameters
     ----------
     path : path-like
-        An OME-TIFF, ImageJ hyperstack or plain multi-page TIFF.
-    channel : int, optional
-        Index of the matrix channel; required when the file has more than one channel.
+        An OME-TIFF, ImageJ hyperstack or plain multi-page TIFF (read by tifffile); or a
+        Nikon ``.nd2``, Zeiss ``.czi``, Leica ``.lif`` file or an OME-Zarr directory
+        (``.zarr``), read through bioio (``pip install "dvcpipe[formats]"``).
+    channel : int or str, optional
+        The matrix channel, by index or by name (e.g. ``"fibrin"``, as the file's channel
+        metadata names it); required when the file has more than one channel.
     voxel_size : sequence of 3 float, optional
         (dz, dy, dx) in µm. Used when the file has no calibration; overrides the file's when
         given.
     axes : str, optional
-        Axis letters of the file's (squeezed) data, from ``T C Z Y X`` (and ``S`` for samples,
-        treated as channels), e.g. ``"TZYX"``. Needed for a bare TIFF with more than three
-        dimensions; overrides the file's own axes.
+        TIFF only. Axis letters of the file's (squeezed) data, from ``T C Z Y X`` (and ``S``
+        for samples, treated as channels), e.g. ``"TZYX"``. Needed for a bare TIFF with more
+        than three dimensions; overrides the file's own axes.
+    scene : int or str, optional
+        The scene (position, OME image, CZI scene, LIF series) to read, by index or name;
+        required when the file holds more than one.
 
     Returns
     -------
@@ -207,20 +227,22 @@ def read_stack(path: str | os.PathLike, *, channel: int | None = None,
     Raises
     ------
     InputError
-        Missing or unreadable file, 2D data, ambiguous axes, channel missing or out of range,
-        no voxel size anywhere, unknown units.
+        Missing or unreadable file, 2D data, ambiguous axes, channel missing, out of range
+        or of unknown name, scene missing or unknown, no voxel size anywhere, unknown units,
+        a microscope format without the ``formats`` extra.
     """
-    return read_stacks([path], channel=channel, voxel_size=voxel_size, axes=axes)
+    return read_stacks([path], channel=channel, voxel_size=voxel_size, axes=axes,
+                       scene=scene)
 
 
-def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | None = None,
+def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | str | None = None,
                 voxel_size: Sequence[float] | None = None,
-                axes: str | None = None) -> Stack:
-    """Read several TIFF files as one time series, in the given order.
+                axes: str | None = None, scene: int | str | None = None) -> Stack:
+    """Read several image files as one time series, in the given order.
 
     Each file contributes its time points (one for a ZYX or CZYX file). Every file must have
     the same volume shape and, where calibrated, the same voxel size. Parameters are as in
-    `read_stack`.
+    `read_stack`; `channel` and `scene` apply to every file.
 
     Returns
     -------
@@ -233,7 +255,7 @@ def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | None = Non
     if not paths:
         raise InputError("no input stacks given")
     user_vs = _check_voxel_size(voxel_size) if voxel_size is not None else None
-    parts = [_open_volumes(p, channel=channel, axes=axes) for p in paths]
+    parts = [_open_volumes(p, channel=channel, axes=axes, scene=scene) for p in paths]
 
     first = parts[0]
     for p, part in zip(paths[1:], parts[1:], strict=True):
@@ -271,7 +293,9 @@ def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | None = Non
     info = {
         "voxel_size_source": note,
         "files": [str(p) for p in paths],
-        "channel": channel,
+        "channel": first.channel,
+        "channel_name": first.channel_name,
+        "scene": first.scene,
         "reader": [part.reader for part in parts],
         "dtype": str(dtype),
     }
@@ -309,7 +333,7 @@ def read_mask(path: str | os.PathLike, shape: Sequence[int] | None = None) -> np
         raise InputError(f"mask not found: {path}")
     suffix = path.suffix.lower()
     if suffix in (".tif", ".tiff"):
-        part = _open_volumes(path, channel=None, axes=None)
+        part = _open_volumes(path, channel=None, axes=None, scene=None)
         if len(part.loaders) != 1:
             raise InputError(f"{path}: a mask must be one ZYX volume, found "
                              f"{len(part.loaders)} time points")
@@ -360,11 +384,94 @@ def _check_voxel_size(voxel_size: Sequence[float]) -> tuple[float, float, float]
     return vs
 
 
-def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _FileVolumes:
+def parse_channel(text: str) -> int | str:
+    """A ``--channel`` argument: a channel index (``"1"`` -> 1) or a channel name.
+
+    Raises
+    ------
+    InputError
+        Empty text, or a negative index.
+    """
+    value = str(text).strip()
+    if not value:
+        raise InputError("--channel: give a channel index (0, 1, ...) or a channel name")
+    if re.fullmatch(r"[+-]?\d+", value):
+        index = int(value)
+        if index < 0:
+            raise InputError(f"--channel {text}: a channel index must be >= 0")
+        return index
+    return value
+
+
+def _channel_index(path: Path, channel: int | str | None, n_chan: int,
+                   names: Sequence[str]) -> int:
+    """The index of `channel` (an index or one of `names`) among the file's channels."""
+    listed = f" ({', '.join(repr(n) for n in names)})" if names else ""
+    if channel is None:
+        if n_chan > 1:
+            raise InputError(f"{path}: {n_chan} channels{listed}; pick the matrix channel "
+                             f"with channel= / --channel 0..{n_chan - 1} or a name")
+        return 0
+    if isinstance(channel, str):
+        if channel in names:
+            return list(names).index(channel)
+        folded = [n.casefold() for n in names]
+        if folded.count(channel.casefold()) == 1:
+            return folded.index(channel.casefold())
+        if not names:
+            raise InputError(f"{path}: --channel {channel!r}: the file names no channels; "
+                             f"give an index 0..{n_chan - 1}")
+        raise InputError(f"{path}: no channel named {channel!r}; the file's channels are"
+                         f"{listed}")
+    c = int(channel)
+    if not 0 <= c < n_chan:
+        raise InputError(f"{path}: channel {channel} out of range: the file has {n_chan} "
+                         f"channel(s){listed}")
+    return c
+
+
+def _scene_index(path: Path, scene: int | str | None, names: Sequence[str]) -> int:
+    """The index of `scene` (an index or one of `names`) among the file's scenes."""
+    listed = ", ".join(repr(n) for n in names)
+    if scene is None:
+        if len(names) > 1:
+            raise InputError(f"{path}: {len(names)} scenes ({listed}); pick one with "
+                             "scene= / --scene NAME or index")
+        return 0
+    if isinstance(scene, str) and not re.fullmatch(r"\d+", scene.strip()):
+        if scene in names:
+            return list(names).index(scene)
+        raise InputError(f"{path}: no scene named {scene!r}; the file's scenes are {listed}")
+    index = int(scene)
+    if not 0 <= index < len(names):
+        raise InputError(f"{path}: scene {scene} out of range: the file's scenes are "
+                         f"{listed}")
+    return index
+
+
+# Formats read through bioio (suffix -> the plugin that reads it).
+_READER_FORMATS = {".nd2": "bioio-nd2", ".czi": "bioio-czi", ".lif": "bioio-lif",
+                   ".zarr": "bioio-ome-zarr"}
+
+
+def _uses_reader(path: Path) -> bool:
+    return path.suffix.lower() in _READER_FORMATS or (
+        path.is_dir() and any((path / name).exists() for name in ("zarr.json", ".zattrs")))
+
+
+def _open_volumes(path: Path, *, channel: int | str | None, axes: str | None,
+                  scene: int | str | None) -> _FileVolumes:
     import tifffile
 
     if not path.exists():
         raise InputError(f"{path}: no such file")
+    if _uses_reader(path):
+        from dvcpipe.io.formats import open_with_reader
+
+        if axes is not None:
+            raise InputError(f"{path}: --axes applies to TIFF files only; this format "
+                             "states its own axes")
+        return open_with_reader(path, channel=channel, scene=scene)
     if not path.is_file():
         raise InputError(f"{path}: not a file")
     with _tifffile_log() as log:
@@ -373,9 +480,15 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
                 if not tif.series:
                     raise InputError(f"{path}: cannot read as TIFF (no image data"
                                      + (f"; {log[0]}" if log else "") + ")")
-                series = tif.series[0]
+                # In an OME-TIFF each series is an OME Image (a scene, e.g. a position).
+                scenes = ([s.name or f"Image:{i}" for i, s in enumerate(tif.series)]
+                          if tif.is_ome else [tif.series[0].name or "Image:0"])
+                i_scene = _scene_index(path, scene, scenes)
+                series = tif.series[i_scene]
                 file_axes, shape, dtype = series.axes.upper(), tuple(series.shape), series.dtype
-                voxel_size, voxel_note = _file_voxel_size(tif, path)
+                voxel_size, voxel_note = _file_voxel_size(tif, path, i_scene)
+                names = (_ome_channel_names(tif.ome_metadata, i_scene)
+                         if tif.is_ome and tif.ome_metadata else [])
         except InputError:
             raise
         except Exception as exc:  # tifffile raises many kinds on damaged or non-TIFF files
@@ -393,16 +506,12 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
         raise InputError(f"{path}: both C and S axes hold channels (axes {ax}); "
                          "pass --axes to say which is which")
     n_chan = sizes[chan_axes[0]] if chan_axes else 1
-    if channel is None and n_chan > 1:
-        raise InputError(f"{path}: {n_chan} channels (axes {ax}); pick the matrix channel "
-                         f"with channel= / --channel 0..{n_chan - 1}")
-    c = 0 if channel is None else int(channel)
-    if not 0 <= c < n_chan:
-        raise InputError(f"{path}: channel {channel} out of range: the file has {n_chan} "
-                         "channel(s)")
+    if len(names) != n_chan:
+        names = []
+    c = _channel_index(path, channel, n_chan, names)
 
     n_t = sizes.get("T", 1)
-    read, reader = _array_source(path, series_shape=shape)
+    read, reader = _array_source(path, series_shape=shape, series=i_scene)
     spatial = [a for a in ax if a in "ZYX"]
     order = tuple(spatial.index(a) for a in "ZYX")
     vol_shape = (sizes["Z"], sizes["Y"], sizes["X"])
@@ -423,7 +532,9 @@ def _open_volumes(path: Path, *, channel: int | None, axes: str | None) -> _File
 
     return _FileVolumes(loaders=[make_loader(t) for t in range(n_t)], shape=vol_shape,
                         dtype=np.dtype(dtype), axes=ax, voxel_size=voxel_size,
-                        voxel_note=voxel_note, reader=reader)
+                        voxel_note=voxel_note, reader=reader, channel=c,
+                        channel_name=names[c] if names else None,
+                        scene=scenes[i_scene] if len(scenes) > 1 else None)
 
 
 @contextlib.contextmanager
@@ -476,8 +587,8 @@ def _resolve_axes(path: Path, file_axes: str, shape: tuple[int, ...], axes: str 
                      f"(axes {file_axes!r}); pass axes= / --axes, e.g. TZYX or CZYX")
 
 
-def _array_source(path: Path, series_shape: tuple[int, ...]):
-    """A function ``read(index)`` returning ``series0[index]``, and the reader's name.
+def _array_source(path: Path, series_shape: tuple[int, ...], series: int = 0):
+    """A function ``read(index)`` returning ``series[index]``, and the reader's name.
 
     A memory map when the data are uncompressed and contiguous, else a zarr view of the TIFF
     opened per read (so no file handle outlives the call).
@@ -486,35 +597,55 @@ def _array_source(path: Path, series_shape: tuple[int, ...]):
     import zarr
 
     try:
-        mm = tifffile.memmap(path, series=0, mode="r")
+        mm = tifffile.memmap(path, series=series, mode="r")
     except Exception:  # compressed, tiled or non-contiguous: not memory-mappable
         mm = None
     if mm is not None and mm.shape == series_shape:
         return (lambda index: mm[index]), "memmap"
 
     def read(index):
-        with tifffile.TiffFile(path) as tif, tif.series[0].aszarr(level=0) as store:
+        with tifffile.TiffFile(path) as tif, tif.series[series].aszarr(level=0) as store:
             return zarr.open(store, mode="r")[index]
     return read, "zarr"
 
 
-def _file_voxel_size(tif, path: Path) -> tuple[tuple[float, float, float] | None, str]:
-    """The file's calibration in µm, or None with a note on what was found."""
+def _file_voxel_size(tif, path: Path,
+                     image: int = 0) -> tuple[tuple[float, float, float] | None, str]:
+    """The file's calibration in µm (of OME image `image`), or None with a note."""
     vs, note = None, ""
     if tif.is_ome and tif.ome_metadata:
-        vs, note = _ome_voxel_size(tif.ome_metadata, path)
+        vs, note = _ome_voxel_size(tif.ome_metadata, path, image)
     if vs is None and tif.is_imagej and tif.imagej_metadata is not None:
         vs, ij_note = _imagej_voxel_size(tif.imagej_metadata, tif.pages.first, path)
         note = ij_note if vs is not None or not note else f"{note}; {ij_note}"
     return vs, note
 
 
-def _ome_voxel_size(xml: str, path: Path) -> tuple[tuple[float, float, float] | None, str]:
+def _ome_pixels(root: ET.Element, image: int) -> ET.Element | None:
+    """The Pixels element of the `image`-th OME Image."""
+    pixels = [el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"]
+    return pixels[image] if image < len(pixels) else None
+
+
+def _ome_channel_names(xml: str, image: int) -> list[str]:
+    """Channel names of OME image `image`; [] unless every channel has one."""
+    try:
+        pixels = _ome_pixels(ET.fromstring(xml), image)
+    except ET.ParseError:
+        return []
+    if pixels is None:
+        return []
+    names = [el.get("Name") for el in pixels if el.tag.rsplit("}", 1)[-1] == "Channel"]
+    return names if names and all(names) else []
+
+
+def _ome_voxel_size(xml: str, path: Path,
+                    image: int = 0) -> tuple[tuple[float, float, float] | None, str]:
     try:
         root = ET.fromstring(xml)
     except ET.ParseError as exc:
         return None, f"unparsable OME-XML: {exc}"
-    pixels = next((el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "Pixels"), None)
+    pixels = _ome_pixels(root, image)
     if pixels is None:
         return None, "OME-XML without Pixels"
     sizes, missing = [], []
