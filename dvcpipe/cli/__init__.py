@@ -16,7 +16,7 @@ from dvcpipe.errors import InputError
 __all__ = ["main"]
 
 # Subcommand modules, in the order `dvcpipe --help` lists them.
-_COMMANDS = ("correlate", "decay", "run", "demo", "simulate")
+_COMMANDS = ("correlate", "decay", "run", "demo", "simulate", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -22,6 +22,8 @@ StoreLock(target), lock_path(target)
     The write lock behind the store.
 write_displacements(path, fields, *, attrs, overwrite), read_displacements(path)
     A whole displacement series to / from disk as `DisplacementField` objects.
+read_store_attrs(path) → dict
+    A store's attributes alone.
 write_vtk(directory, fields, ...)
     One VTK ``.vti`` per time point plus a ``.pvd`` collection for ParaView.
 atomic_path(path), atomic_dir(path), check_outputs_free(paths, overwrite)
@@ -30,7 +32,12 @@ atomic_path(path), atomic_dir(path), check_outputs_free(paths, overwrite)
 
 from dvcpipe.io.atomic import atomic_dir, atomic_path, check_outputs_free
 from dvcpipe.io.lock import StoreLock, lock_path
-from dvcpipe.io.results import DisplacementStore, read_displacements, write_displacements
+from dvcpipe.io.results import (
+    DisplacementStore,
+    read_displacements,
+    read_store_attrs,
+    write_displacements,
+)
 from dvcpipe.io.stacks import Stack, parse_channel, read_mask, read_stack, read_stacks
 from dvcpipe.io.tables import DECAY_COLUMNS, read_decay_table
 from dvcpipe.io.vtk import write_vtk
@@ -48,6 +55,7 @@ __all__ = [
     "read_decay_table",
     "read_displacements",
     "read_mask",
+    "read_store_attrs",
     "read_stack",
     "read_stacks",
     "write_displacements",

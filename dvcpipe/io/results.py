@@ -10,6 +10,8 @@ write_displacements(path, fields, *, attrs=None, overwrite=False) -> Path
     Write a whole series at once, atomically.
 read_displacements(path, *, partial=False) -> list[DisplacementField]
     Read a series back; each field's ``info`` carries the store's attributes.
+read_store_attrs(path) -> dict
+    Only the attributes (what the run was, which time points are done); no lock needed.
 
 Layout (both formats; T = number of input stacks - 1, entry k is stack k+1 against stack 0):
 
@@ -67,6 +69,7 @@ from dvcpipe.io.lock import StoreLock
 __all__ = [
     "DisplacementStore",
     "read_displacements",
+    "read_store_attrs",
     "write_displacements",
 ]
 
@@ -341,6 +344,20 @@ def read_displacements(path: str | os.PathLike, *,
                          "interrupted run?); rerun it to finish, or read with partial=True")
     arrays = _load_npz_arrays(path, meta) if fmt == "npz" else None
     return _read_fields(path, fmt, done, meta, arrays) if done else []
+
+
+def read_store_attrs(path: str | os.PathLike) -> dict[str, Any]:
+    """The attributes of a displacement store (the caller's and the reserved ones).
+
+    Raises
+    ------
+    InputError
+        Missing path, or not a dvcpipe displacement store.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such file or directory")
+    return _read_meta(path, _store_format(path, any_dir=True))
 
 
 # ----------------------------------------------------------------------------- metadata
