@@ -152,12 +152,18 @@ def test_lock_released_on_error_and_close(tmp_path):
     assert not lock_path(path).exists()
     with pytest.raises(ValueError, match="closed"):
         store.write(1, make_field(1))
-    # A second store in the same process is refused too while the first is open.
+    # In one process the newer store wins and the older can no longer write: a store kept
+    # alive by a stored traceback must not block a rerun in the same session.
     first = DisplacementStore(path, 2)
-    with pytest.raises(InputError, match=f"in use by process {os.getpid()}"):
-        DisplacementStore(path, 2)
-    first.close()
-    first.close()  # idempotent
+    second = DisplacementStore(path, 2)
+    with pytest.raises(ValueError, match="closed"):
+        first.write(1, make_field(1))
+    second.write(1, make_field(1))
+    first.close()  # closing the older one leaves the newer one's lock alone
+    assert lock_path(path).exists()
+    assert json.loads(lock_path(path).read_text())["pid"] == os.getpid()
+    second.close()
+    second.close()  # idempotent
     # An attribute error in the constructor must not leave the lock behind.
     with pytest.raises(InputError, match="different run"):
         DisplacementStore(path, 2, attrs={"other": 1})
@@ -168,8 +174,6 @@ def test_lock_object_alone(tmp_path):
     target = tmp_path / "x.npz"
     with StoreLock(target) as lock:
         assert lock.held and lock_path(target).exists()
-        with pytest.raises(InputError, match="in use"):
-            StoreLock(target).acquire()
     assert not lock.held and not lock_path(target).exists()
 
 

@@ -8,6 +8,11 @@ StoreLock(target)
 lock_path(target) -> Path
     Where the lock file of `target` lives.
 
+Within one process the newest lock on a path wins: taking it closes the earlier holder
+(whose store can then no longer write). A store left open by an exception that is still
+referenced (a notebook's last traceback, ``pytest.raises``) would otherwise block every
+rerun in the same session; two processes are still kept apart.
+
 The lock file holds the owner's pid, host name and start time as JSON, and the owner holds
 an ``flock`` on it for as long as it writes. The kernel drops that flock when the owner dies
 however it dies, so a lock file whose flock is free is left over from a killed run: when its
@@ -23,6 +28,7 @@ import json
 import logging
 import os
 import socket
+import threading
 import time
 import weakref
 from pathlib import Path
@@ -38,6 +44,10 @@ except ImportError:  # not POSIX: fall back on the pid test alone
 __all__ = ["StoreLock", "lock_path"]
 
 log = logging.getLogger("dvcpipe.io")
+
+# The locks this process holds, by lock-file path: a newer lock on a path closes the older.
+_HELD: dict[tuple[int, str], weakref.ref] = {}
+_HELD_GUARD = threading.Lock()
 
 
 def lock_path(target: str | os.PathLike) -> Path:
@@ -102,8 +112,9 @@ class StoreLock:
     Notes
     -----
     Released by `release`, on leaving a ``with`` block (also on error), when the object is
-    garbage collected, and at interpreter exit. A killed process leaves its lock file
-    behind; the next writer recognises it as stale.
+    garbage collected, at interpreter exit, and when a newer `StoreLock` of the same
+    process takes the same path. A killed process leaves its lock file behind; the next
+    writer recognises it as stale.
     """
 
     def __init__(self, target: str | os.PathLike):
@@ -121,6 +132,18 @@ class StoreLock:
         if self.held:
             return self
         self.path.parent.mkdir(parents=True, exist_ok=True)
+        key = (os.getpid(), os.path.realpath(self.path))
+        with _HELD_GUARD:
+            earlier = _HELD.get(key)
+            earlier = earlier() if earlier is not None else None
+            if earlier is not None and earlier.held:
+                log.info("%s: closing the earlier writer in this process", self.target)
+                earlier.release()
+            self._acquire()
+            _HELD[key] = weakref.ref(self)
+        return self
+
+    def _acquire(self) -> None:
         for _ in range(20):
             fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
             try:
@@ -129,7 +152,7 @@ class StoreLock:
                 os.close(fd)
                 raise
             if got:
-                return self
+                return
             os.close(fd)  # the file was replaced under us: try the new one
         raise InputError(f"{self.target}: cannot take the lock {self.path} (it keeps "
                          "changing); is another run starting on the same output?")
