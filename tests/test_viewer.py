@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import tifffile
-import yaml
 
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.errors import InputError
@@ -126,6 +125,7 @@ def test_reader_hook(tmp_path):
 
 
 def test_manifest_and_entry_point():
+    yaml = pytest.importorskip("yaml")
     manifest = yaml.safe_load((REPO / "dvcpipe" / "viewer" / "napari.yaml").read_text())
     (command,) = manifest["contributions"]["commands"]
     module, name = command["python_name"].split(":")
