@@ -102,7 +102,7 @@ def _release(fd: int, path: Path, pid: int) -> None:
 
 
 class StoreLock:
-    """An exclusive, process-wide lock on writing `target`.
+    """An exclusive lock, between processes, on writing `target`.
 
     Parameters
     ----------
