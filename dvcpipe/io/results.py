@@ -52,6 +52,7 @@ the new run's is never extended (InputError unless ``overwrite``).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -454,13 +455,16 @@ def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
 
 def _make_field(grid, data: dict[str, np.ndarray], info: dict[str, Any],
                 geometry: dict[str, Any] | None) -> DisplacementField:
+    extra = {name: tuple(value) for name, value in (geometry or {}).items()
+             if name in ("voxel_size", "volume_shape") and value is not None}
+    declared = {f.name for f in dataclasses.fields(DisplacementField)}
     field = DisplacementField(grid=grid, u=data["u"], quality=data["quality"],
-                              valid=data["valid"], info=info)
-    # Set after construction so this works whether or not DisplacementField declares them.
-    for name in ("voxel_size", "volume_shape"):
-        value = (geometry or {}).get(name)
-        if value is not None:
-            setattr(field, name, tuple(value))
+                              valid=data["valid"], info=info,
+                              **{k: v for k, v in extra.items() if k in declared})
+    # A DisplacementField from before it carried its geometry gets plain attributes.
+    for name, value in extra.items():
+        if name not in declared:
+            setattr(field, name, value)
     return field
 
 
