@@ -4,7 +4,8 @@ Public surface
 --------------
 CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask
     Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask
-    array (files are read by `dvcpipe.io`; `dvcpipe.workflow.locate_cell` does both).
+    array (mask files are read by `dvcpipe.io.read_mask`; `dvcpipe.workflow.locate_cells`
+    does both).
 PathSpec
     How paths are placed (number or directions, start, length, step, time points): the one
     validated specification shared by the API, the CLI and pipeline files.
@@ -27,7 +28,6 @@ from dvcpipe.paths.centre import (
     centre_from_channel,
     centre_from_coordinates,
     centre_from_mask,
-    read_mask,
 )
 from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
 from dvcpipe.paths.sample import (
@@ -64,7 +64,6 @@ __all__ = [
     "make_paths",
     "profile_noise",
     "radial_profile",
-    "read_mask",
     "roughness_noise",
     "sample_paths",
     "signal_reach",

@@ -22,6 +22,7 @@ from typing import Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.io import read_mask
 from dvcpipe.paths import (
     CellBody,
     centre_from_channel,
@@ -48,13 +49,6 @@ class CellSpec:
     sigma_um: float = 1.0
 
 
-def _read_mask(path: Path, shape) -> np.ndarray:
-    from dvcpipe.paths import read_mask
-
-    m = read_mask(path)
-    if tuple(m.shape) != tuple(shape):
-        raise InputError(f"mask {path} has shape {m.shape}, the stacks {tuple(shape)}")
-    return m
 
 
 def locate_cells(
@@ -99,7 +93,7 @@ def locate_cells(
                 body = centre_from_coordinates(c.centre, voxel_size, tuple(shape),
                                                units=c.centre_units)
             elif c.mask is not None:
-                body = centre_from_mask(_read_mask(Path(c.mask), shape), voxel_size)
+                body = centre_from_mask(read_mask(Path(c.mask), shape), voxel_size)
             else:
                 if cell_volume is None:
                     raise InputError("no centre or mask, and no cell channel to segment "
