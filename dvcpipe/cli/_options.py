@@ -47,3 +47,14 @@ def triple(values: list[int] | None, flag: str) -> int | tuple[int, int, int] | 
 
         raise InputError(f"{flag} takes one value or three (z y x), got {len(values)}")
     return values[0] if len(values) == 1 else tuple(values)
+
+
+def channel(text: str) -> int | str:
+    """argparse type: a channel index or a channel name (`dvcpipe.io.parse_channel`)."""
+    from dvcpipe.errors import InputError
+    from dvcpipe.io import parse_channel
+
+    try:
+        return parse_channel(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None

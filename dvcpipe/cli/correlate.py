@@ -17,14 +17,10 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from dvcpipe.cli._options import add_batch_options, positive_float, triple
+from dvcpipe.cli._options import add_batch_options, channel, positive_float, triple
 from dvcpipe.errors import InputError
 
 HELP = "3D displacement fields between a reference stack and each later stack (DVC)"
-
-
-def _channel(text: str) -> int | str:
-    return int(text) if text.lstrip("-").isdigit() else text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -45,9 +41,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="result store: a .zarr directory (zarr v3) or an .npz file")
     p.add_argument("--voxel-size", type=positive_float, nargs=3, metavar=("DZ", "DY", "DX"),
                    help="voxel size in µm; overrides the file's calibration")
-    p.add_argument("--channel", type=_channel, default=None, metavar="C",
+    p.add_argument("--channel", type=channel, default=None, metavar="C",
                    help="the matrix channel, by index or name (required when the files "
                    "have several)")
+    p.add_argument("--scene", type=channel, default=None, metavar="S",
+                   help="scene / position of a file that holds several (index or name)")
     p.add_argument("--axes", default=None, metavar="AXES",
                    help="axis letters of files without axis metadata, e.g. TZYX or CZYX")
     p.add_argument("--preset", choices=tuple(PRESETS), default="balanced",
@@ -64,7 +62,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                    help="cumulative (default): every stack against the first; incremental: "
                    "t-1 -> t, summed along trajectories")
     cell = p.add_mutually_exclusive_group()
-    cell.add_argument("--cell-channel", type=_channel, default=None, metavar="C",
+    cell.add_argument("--cell-channel", type=channel, default=None, metavar="C",
                       help="channel of the stacks holding the cell (index or name): the "
                       "cell is segmented in the reference and left out of every subset")
     cell.add_argument("--cell-mask", "--mask", dest="cell_mask", type=Path, default=None,
@@ -101,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--threads must be >= 1, got {args.threads}")
     source = SeriesSource(tuple(str(p) for p in args.stacks), channel=args.channel,
                           voxel_size=tuple(args.voxel_size) if args.voxel_size else None,
-                          axes=args.axes)
+                          axes=args.axes, scene=args.scene)
     stack = source.open()
     vs, shape = tuple(stack.voxel_size), tuple(stack.shape[1:])
     mask, provenance = None, {}

@@ -11,14 +11,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dvcpipe.cli._options import positive_float
+from dvcpipe.cli._options import channel, positive_float
 from dvcpipe.errors import InputError
 
 HELP = "fit u = A r^-n, the reference power and A r^-n + B r^n to each cell's u(r)"
-
-
-def _channel(text: str) -> int | str:
-    return int(text) if text.lstrip("-").isdigit() else text
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -66,7 +62,7 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
                    "or voxels")
     g.add_argument("--cell-channel", type=Path, metavar="FILE",
                    help="stack with the cell channel (its first time point is segmented)")
-    g.add_argument("--cell-channel-index", type=_channel, metavar="C",
+    g.add_argument("--cell-channel-index", type=channel, metavar="C",
                    help="channel of --cell-channel holding the cell (index or name)")
     g.add_argument("--cell-mask", type=Path, metavar="FILE",
                    help="cell mask (.npy, .npz or TIFF, nonzero = cell) on the stack's voxels")

@@ -62,7 +62,8 @@ class InputConfig:
     ``channel`` is the matrix channel; ``cell_channel`` the cell's, read from ``cell_stack``
     (default: the first stack file). ``voxel_size`` (dz, dy, dx) µm overrides the files'
     calibration. ``repeat`` is a second scan of the reference, unchanged gel
-    (``noise.method = "repeat"``). ``axes`` is passed to the reader for bare TIFFs.
+    (``noise.method = "repeat"``). ``axes`` is passed to the reader for bare TIFFs, ``scene``
+    picks the position of files that hold several.
     """
 
     stacks: list[Path] = field(default_factory=list)
@@ -73,6 +74,7 @@ class InputConfig:
     voxel_size: tuple[float, float, float] | None = None
     repeat: Path | None = None
     axes: str | None = None
+    scene: int | str | None = None
 
 
 def _settings(self) -> Settings:
@@ -163,7 +165,7 @@ def _prepare(config: Config) -> _Plan:
     source = None
     if inp.stacks:
         source = SeriesSource(tuple(str(p) for p in inp.stacks), channel=inp.channel,
-                              voxel_size=inp.voxel_size, axes=inp.axes)
+                              voxel_size=inp.voxel_size, axes=inp.axes, scene=inp.scene)
         stack = source.open()
         if len(stack) < 2:
             raise InputError(f"'input.stacks' hold {len(stack)} time point; correlation "
@@ -188,7 +190,7 @@ def _prepare(config: Config) -> _Plan:
             raise InputError("'input.cell_stack' (--cell-stack) is needed to segment the "
                              "cell of a stored correlation")
         src = SeriesSource(tuple(map(str, files)), channel=inp.cell_channel,
-                           voxel_size=vs, axes=inp.axes)
+                           voxel_size=vs, axes=inp.axes, scene=inp.scene)
         vol = np.asarray(src.open().data[0])
         if vol.shape != shape:
             raise InputError(f"cell channel has volume shape {vol.shape}, the stacks {shape}")
@@ -234,7 +236,7 @@ def _correlate(config: Config, plan: _Plan, out_dir: Path, *, overwrite, schedul
         return fields, read_displacements(repeat_path)[0]
     pair = SeriesSource((str(config.input.stacks[0]), str(config.input.repeat)),
                         channel=config.input.channel, voxel_size=plan.voxel_size,
-                        axes=config.input.axes)
+                        axes=config.input.axes, scene=config.input.scene)
     rep = correlate_pair(pair, 0, 1, plan.mask, settings)
     write_displacements(repeat_path, [rep], attrs={"repeat_of": str(config.input.stacks[0])},
                         overwrite=True)

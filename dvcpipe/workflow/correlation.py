@@ -54,12 +54,15 @@ class SeriesSource:
         µm; overrides the files' calibration.
     axes : str, optional
         Axis letters of files without axis metadata (e.g. ``"TZYX"``).
+    scene : int or str, optional
+        The scene (position) of files that hold several.
     """
 
     files: tuple[str, ...]
     channel: int | str | None = None
     voxel_size: tuple[float, float, float] | None = None
     axes: str | None = None
+    scene: int | str | None = None
 
     def open(self, channel: int | str | bool | None = False):
         """The lazy `dvcpipe.io.Stack`; `channel` other than False reads another channel."""
@@ -67,7 +70,7 @@ class SeriesSource:
 
         return read_stacks(list(self.files),
                            channel=self.channel if channel is False else channel,
-                           voxel_size=self.voxel_size, axes=self.axes)
+                           voxel_size=self.voxel_size, axes=self.axes, scene=self.scene)
 
 
 def file_id(path: str | Path) -> dict[str, Any]:
@@ -191,7 +194,6 @@ def correlate_to_store(
         a store of another run.
     """
     from dvcpipe import __version__
-    from dvcpipe.dvc import correlate_series
     from dvcpipe.io import DisplacementStore
 
     if log is None:
@@ -220,7 +222,9 @@ def correlate_to_store(
         "voxel_size_source": stack.info["voxel_size_source"],
         "unit": "µm",
         "inputs": [file_id(p) for p in source.files],
+        "files": [str(Path(p).resolve()) for p in source.files],
         "channel": source.channel,
+        "scene": source.scene,
         "axes": stack.axes,
         "stack_shape": list(stack.shape),
         "settings": {**dataclasses.asdict(settings), "mode": mode},
@@ -228,7 +232,19 @@ def correlate_to_store(
         "cell_mask_voxels": int(mask.sum()) if mask is not None else 0,
         **dict(provenance or {}),
     }
-    store = DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite)
+    with DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite) as store:
+        return _fill(store, source, stack, fixed, choice, mode=mode, mask=mask,
+                     workers=workers, threads=threads, scheduler=scheduler,
+                     progress=progress, out=out, log=log)
+
+
+def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, scheduler,
+          progress, out, log) -> list:
+    """Run the time points the store lacks and read the whole series back."""
+    from dvcpipe import __version__
+    from dvcpipe.dvc import correlate_series
+
+    n_times = len(stack) - 1
     log(f"dvcpipe {__version__} correlate: {n_times} time point(s) from {stack.source}; "
         f"volume {tuple(stack.shape[1:])} voxels of {tuple(stack.voxel_size)} µm "
         f"({stack.info['voxel_size_source']})"
