@@ -138,7 +138,7 @@ def test_bad_input_exits_2_and_writes_nothing(tmp_path, series, capsys, make):
     (["--spacing", "0"], "spacing must be at least 1 voxel"),
     (["--window", "16", "16"], "one value or three"),
     (["--out-suffix", ".h5"], ".zarr directory or an .npz"),
-    (["--mask-shape", (32, 48, 40)], "has shape (32, 48, 40), the stacks (32, 48, 48)"),
+    (["--mask-shape", (32, 48, 40)], "mask shape (32, 48, 40) differs from the stack"),
 ])
 def test_bad_options_exit_2_and_write_nothing(tmp_path, multi_time, capsys, argv, message):
     out = tmp_path / "out.npz"

@@ -288,7 +288,7 @@ def test_empty_cell_channel_and_bad_mask(tmp_path, fake_correlate):
     np.save(tmp_path / "data" / "m.npy", np.ones((3, 3, 3), bool))
     toml = _toml(tmp_path / "data", names, input={"stacks": names, "channel": 0},
                  cells=[{"label": "c1", "mask": "m.npy"}])
-    with pytest.raises(InputError, match=r"has shape \(3, 3, 3\), the stacks \(12, 20, 20\)"):
+    with pytest.raises(InputError, match=r"mask shape \(3, 3, 3\) differs from the stack's"):
         run_pipeline(toml, tmp_path / "run", workers=1)
     assert not (tmp_path / "run").exists()
 

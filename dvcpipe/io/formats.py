@@ -85,7 +85,7 @@ def open_with_reader(path: Path, *, channel: int | str | None = None,
         bioio or the format's plugin missing (naming the ``formats`` extra), unreadable
         file, unknown scene or channel (listing the file's), RGB samples, 2D data.
     """
-    from dvcpipe.io.stacks import _channel_index, _FileVolumes, _scene_index
+    from dvcpipe.io._volumes import _channel_index, _FileVolumes, _scene_index
 
     path = Path(path)
     img = _bioimage(path)
