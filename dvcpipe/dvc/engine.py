@@ -271,10 +271,10 @@ def _prepare(ref: np.ndarray, dfm: np.ndarray, maskf: np.ndarray | None,
 def _predict(u: np.ndarray, grid: Grid, smoothing: Sequence[int], shape) -> tuple:
     """The smoothed grid field that warps the volumes, and its value at every voxel."""
     # Overlapping subsets cannot see a grid-Nyquist error, which would otherwise random-walk
-    # from iteration to iteration (Schrijer & Scarano 2008), and noise varying inside one
-    # window would distort the subset. Smoothing over about one window keeps the warp of
-    # each subset close to its mean translation and gradient. The measurement stays
-    # unfiltered: predictor plus the increment against it.
+    # from iteration to iteration (Schrijer & Scarano 2008): one binomial pass removes it.
+    # Smoothing over a whole window would also keep noise out of the warp, but the steep
+    # field next to a cell would then be smoothed too, and the measurement (predictor plus
+    # the increment against it) inherits that: `predictor_passes` sets it.
     predictor = _outliers.smooth(u, smoothing)
     return predictor, _dense(predictor, grid, shape)
 
@@ -426,7 +426,8 @@ def correlate(
         coarse_iterations, texture, min_coverage, max_saturated, median_eps,
         median_threshold, memory_mb, refine (one of `REFINEMENTS`), presmooth (Gaussian sd
         in voxels, one or (z, y, x), applied to both volumes before correlating; for images
-        sampled more coarsely than about one voxel per PSF sd).
+        sampled more coarsely than about one voxel per PSF sd), predictor_passes (binomial
+        passes smoothing the field that warps the volumes; default 1).
 
     Returns
     -------
@@ -578,8 +579,9 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
             prev_grid = grid
             final = p == len(grids) - 1
             starts = grid.all_starts()
-            smoothing = [max(1, round(w / sp))
-                         for w, sp in zip(grid.window, grid.spacing, strict=True)]
+            smoothing = ([settings.predictor_passes] * 3 if settings.predictor_passes
+                         else [max(1, round(w / sp))
+                               for w, sp in zip(grid.window, grid.spacing, strict=True)])
             for it in range(cap):
                 first = p == 0 and it == 0 and initial is None
                 max_lag = _search_radius(grid, first)

@@ -97,6 +97,7 @@ _COMMON: dict[str, Any] = {
     "memory_mb": 256.0,
     "refine": "fft",
     "presmooth": 0.0,
+    "predictor_passes": 1,
 }
 
 #: Named settings. Window and spacing automatic in every preset (they differ in the error
@@ -181,6 +182,12 @@ class Settings:
         Increment estimator after the first iterations (`REFINEMENTS`).
     presmooth : float or (z, y, x) floats
         Gaussian sd (voxels) applied to both volumes before correlating; 0 for none.
+    predictor_passes : int or None
+        Binomial passes (per grid axis) that smooth the field warping the volumes between
+        iterations. One pass removes the grid-Nyquist mode, which overlapping windows cannot
+        see; more smooth the steep field next to a cell, which the measured increments then
+        inherit (docs/experiment.md measures it). None: one pass per window/spacing, about
+        one window.
     preset : str
         The preset these settings started from (recorded in the result).
     """
@@ -205,6 +212,7 @@ class Settings:
     memory_mb: float = 256.0
     refine: str = "fft"
     presmooth: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    predictor_passes: int | None = 1
     preset: str = "balanced"
 
     def __post_init__(self) -> None:
@@ -266,6 +274,12 @@ class Settings:
             raise InputError(f"presmooth must be one or three Gaussian sds >= 0 (voxels, "
                              f"z, y, x), got {self.presmooth!r}")
         set_(self, "presmooth", tuple(float(v) for v in ps))
+        pp = self.predictor_passes
+        if pp is not None:
+            if isinstance(pp, bool) or not float(pp) == int(pp) or int(pp) < 1:
+                raise InputError(f"predictor_passes must be an integer >= 1 or None, got "
+                                 f"{pp!r}")
+            set_(self, "predictor_passes", int(pp))
         for name in ("target_error", "tolerance", "min_quality", "texture", "min_coverage",
                      "max_saturated", "median_eps", "median_threshold", "memory_mb"):
             set_(self, name, float(getattr(self, name)))
@@ -375,6 +389,7 @@ class ResolvedSettings:
     memory_mb: float
     refine: str
     presmooth: tuple[float, float, float]
+    predictor_passes: int | None
 
 
 @dataclass(frozen=True)
