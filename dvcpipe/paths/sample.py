@@ -52,6 +52,7 @@ __all__ = [
     "clear_of_cell",
     "clearance_box_um",
     "fibonacci_directions",
+    "first_clear_radius",
     "make_paths",
     "radial_profile",
     "sample_paths",
@@ -78,6 +79,9 @@ class RadialPaths:
     clear : ndarray of bool, shape (n_paths, n_r), or None
         Whether each sample's correlation windows miss the cell (`clear_of_cell`); None when
         the fields record no window.
+    starts_um : ndarray, shape (n_paths,), or None
+        Where each path starts (its first radius clear of the cell, when the start is
+        automatic); None: at ``r_um[0]``.
     """
 
     centre_um: np.ndarray
@@ -85,6 +89,7 @@ class RadialPaths:
     r_um: np.ndarray
     lengths_um: np.ndarray
     clear: np.ndarray | None = None
+    starts_um: np.ndarray | None = None
 
     def points(self) -> np.ndarray:
         """Sample positions (z, y, x) µm, shape (n_paths, n_r, 3)."""
@@ -93,7 +98,10 @@ class RadialPaths:
 
     def active(self) -> np.ndarray:
         """Bool (n_paths, n_r): the sample lies on its (possibly truncated) path."""
-        return self.r_um[None, :] <= self.lengths_um[:, None] + 1e-9
+        on = self.r_um[None, :] <= self.lengths_um[:, None] + 1e-9
+        if self.starts_um is not None:
+            on &= self.r_um[None, :] >= self.starts_um[:, None] - 1e-9
+        return on
 
 
 @dataclass(frozen=True)
@@ -356,17 +364,20 @@ def choose_directions(
     centre = np.asarray(centre_um, dtype=np.float64)
     origin, spacing, last = _grid_geometry(fields[0])
     step = float(spacing.min()) if spec.step_um is None else float(spec.step_um)
-    r0 = spec.start_um if spec.start_um is not None else (
-        body.radius_um if body is not None and body.radius_um else step)
     cand = fibonacci_directions(n_candidates)
     exits = np.array([_exit_radius(centre, d, origin, last) for d in cand])
+    starts = _starts(fields[0], centre, cand, body, spec, voxel_size, float(exits.max()),
+                     step)
+    r0 = float(np.min(starts))
     if spec.length_um is None:
         lengths = exits
         reach = float(exits.max())
+        # Without a length a path must at least double its distance from the centre.
+        fits = exits >= 2.0 * starts
     else:
         lengths = np.minimum(exits, spec.length_um)
         reach = float(spec.length_um)
-    fits = exits >= reach - 1e-9 if spec.length_um is not None else exits >= r0
+        fits = (exits >= reach - 1e-9) & np.isfinite(starts)
     if spec.length_um is not None and not spec.truncate and fits.sum() < spec.n_paths:
         raise InputError(
             f"only {int(fits.sum())} of {n_candidates} directions fit a "
@@ -374,7 +385,11 @@ def choose_directions(
             f"{exits.max():.1f} µm); shorten --path-length, or leave it out to run each path "
             f"to the grid's edge"
         )
-    r = _radii(min(float(r0), reach), reach, step)
+    if not np.isfinite(r0):
+        raise InputError("no direction from the centre clears the cell by half a correlation "
+                         "window inside the displacement grid: use a smaller window "
+                         "(--window-um) or a larger volume")
+    r = _radii(min(r0, reach), reach, step)
     score = _path_scores(fields, centre, cand, r, lengths, body, voxel_size)
     if voxel_size is not None:
         # A path along a coarse axis samples a field measured at that axis's resolution
@@ -400,19 +415,49 @@ def choose_directions(
         angle *= 0.8
 
 
-def _first_clear(centre, dirs, body, half_um, voxel_size, r_lo, r_hi, resolution) -> float:
-    """Smallest radius beyond which every path's samples are clear of the cell."""
-    r = np.arange(r_lo, r_hi + resolution, resolution)
-    pts = centre[None, None, :] + r[None, :, None] * dirs[:, None, :]
-    clear = clear_of_cell(pts, body, centre, half_um, voxel_size)
-    start = r_lo
-    for row in clear:
-        blocked = np.flatnonzero(~row)
-        if len(blocked):
-            if blocked[-1] + 1 >= len(r):
-                return float("inf")
-            start = max(start, float(r[blocked[-1] + 1]))
-    return start
+def first_clear_radius(centre_um, directions, body: CellBody | None, half_um,
+                       voxel_size=None, *, reach_um: float, resolution_um: float) -> np.ndarray:
+    """Per direction, the radius beyond which samples stay clear of the cell (`clear_of_cell`).
+
+    Parameters
+    ----------
+    centre_um : (3,) floats
+    directions : ndarray, shape (k, 3)
+        Unit vectors (z, y, x).
+    body, half_um, voxel_size
+        As in `clear_of_cell`.
+    reach_um : float
+        How far to look, µm.
+    resolution_um : float
+        Radial resolution of the search, µm.
+
+    Returns
+    -------
+    ndarray, shape (k,)
+        µm, a multiple of `resolution_um`; inf where the direction is not clear within
+        `reach_um`.
+    """
+    c = np.asarray(centre_um, dtype=np.float64)
+    r = np.arange(0.0, reach_um + resolution_um, resolution_um)
+    pts = c[None, None, :] + r[None, :, None] * np.asarray(directions)[:, None, :]
+    blocked = ~clear_of_cell(pts, body, c, half_um, voxel_size)
+    last = np.where(blocked.any(axis=1),
+                    blocked.shape[1] - 1 - np.argmax(blocked[:, ::-1], axis=1), -1)
+    out = np.where(last + 1 < len(r), r[np.minimum(last + 1, len(r) - 1)], np.inf)
+    return np.where(last < 0, 0.0, out)
+
+
+def _starts(field, centre, dirs, body, spec: PathSpec, voxel_size, reach: float,
+            step: float) -> np.ndarray:
+    """Where paths along `dirs` start: given, clear of the cell, or the body's radius."""
+    half = clearance_box_um(field)
+    if spec.start_um is not None:
+        return np.full(len(dirs), float(spec.start_um))
+    if half is not None:
+        return first_clear_radius(centre, dirs, body, half, voxel_size, reach_um=reach,
+                                  resolution_um=step / 4.0)
+    return np.full(len(dirs), body.radius_um if body is not None and body.radius_um
+                   else step)
 
 
 def make_paths(
@@ -432,10 +477,10 @@ def make_paths(
         Path origin (z, y, x), µm.
     spec : PathSpec, optional
         Directions (given, or ``spec.n_paths`` chosen by `choose_directions`), start,
-        length, step, truncation. Without ``spec.start_um`` the paths start at the first
-        radius where every sample is clear of the cell (`clear_of_cell` with
-        `clearance_box_um`), or for fields without a window record at the body's radius
-        (one step for a bare centre). Without ``spec.length_um`` each path runs to the grid's
+        length, step, truncation. Without ``spec.start_um`` each path starts at its first
+        radius clear of the cell (`first_clear_radius` with `clearance_box_um`), on radii
+        shared by all paths; for fields without a window record at the body's radius (one
+        step for a bare centre). Without ``spec.length_um`` each path runs to the grid's
         edge.
     voxel_size : sequence of 3 floats, optional
         (dz, dy, dx) µm of the imaged volume (automatic directions: resolution weighting;
@@ -450,7 +495,7 @@ def make_paths(
     ------
     InputError
         Centre outside the grid, a path leaving the grid before its given length without
-        ``spec.truncate``, or no radius where the paths clear the cell inside the grid.
+        ``spec.truncate``, or a path that ends before it clears the cell.
     """
     spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
@@ -482,32 +527,25 @@ def make_paths(
                     i + 1, *dirs[i], exits[i], spec.length_um)
             )
         lengths = np.minimum(exits, spec.length_um)
-    half = clearance_box_um(fields[0])
-    if spec.start_um is not None:
-        start = float(spec.start_um)
-    elif half is not None:
-        start = _first_clear(c, dirs, body, half, voxel_size, 0.0, float(lengths.max()),
-                             step / 4.0)
-        if not np.isfinite(start):
-            raise InputError(
-                f"no radius inside the displacement grid where the paths clear the cell by "
-                f"half a correlation window ({2 * half.max():.1f} µm reach): use a smaller "
-                f"window (--window-um) or a larger volume")
-    else:
-        start = body.radius_um if body is not None and body.radius_um else step
-    stop = float(lengths.max())
-    if start > stop:
-        raise InputError(f"the paths start at r = {start:.1f} µm, beyond the displacement "
-                         f"grid's reach ({stop:.1f} µm along the longest path)")
+    starts = _starts(fields[0], c, dirs, body, spec, voxel_size, float(lengths.max()), step)
+    blocked = np.flatnonzero(~(starts <= lengths))
+    if len(blocked):
+        i = int(blocked[0])
+        raise InputError(
+            "path {} (direction z, y, x = {:.2f}, {:.2f}, {:.2f}) ends at r = {:.1f} µm, before "
+            "it clears the cell by half a correlation window (at r = {:.1f} µm): choose "
+            "another direction, a smaller window (--window-um) or give --path-start".format(
+                i + 1, *dirs[i], lengths[i], starts[i]))
+    start, stop = float(starts.min()), float(lengths.max())
     r = _radii(start, stop, step)
-    if np.any(lengths < r[0]):
-        raise InputError(f"a path leaves the displacement grid before its first sample at "
-                         f"r = {r[0]:.1f} µm")
+    half = clearance_box_um(fields[0])
     clear = None
     if half is not None:
         pts = c[None, None, :] + r[None, :, None] * dirs[:, None, :]
         clear = clear_of_cell(pts, body, c, half, voxel_size)
-    return RadialPaths(centre_um=c, directions=dirs, r_um=r, lengths_um=lengths, clear=clear)
+    auto = spec.start_um is None and half is not None
+    return RadialPaths(centre_um=c, directions=dirs, r_um=r, lengths_um=lengths, clear=clear,
+                       starts_um=starts if auto else None)
 
 
 def sample_paths(field: DisplacementField, paths: RadialPaths) -> np.ndarray:

@@ -72,9 +72,11 @@ class CellProfile:
 
 
 def _placed(spec: PathSpec, prof: RadialProfile) -> PathSpec:
+    # An automatic start stays automatic: it follows from the directions, the window and
+    # the cell alone, and differs between paths.
     p = prof.paths
     return replace(spec, directions=[tuple(map(float, d)) for d in p.directions],
-                   start_um=float(p.r_um[0]), length_um=float(p.lengths_um.max()),
+                   length_um=float(p.lengths_um.max()),
                    step_um=float(p.r_um[1] - p.r_um[0]) if len(p.r_um) > 1 else spec.step_um,
                    truncate=True, times=list(prof.times))
 
@@ -219,7 +221,9 @@ def paths_record(profiles: Sequence[CellProfile]) -> dict[str, Any]:
             "radius_um": cp.body.radius_um,
             "directions_zyx": cp.profile.paths.directions.tolist(),
             "lengths_um": cp.profile.paths.lengths_um.tolist(),
-            "start_um": float(cp.profile.paths.r_um[0]),
+            "start_um": (cp.profile.paths.starts_um.tolist()
+                         if cp.profile.paths.starts_um is not None
+                         else float(cp.profile.paths.r_um[0])),
             "step_um": cp.spec.step_um,
             "signal_reach_um": cp.reach_um,
             "r_fitted_um": ([float(cp.table.r_um.min()), float(cp.table.r_um.max())]
