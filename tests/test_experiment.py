@@ -9,13 +9,14 @@ import pytest
 import tifffile
 
 import dvcpipe.dvc
+from dvcpipe.cli.demo import demo_sections
 from dvcpipe.dvc import DisplacementField
 from dvcpipe.errors import InputError
 from dvcpipe.io.results import read_displacements
 from dvcpipe.paths import RadialPaths, sample_paths
 from dvcpipe.pipelines import run_pipeline
 from dvcpipe.pipelines.config import to_toml
-from dvcpipe.pipelines.experiment import STORE, demo_sections
+from dvcpipe.pipelines.experiment import STORE
 from dvcpipe.synthetic import write_series
 
 # ----------------------------------------------------------------------------- e2e
@@ -431,3 +432,20 @@ def test_bad_input_inside_a_task_is_an_input_error(tmp_path, monkeypatch):
                        match=r"^time point 1: window .* exceeds the volume .*\(and 1 more\)"):
         run_pipeline(_toml(tmp_path / "data", names), tmp_path / "run", workers=1,
                      progress=False)
+
+
+def test_resolved_config_reruns_to_the_same_fits(tmp_path):
+    from dvcpipe.cli import main
+
+    store = _store(tmp_path, noise=0.01)
+    out = tmp_path / "fit"
+    # Automatic directions, start, length and noise: everything the resolved file fixes.
+    assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
+                 "--paths", "3", "--bootstrap", "50"]) == 0
+    resolved = json.loads((out / "config.resolved.json").read_text())
+    assert resolved["noise"]["method"] == "given" and resolved["placed"]
+    assert len(resolved["placed"][0]["paths"]["directions"]) == 3
+    again = tmp_path / "again"
+    run_pipeline(out / "config.resolved.json", again, progress=False)
+    for name in ("fits.csv", "profiles.csv"):
+        pd.testing.assert_frame_equal(pd.read_csv(out / name), pd.read_csv(again / name))

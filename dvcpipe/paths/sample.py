@@ -389,6 +389,12 @@ def choose_directions(
         raise InputError("no direction from the centre clears the cell by half a correlation "
                          "window inside the displacement grid: use a smaller window "
                          "(--window-um) or a larger volume")
+    if spec.length_um is None and not spec.truncate and fits.sum() < spec.n_paths:
+        raise InputError(
+            f"only {int(fits.sum())} of {n_candidates} directions reach twice their first "
+            f"radius clear of the cell (from {r0:.1f} µm) inside the displacement grid (the "
+            f"longest reaches {exits.max():.1f} µm): the correlation window is too large for "
+            f"this volume; use a smaller --window-um, fewer --paths, or give --path-start")
     r = _radii(min(r0, reach), reach, step)
     score = _path_scores(fields, centre, cand, r, lengths, body, voxel_size)
     if voxel_size is not None:

@@ -16,7 +16,7 @@ from dvcpipe.errors import InputError
 from dvcpipe.fit.options import FitOptions
 from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 
-__all__ = ["Config", "OUTPUTS", "run", "format_table"]
+__all__ = ["OUTPUTS", "Config", "fit_into", "format_table", "run"]
 
 OUTPUTS = ("fits.csv", "summary.json", "decay.png", "config.resolved.json")
 
@@ -91,6 +91,38 @@ def run(
         print(format_table(result.fits, summary))
         print(f"wrote {', '.join(str(out_dir / n) for n in OUTPUTS)}")
     return summary
+
+
+def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
+             samples: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
+    """Fit `table` and put the outputs in ``out_dir / subdir`` once all of them are written.
+
+    ``subdir`` names a directory of its own (replaced whole), or is ``"."`` for `out_dir`
+    itself, where the caller's summary stands for the fits' (no ``summary.json`` goes
+    there). Returns the fits table and the summary.
+    """
+    import os
+    import shutil
+    import tempfile
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=".decay.", dir=out_dir))
+    try:
+        summary = run(config, tmp, overwrite=True, table=table, samples=samples, echo=False)
+        fits = pd.read_csv(tmp / "fits.csv")
+        target = out_dir / subdir
+        if target.resolve() != out_dir.resolve():
+            if target.exists():
+                shutil.rmtree(target)
+            os.replace(tmp, target)
+        else:
+            for item in tmp.iterdir():
+                if item.name != "summary.json":
+                    os.replace(item, target / item.name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return fits, summary
 
 
 def format_table(fits: pd.DataFrame, summary: dict[str, Any]) -> str:

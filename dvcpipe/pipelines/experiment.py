@@ -1,37 +1,26 @@
 """The experiment job: confocal stacks → displacement fields → u(r) per cell → decay fits.
 
 Pipeline kind ``"experiment"`` (``dvcpipe run FILE.toml``; ``dvcpipe demo`` writes one, and
-``dvcpipe decay run.zarr`` runs one on a finished correlation). Stages:
-
-1. **correlate** every time point against stack 0 with the one runner
-   (`dvcpipe.workflow.correlate_to_store`) into ``displacements.zarr``, resumable; or read
-   an existing correlation (``input.store``). Cell bodies, where segmented or given as
-   masks, are left out of the subsets.
-2. **sample** |u| along radial paths from each cell (`dvcpipe.workflow.sample_cells`),
-   from where the windows clear the cell out to where the signal reaches the noise.
-3. **noise**: from a repeat scan, from the fields' roughness, or given.
-4. **decay** fits of every cell (`dvcpipe.pipelines.decay`) → ``decay/``.
-5. records and figures: ``profiles.csv``, ``paths.json``, ``field.png``, ``summary.json``.
-
-Every input is checked before anything is written; outputs other than the resumable store
-are written at the end, each atomically. `resolve` gives the configuration that reruns the
-analysis exactly (paths placed, noise fixed), which `dvcpipe.pipelines.run_pipeline` writes as
-``config.resolved.json``.
+``dvcpipe decay run.zarr`` runs one on a finished correlation, ``input.store``). It
+correlates every time point against stack 0 with the one runner
+(`dvcpipe.workflow.correlate_to_store`, resumable, cell bodies left out of the subsets),
+samples each cell's u(r) (`dvcpipe.workflow.sample_cells`) from where the windows clear the
+cell to where the signal meets the noise, finds the noise (repeat scan, roughness, or given),
+fits (`dvcpipe.pipelines.decay`, into ``decay/``) and writes ``profiles.csv``, ``paths.json``,
+``field.png``, ``summary.json`` and, with several cells, ``cells/<label>/``. Inputs are checked
+before anything is written; outputs are written at the end, atomically. `resolve` gives the
+configuration that reruns the analysis exactly (written as ``config.resolved.json``).
 
 Public surface
 --------------
-Config (sections InputConfig, DVCConfig, cells: list of `dvcpipe.workflow.CellSpec`,
-`dvcpipe.paths.PathSpec`, NoiseConfig, fit: `dvcpipe.fit.FitOptions` whose noise comes from
-[noise]), run(config, out_dir, ...) -> dict,
-resolve(config, summary) -> Config, demo_sections(truth), OUTPUTS
+Config (InputConfig, DVCConfig, cells: `dvcpipe.workflow.CellSpec`, paths:
+`dvcpipe.paths.PathSpec`, NoiseConfig, fit: `dvcpipe.fit.FitOptions`), run(config, out_dir,
+...) -> dict, resolve(config, summary) -> Config, OUTPUTS
 """
 
 from __future__ import annotations
 
 import dataclasses
-import os
-import shutil
-import tempfile
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,8 +35,7 @@ from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 from dvcpipe.paths import PathSpec
 from dvcpipe.workflow import CellSpec
 
-__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig",
-           "demo_sections", "resolve", "run"]
+__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig", "resolve", "run"]
 
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay")
 STORE, REPEAT = "displacements.zarr", "repeat.zarr"
@@ -118,6 +106,15 @@ class NoiseConfig:
     method: Literal["roughness", "repeat", "given"] = "roughness"
     point_sd_um: float | None = None
     snr: float = 5.0
+
+    def __post_init__(self) -> None:
+        if (self.method == "given") != (self.point_sd_um is not None):
+            raise InputError("'noise.point_sd_um' is given exactly when 'noise.method' = "
+                             "'given'")
+        if self.point_sd_um is not None and not self.point_sd_um > 0:
+            raise InputError(f"'noise.point_sd_um' must be > 0, got {self.point_sd_um}")
+        if not self.snr >= 0:
+            raise InputError(f"'noise.snr' must be >= 0, got {self.snr}")
 
 
 @dataclass(frozen=True)
@@ -204,12 +201,6 @@ def _prepare(config: Config) -> _Plan:
     if noise.method == "repeat" and inp.repeat is None:
         raise InputError("'noise.method' = 'repeat' needs 'input.repeat' (a repeat scan of "
                          "the reference)")
-    if (noise.method == "given") != (noise.point_sd_um is not None):
-        raise InputError("'noise.point_sd_um' is given exactly when 'noise.method' = 'given'")
-    if noise.point_sd_um is not None and not noise.point_sd_um > 0:
-        raise InputError(f"'noise.point_sd_um' must be > 0, got {noise.point_sd_um}")
-    if not noise.snr >= 0:
-        raise InputError(f"'noise.snr' must be >= 0, got {noise.snr}")
     if noise.method == "repeat" and inp.store is not None:
         raise InputError("'noise.method' = 'repeat' needs the stacks, not a store")
     mask = cells_mask(bodies, shape) if config.dvc.mask_cells else None
@@ -259,24 +250,20 @@ def run(
     ----------
     config : Config
     out_dir : Path
-        Receives the resumable store ``displacements.zarr`` (with ``input.stacks``), the
-        repeat-scan field ``repeat.zarr`` (noise method "repeat") and `OUTPUTS`.
+        Receives the resumable store ``displacements.zarr``, the repeat-scan field
+        ``repeat.zarr`` (noise method "repeat") and `OUTPUTS`.
     overwrite : bool
         Replace earlier outputs and recompute every time point.
-    scheduler : str, optional
-        dask.distributed address for the time points; default local processes.
-    workers : int, optional
-        Local worker processes (default: the usable CPUs; 1 runs in this process).
-    progress : bool
-        Show progress bars.
+    scheduler, workers, progress
+        dask.distributed address, local worker processes (default: the usable CPUs; 1 runs
+        here), progress bars.
     echo : bool
         Print the fits and the summary.
 
     Returns
     -------
     dict
-        The summary written to ``summary.json`` (with the placed paths and noise, used by
-        `resolve`).
+        The summary written to ``summary.json``, with the paths placed and the noise.
     """
     import pandas as pd
 
@@ -310,30 +297,32 @@ def run(
                             snr=config.noise.snr)
     table = pd.concat([p.table for p in profiles], ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
-    dcfg = decay.Config(input=out_dir / "profiles.csv",
-                        fit=dataclasses.replace(config.fit, noise_sd=noise["sd_um"]))
     units = pd.concat([p.units() for p in profiles], ignore_index=True)
-    # The fits go to a temporary directory that becomes decay/ only when complete, and the
-    # files below are written after it: a failing fit leaves no analysis output behind.
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".decay.", dir=out_dir))
-    try:
-        fit_summary = decay.run(dcfg, tmp, overwrite=True, table=table, samples=units,
-                                echo=False)
-        fits = pd.read_csv(tmp / "fits.csv")
-        _place_fits(tmp, decay_dir)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    fit = dataclasses.replace(config.fit, noise_sd=noise["sd_um"])
+    # The fits are complete before any file below is written: a failing fit leaves no
+    # analysis output behind.
+    fits, fit_summary = decay.fit_into(
+        out_dir, config.decay_dir, decay.Config(input=out_dir / "profiles.csv", fit=fit),
+        table=table, samples=units)
     if echo:
         print(decay.format_table(fits, fit_summary))
     last = profiles[0].profile.times[-1]
-    fig = plot_field_slice(fields[last - 1], centre_um=plan.bodies[0].centre_um,
-                           paths=profiles[0].profile.paths,
-                           title=f"time point {last}: |u| through cell {labels[0]}")
+    rows = profiles_table(profiles)
     with atomic_path(out_dir / "profiles.csv") as tmp:
-        profiles_table(profiles).to_csv(tmp, index=False, float_format="%.6g")
+        rows.to_csv(tmp, index=False, float_format="%.6g")
     write_json(out_dir / "paths.json", paths_record(profiles))
-    save_figure(fig, out_dir / "field.png")
+    for i, cp in enumerate(profiles):
+        # Each cell's own profiles and a slice through its centre; the first cell's slice
+        # is also the run's field.png.
+        fig = plot_field_slice(fields[last - 1], centre_um=cp.body.centre_um,
+                               paths=cp.profile.paths,
+                               title=f"time point {last}: |u| through cell {cp.label}")
+        if len(profiles) > 1:
+            with atomic_path(out_dir / "cells" / cp.label / "profiles.csv") as tmp:
+                rows[rows["cell"] == cp.label].to_csv(tmp, index=False, float_format="%.6g")
+            save_figure(fig, out_dir / "cells" / cp.label / "field.png")
+        if i == 0:
+            save_figure(fig, out_dir / "field.png")
     times = list(profiles[0].profile.times)
     converged = {t: bool(fields[t - 1].converged) for t in times}
     summary = {
@@ -351,19 +340,6 @@ def run(
     return summary
 
 
-def _place_fits(tmp: Path, target: Path) -> None:
-    """Move the finished fits from `tmp` to `target` (a directory of its own, or the
-    output directory itself, where the experiment's summary stands for the fits')."""
-    if target.resolve() != tmp.parent.resolve():
-        if target.exists():
-            shutil.rmtree(target)
-        os.replace(tmp, target)
-        return
-    for item in tmp.iterdir():
-        if item.name != "summary.json":
-            os.replace(item, target / item.name)
-
-
 def resolve(config: Config, summary: dict[str, Any]) -> Config:
     """The configuration that reruns this analysis exactly: every cell's paths as placed,
     the noise as measured; with ``input.stacks`` the rerun resumes the finished store."""
@@ -372,20 +348,3 @@ def resolve(config: Config, summary: dict[str, Any]) -> Config:
     noise = NoiseConfig(method="given", point_sd_um=summary["noise"]["point_sd_um"],
                         snr=config.noise.snr)
     return dataclasses.replace(config, placed=placed, noise=noise)
-
-
-def demo_sections(truth: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Experiment-file sections for a `dvcpipe.synthetic.write_series` directory.
-
-    Only the files, the matrix channel and the cell channel (and the repeat scan for the
-    noise) are given: every setting is the default a user gets. `prefix` is put before
-    every file name (e.g. ``"../out/demo/"``).
-    """
-    return {
-        "kind": "experiment",
-        "input": {"stacks": [prefix + s for s in truth["stacks"]], "channel": 0,
-                  "cell_channel": 1,
-                  "repeat": prefix + truth["repeat"] if "repeat" in truth else None},
-        "cells": [{"label": "demo"}],
-        "noise": {"method": "repeat" if "repeat" in truth else "roughness"},
-    }

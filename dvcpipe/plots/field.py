@@ -77,8 +77,17 @@ def plot_field_slice(
     every = max(1, int(np.ceil(max(mag.shape) / 20)))
     sub = (slice(None, None, every), slice(None, None, every))
     cc, rr = np.meshgrid(gc[sub[1]], gr[sub[0]])
-    ax.quiver(cc, rr, uc[sub], ur[sub], color="w", angles="xy", pivot="middle",
-              width=0.004)
+    inplane = np.hypot(uc[sub], ur[sub])
+    big = float(np.nanpercentile(inplane, 95)) if np.isfinite(inplane).any() else 0.0
+    if big > 0:
+        # Arrows to scale: the 95th-percentile in-plane displacement spans 1.5 arrow
+        # spacings; the key shows a round length next to the plot.
+        spacing = every * min(abs(step_r), abs(step_c))
+        q = ax.quiver(cc, rr, uc[sub], ur[sub], color="w", angles="xy", scale_units="xy",
+                      scale=big / (1.5 * spacing), pivot="middle", width=0.004)
+        key = _round_length(big)
+        ax.quiverkey(q, 0.82, 1.02, key, f"{key:g} µm (in-plane u)", labelpos="E",
+                     coordinates="axes", color="k", fontproperties={"size": 8})
     names = "zyx"
     if paths is not None:
         pts = paths.points()
@@ -96,5 +105,16 @@ def plot_field_slice(
     ax.set_xlabel(f"{names[cols]} (µm)")
     ax.set_ylabel(f"{names[rows]} (µm)")
     ax.set_aspect("equal")
-    ax.set_title(title or f"|u| and in-plane u at {axis} = {g[k]:.1f} µm (blank: invalid)")
+    where = f"slice {axis} = {g[k]:.1f} µm"
+    ax.set_title(f"{title}\n({where}; blank: invalid)" if title
+                 else f"|u| and in-plane u, {where} (blank: invalid)", fontsize=10, loc="left")
     return fig
+
+
+def _round_length(value: float) -> float:
+    """1, 2 or 5 times a power of ten, at most `value` (the arrow key's length)."""
+    exponent = np.floor(np.log10(value))
+    for m in (5.0, 2.0, 1.0):
+        if m * 10 ** exponent <= value:
+            return float(m * 10 ** exponent)
+    return float(10 ** exponent)
