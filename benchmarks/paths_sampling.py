@@ -25,7 +25,7 @@ import pandas as pd
 
 
 def bench_interpolation() -> pd.DataFrame:
-    from dvcpipe.paths import interpolate_field, interpolate_field_reference
+    from dvcpipe.dvc import interpolate_field, interpolate_field_reference
 
     rng = np.random.default_rng(0)
     shape = (41, 51, 51)

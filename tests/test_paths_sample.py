@@ -3,14 +3,12 @@
 import numpy as np
 import pytest
 
-from dvcpipe.dvc import DisplacementField
+from dvcpipe.dvc import DisplacementField, interpolate_field, interpolate_field_reference
 from dvcpipe.errors import InputError
 from dvcpipe.paths import (
     CellBody,
     choose_directions,
     fibonacci_directions,
-    interpolate_field,
-    interpolate_field_reference,
     make_paths,
     radial_profile,
     sample_paths,
@@ -62,6 +60,43 @@ def test_kernel_matches_numpy_reference():
     np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
     np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
     assert np.isnan(a).any() and np.isfinite(a).any()
+
+
+@pytest.mark.parametrize("nan_policy", ["skip", "propagate"])
+@pytest.mark.parametrize("shape", [(5, 6, 7), (1, 6, 7)])
+def test_kernel_matches_numpy_reference_every_policy(nan_policy, shape):
+    # Both NaN policies, the half-step reach of dvc.sample_field and a single-point axis.
+    rng = np.random.default_rng(3)
+    u = rng.normal(size=(2, *shape)).astype(np.float32)
+    u[0, rng.random(shape) > 0.9] = np.nan
+    valid = rng.random(shape) > 0.2
+    spacing = np.array([2.0, 1.0, 1.5])
+    hi = np.array(shape) - 1 + 0.7
+    pts = rng.uniform(-0.7, hi, (2000, 3)) * spacing
+    for reach in (0.0, 0.5):
+        kw = {"nan_policy": nan_policy, "reach": reach}
+        a = interpolate_field(u, valid, (0.0, 0.0, 0.0), spacing, pts, **kw)
+        b = interpolate_field_reference(u, valid, (0.0, 0.0, 0.0), spacing, pts, **kw)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12)
+        assert np.isnan(a).any() and np.isfinite(a).any()
+
+
+def test_propagate_policy_is_scipy_trilinear():
+    # A second method: scipy's RegularGridInterpolator is NaN wherever a used corner is NaN.
+    from scipy.interpolate import RegularGridInterpolator
+
+    rng = np.random.default_rng(4)
+    g = _grid((5, 6, 7), 2.0)
+    u = rng.normal(size=(3, 5, 6, 7)).astype(np.float32)
+    valid = rng.random((5, 6, 7)) > 0.2
+    pts = rng.uniform(0, [8, 10, 12], (1000, 3))
+    out = interpolate_field(u, valid, (0, 0, 0), (2, 2, 2), pts, nan_policy="propagate")
+    masked = np.where(valid[None], u.astype(np.float64), np.nan)
+    expect = np.stack([RegularGridInterpolator(g, c)(pts) for c in masked], axis=1)
+    np.testing.assert_array_equal(np.isnan(out), np.isnan(expect))
+    np.testing.assert_allclose(out, expect, rtol=1e-10, atol=1e-10)
+    assert np.isnan(out).any() and np.isfinite(out).any()
 
 
 def test_interpolation_exact_for_affine_field():

@@ -21,12 +21,16 @@ DisplacementField
     The result: grid (µm), u (3, nz, ny, nx) µm, quality, valid, info, voxel_size,
     volume_shape.
 sample_field(field, points_um) -> displacement at arbitrary points (trilinear, NaN outside).
+interpolate_field, interpolate_field_reference, NAN_POLICIES
+    Trilinear interpolation of a gridded field at arbitrary points, invalid grid points
+    skipped or propagated (numba kernel and numpy twin); see `dvcpipe.dvc.interp`.
 estimate_noise(volume), cramer_rao_bound(volume, noise_sd, starts, window)
     The image noise and the noise floor of subset correlation.
 """
 
 from dvcpipe.dvc.engine import correlate
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.interp import NAN_POLICIES, interpolate_field, interpolate_field_reference
 from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
 from dvcpipe.dvc.series import correlate_series, sample_field
 from dvcpipe.dvc.settings import (
@@ -41,6 +45,7 @@ from dvcpipe.dvc.settings import (
 __all__ = [
     "MIN_GRID_POINTS",
     "MIN_WINDOW",
+    "NAN_POLICIES",
     "PRESETS",
     "DisplacementField",
     "Settings",
@@ -50,5 +55,7 @@ __all__ = [
     "cramer_rao_bound",
     "describe_presets",
     "estimate_noise",
+    "interpolate_field",
+    "interpolate_field_reference",
     "sample_field",
 ]

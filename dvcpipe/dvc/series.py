@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from dvcpipe.dvc.engine import correlate
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.interp import interpolate_field
 from dvcpipe.errors import InputError
 
 __all__ = ["correlate_series", "sample_field"]
@@ -24,39 +25,19 @@ __all__ = ["correlate_series", "sample_field"]
 MODES = ("cumulative", "incremental")
 
 
-def _trilinear(values: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
-    # values (nc, nz, ny, nx) with NaN where unknown; NaN more than half a grid step beyond
-    # the outer grid points (closer, the end cell is extended linearly: material points of
-    # the outer layer move a little), or where one of the 8 surrounding points is NaN.
-    nc = values.shape[0]
-    idx, frac = [], []
-    inside = np.ones(len(points), dtype=bool)
-    for a in range(3):
-        g = grid[a]
-        if len(g) == 1:
-            inside &= np.isfinite(points[:, a])
-            idx.append(np.zeros(len(points), dtype=np.int64))
-            frac.append(np.zeros(len(points)))
-            continue
-        t = (points[:, a] - g[0]) / (g[1] - g[0])
-        inside &= (t >= -0.5) & (t <= len(g) - 0.5)
-        i0 = np.clip(np.floor(np.nan_to_num(t)), 0, len(g) - 2).astype(np.int64)
-        idx.append(i0)
-        frac.append(np.nan_to_num(t) - i0)
-    out = np.zeros((len(points), nc))
-    for corner in range(8):
-        bits = [(corner >> (2 - a)) & 1 for a in range(3)]
-        w = np.ones(len(points))
-        sel = []
-        for a in range(3):
-            step = 1 if len(grid[a]) > 1 else 0
-            sel.append(idx[a] + bits[a] * step)
-            w *= frac[a] if bits[a] else 1.0 - frac[a]
-        v = values[:, sel[0], sel[1], sel[2]].T
-        # A zero weight must not let a NaN neighbour spoil an exact grid hit.
-        out += np.where(w[:, None] != 0, w[:, None] * v, 0.0)
-    out[~inside] = np.nan
-    return out
+def _grid_geometry(grid) -> tuple[list[float], list[float]]:
+    # The grid is regular; an axis with one point has no step (any positive one will do).
+    origin = [float(g[0]) for g in grid]
+    spacing = [float(g[1] - g[0]) if len(g) > 1 else 1.0 for g in grid]
+    return origin, spacing
+
+
+def _sample(values: np.ndarray, valid: np.ndarray, grid, points: np.ndarray) -> np.ndarray:
+    # Within half a grid step beyond the outer grid points the end cell is extended
+    # linearly: material points of the outer layer move a little.
+    origin, spacing = _grid_geometry(grid)
+    return interpolate_field(values, valid, origin, spacing, points,
+                             nan_policy="propagate", reach=0.5)
 
 
 def sample_field(field: DisplacementField, points_um: np.ndarray) -> np.ndarray:
@@ -75,8 +56,7 @@ def sample_field(field: DisplacementField, points_um: np.ndarray) -> np.ndarray:
         invalid grid point.
     """
     points = np.asarray(points_um, dtype=np.float64).reshape(-1, 3)
-    u = np.where(field.valid[None], field.u.astype(np.float64), np.nan)
-    return _trilinear(u, field.grid, points)
+    return _sample(field.u, field.valid, field.grid, points)
 
 
 def _compose(total: DisplacementField, increment: DisplacementField) -> DisplacementField:
@@ -91,8 +71,8 @@ def _compose(total: DisplacementField, increment: DisplacementField) -> Displace
     du[finite] = sample_field(increment, here[finite])
     u = u_prev + du.T.reshape(u_prev.shape)
     q_inc = np.full(len(points), np.nan)
-    q_inc[finite] = _trilinear(increment.quality[None].astype(np.float64), increment.grid,
-                               here[finite])[:, 0]
+    q_inc[finite] = _sample(increment.quality[None], np.ones(increment.shape, dtype=bool),
+                            increment.grid, here[finite])[:, 0]
     valid = total.valid & np.all(np.isfinite(u), axis=0)
     u[:, ~valid] = np.nan
     quality = np.fmin(total.quality, q_inc.reshape(total.shape))

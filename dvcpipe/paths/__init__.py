@@ -18,11 +18,8 @@ window_extent_um, clearance_box_um, clear_of_cell
 field_noise, roughness_noise, profile_noise, signal_reach
     The noise of a field, of several away from the cells, of an averaged table; how far a
     profile stays above it.
-interpolate_field, interpolate_field_reference
-    Trilinear interpolation over valid grid points only (numba kernel and numpy twin).
 """
 
-from dvcpipe.paths._interp import interpolate_field, interpolate_field_reference
 from dvcpipe.paths.centre import (
     CellBody,
     centre_from_channel,
@@ -59,8 +56,6 @@ __all__ = [
     "clearance_box_um",
     "fibonacci_directions",
     "field_noise",
-    "interpolate_field",
-    "interpolate_field_reference",
     "make_paths",
     "profile_noise",
     "radial_profile",

@@ -40,8 +40,8 @@ import numpy as np
 import pandas as pd
 
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.interp import interpolate_field
 from dvcpipe.errors import InputError
-from dvcpipe.paths._interp import interpolate_field
 from dvcpipe.paths.centre import CellBody
 from dvcpipe.paths.spec import PathSpec
 
