@@ -7,7 +7,8 @@ from typing import Literal
 import pytest
 
 from dvcpipe.errors import InputError
-from dvcpipe.pipelines.config import from_mapping, read_toml, to_plain
+from dvcpipe.io.atomic import json_safe
+from dvcpipe.pipelines.config import from_mapping, read_toml
 
 
 @dataclass(frozen=True)
@@ -34,7 +35,7 @@ def test_builds_nested_with_defaults_and_coercion():
     assert cfg.input == Path("a.tif") and cfg.dvc.window == 16
     assert cfg.dvc.scale == 2.0 and isinstance(cfg.dvc.scale, float)
     assert cfg.dvc.spacing == (4, 4, 2) and cfg.times == [1, 2]
-    assert to_plain(cfg)["dvc"]["spacing"] == [4, 4, 2]
+    assert json_safe(cfg)["dvc"]["spacing"] == [4, 4, 2]
 
 
 @pytest.mark.parametrize(

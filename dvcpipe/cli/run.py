@@ -30,13 +30,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dvcpipe.io.atomic import json_safe
     from dvcpipe.pipelines import run_pipeline
 
     out = args.out if args.out is not None else Path("results") / args.pipeline.stem
     summary = run_pipeline(args.pipeline, out, overwrite=args.overwrite,
                            scheduler=args.scheduler, workers=args.workers,
                            progress=not args.no_progress)
-    print(json.dumps(_brief(summary), indent=2, default=str))
+    print(json.dumps(json_safe(_brief(summary)), indent=2))
     print(f"outputs in {out}")
     return 0
 

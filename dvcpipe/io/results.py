@@ -578,7 +578,7 @@ def _npz_put(arrays: dict[str, np.ndarray], k: int,
 
 def _npz_save(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     with atomic_path(path) as tmp:
-        np.savez_compressed(tmp, attrs_json=np.array(json.dumps(meta)), **arrays)
+        np.savez_compressed(tmp, attrs_json=np.array(json.dumps(json_safe(meta))), **arrays)
 
 
 def _load_npz_arrays(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:

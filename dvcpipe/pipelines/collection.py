@@ -80,9 +80,8 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     import pandas as pd
 
     from dvcpipe.batch import BatchError
-    from dvcpipe.io.atomic import atomic_path
+    from dvcpipe.io.atomic import atomic_path, json_safe
     from dvcpipe.pipelines import RESOLVED_CONFIG, load_pipeline, run_pipeline
-    from dvcpipe.pipelines.config import to_plain
 
     out_dir = Path(out_dir)
     kinds = {}
@@ -97,7 +96,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         target = out_dir / path.stem
         t0 = time.perf_counter()
         error, status = "", "ok"
-        if not overwrite and _finished(target / RESOLVED_CONFIG, to_plain(member)):
+        if not overwrite and _finished(target / RESOLVED_CONFIG, json_safe(member)):
             status = "done before"
         else:
             try:
@@ -129,7 +128,7 @@ def _finished(resolved: Path, plain: dict) -> bool:
     import json
 
     try:
-        return json.loads(resolved.read_text()) == json.loads(json.dumps(plain))
+        return json.loads(resolved.read_text()) == plain
     except (OSError, ValueError):
         return False
 

@@ -39,7 +39,6 @@ runs themselves are only replaced with ``overwrite``.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -118,8 +117,9 @@ class Config:
 
 def model_runs(config: Config) -> list[tuple[str, dict]]:
     """``[(key, plain sphere params), ...]``, validated against the sphere's ``Params``."""
+    from dvcpipe.io.atomic import json_safe
     from dvcpipe.network.scenes import sphere
-    from dvcpipe.pipelines.config import from_mapping, to_plain
+    from dvcpipe.pipelines.config import from_mapping
 
     out = []
     m = config.models
@@ -129,7 +129,7 @@ def model_runs(config: Config) -> list[tuple[str, dict]]:
                 values = {**m.params, "rho": rho, "connectivity": c, "seed": seed}
                 params = from_mapping(sphere.Params, values, "models")
                 key = f"sphere__C-{c:g}__rho-{rho:g}__seed-{seed}"
-                out.append((key, to_plain(dataclasses.asdict(params))))
+                out.append((key, json_safe(params)))
     return out
 
 
@@ -152,6 +152,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     from dvcpipe.io import read_decay_table
     from dvcpipe.io.atomic import atomic_path
     from dvcpipe.io.scenes import SceneStore
+    from dvcpipe.network.analysis import mean_profile
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.scenes import plot_model_vs_data
 
@@ -192,7 +193,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             unconverged += len(group) - len(good)
             if not good:
                 continue
-            r, u = _mean_profile(good)
+            r, u = mean_profile([(res.arrays["r"], res.arrays["u"]) for res in good])
             u_ref = float(np.exp(np.interp(np.log(r_ref), np.log(r), np.log(u))))
             n = np.array([res.scalars["n_power"] for res in good], dtype=np.float64)
             label = f"sphere C = {c:g}, ρ = {rho:g}" + (" (microbuckling)" if rho < 1 else "")
@@ -229,11 +230,3 @@ def _sphere_task(params: dict):
     from dvcpipe.pipelines.config import from_mapping
 
     return sphere.simulate(from_mapping(sphere.Params, params)).stripped()
-
-
-def _mean_profile(results: list) -> tuple[np.ndarray, np.ndarray]:
-    """Geometric mean of the runs' ring profiles on the first run's radii."""
-    r = np.asarray(results[0].arrays["r"], dtype=np.float64)
-    logs = [np.interp(np.log(r), np.log(res.arrays["r"]),
-                      np.log(np.clip(res.arrays["u"], 1e-300, None))) for res in results]
-    return r, np.exp(np.mean(logs, axis=0))

@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import json
-import math
 import os
 import tomllib
 import types
@@ -21,7 +20,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
 from dvcpipe.errors import InputError
 
-__all__ = ["from_mapping", "read_toml", "to_plain", "to_toml"]
+__all__ = ["from_mapping", "read_toml", "to_toml"]
 
 T = TypeVar("T")
 
@@ -92,21 +91,6 @@ def from_mapping(cls: type[T], data: Mapping[str, Any], where: str = "") -> T:
         if isinstance(exc, InputError):
             raise
         raise InputError(f"'{where or '<top>'}': {exc}") from None
-
-
-def to_plain(obj: Any) -> Any:
-    """Dataclasses → dicts, tuples → lists, non-finite floats → strings (JSON-safe)."""
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, Mapping):
-        return {str(k): to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return str(obj)
-    return obj
 
 
 def _join(where: str, key: str) -> str:

@@ -58,9 +58,9 @@ from typing import Any, Literal
 import numpy as np
 
 from dvcpipe.errors import InputError
-from dvcpipe.io.atomic import atomic_path
+from dvcpipe.io.atomic import atomic_path, json_safe
 from dvcpipe.io.scenes import SceneStore
-from dvcpipe.pipelines.config import from_mapping, to_plain
+from dvcpipe.pipelines.config import from_mapping
 
 __all__ = ["Config", "PlotConfig", "format_summary", "run", "runs"]
 
@@ -158,7 +158,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     out_dir = Path(out_dir)
     store = SceneStore(out_dir / "runs")
     todo = runs(config)
-    plain = {key: to_plain(dataclasses.asdict(p)) for key, p in todo}
+    plain = {key: json_safe(p) for key, p in todo}
     stored = set() if overwrite else store.done(plain)
     tasks = [Task(key, _simulate_task, (config.scene, plain[key])) for key, _ in todo]
     computed = run_tasks(tasks, is_done=lambda key: key in stored, on_result=store.save,
@@ -215,7 +215,8 @@ def _mean_sd(mean: float, sd: float) -> str:
 
 def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, Path]:
     """Draw the sweep's decay-power figure (scenes with a u(r) profile) and the scene's own
-    figures (`dvcpipe.plots.scenes.scene_figures`); return their paths by name."""
+    figures (`dvcpipe.plots.scenes.scene_figures`); return their paths by name.
+    """
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.network import plot_sweep
     from dvcpipe.plots.scenes import scene_figures
