@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from dvcpipe.errors import InputError
-from dvcpipe.network.analysis import ring_average, ring_edges, strain_summary
+from dvcpipe.network.analysis import mean_profile, ring_average, ring_edges, strain_summary
 from dvcpipe.network.lattice import (
     cubic_lattice_3d,
     dilute,
@@ -207,3 +207,23 @@ def test_rigid_rotation_is_recovered_and_removed():
     np.testing.assert_allclose(v, -0.02 * d, atol=1e-15)
     with pytest.raises(InputError, match="annulus"):
         rigid_rotation(net.nodes, u, centre=centre, r_min=100, r_max=200)
+
+
+def test_mean_profile_is_geometric_mean_of_power_laws():
+    # Log-log interpolation is exact for power laws, so seeds u_i = A_i r^-n on their own
+    # radii average to (prod A_i)^(1/k) r^-n on the first seed's radii.
+    r0 = np.linspace(2.0, 8.0, 13)
+    amplitudes = [0.5, 1.0, 2.0]  # geometric mean 1
+    curves = [(r0 * s, a * (r0 * s) ** -0.7) for a, s in zip(amplitudes, (1.0, 0.9, 0.8),
+                                                             strict=True)]
+    r, u = mean_profile(curves)
+    inside = r <= 8.0 * 0.8  # np.interp does not extrapolate past the shortest curve
+    np.testing.assert_array_equal(r, r0)
+    np.testing.assert_allclose(u[inside], 1.0 * r0[inside] ** -0.7, rtol=1e-12)
+    # Points without a positive value are left out of a curve, not averaged as log 0.
+    holed = curves[1][1].copy()
+    holed[4] = 0.0
+    _, u2 = mean_profile([curves[0], (curves[1][0], holed), curves[2]])
+    assert np.all(np.isfinite(u2))
+    with pytest.raises(ValueError, match="at least one"):
+        mean_profile([])

@@ -35,11 +35,10 @@ u_ref(X) = u_mid(X + u_ref/2), to first order in the displacement gradient.
 
 from __future__ import annotations
 
-import contextlib
 import sys
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -47,6 +46,7 @@ import numba
 import numpy as np
 from tqdm.auto import tqdm
 
+from dvcpipe.batch import thread_limit
 from dvcpipe.dvc import fft as _fft
 from dvcpipe.dvc import outliers as _outliers
 from dvcpipe.dvc import refine as _refine
@@ -209,21 +209,6 @@ def _warm_up() -> float:
     _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
     _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
     return time.perf_counter() - t0
-
-
-@contextlib.contextmanager
-def _threads(workers: int | None) -> Iterator[int]:
-    """numba's thread count inside the block (None: as it is); yields it for scipy.fft."""
-    if workers is None:
-        yield numba.get_num_threads()
-        return
-    before = numba.get_num_threads()
-    n = max(1, min(int(workers), numba.config.NUMBA_NUM_THREADS))
-    numba.set_num_threads(n)
-    try:
-        yield n
-    finally:
-        numba.set_num_threads(before)
 
 
 # ------------------------------------------------------------------- one iteration's steps
@@ -493,7 +478,8 @@ def correlate(
     if initial is not None and not isinstance(initial, DisplacementField):
         raise InputError("initial must be a DisplacementField or None")
 
-    with _threads(workers) as n_threads:
+    with thread_limit(workers):
+        n_threads = numba.get_num_threads()
         compile_s = _warm_up()
         t0 = time.perf_counter()
         if any(requested.presmooth):

@@ -16,14 +16,21 @@ Network, square_lattice_2d, cubic_lattice_3d, jitter, dilute, select_nodes, remo
 square_lattice_moduli
     Lattices (C = 8 in 2D, 14 in 3D), node jitter, dilution to a connectivity C with weak
     elements, sub-networks, Cauchy–Born moduli (`dvcpipe.network.lattice`).
-ring_average, ring_edges, RingProfile, strain_summary
-    Ring-averaged displacement and element-strain summaries (`dvcpipe.network.analysis`).
+ring_average, ring_edges, RingProfile, mean_profile, strain_summary
+    Ring-averaged displacement, the geometric mean of several profiles, element-strain
+    summaries (`dvcpipe.network.analysis`).
 SCENES, get_scene, Scene, SceneResult
     Boundary-value scenes (``"circle"``, ...), the protocol a scene module follows and what
     a run returns (`dvcpipe.network.scenes`; stored by `dvcpipe.io.scenes`).
 """
 
-from dvcpipe.network.analysis import RingProfile, ring_average, ring_edges, strain_summary
+from dvcpipe.network.analysis import (
+    RingProfile,
+    mean_profile,
+    ring_average,
+    ring_edges,
+    strain_summary,
+)
 from dvcpipe.network.lattice import (
     Network,
     cubic_lattice_3d,
@@ -49,6 +56,7 @@ __all__ = [
     "dilute",
     "get_scene",
     "jitter",
+    "mean_profile",
     "remove_elements",
     "ring_average",
     "ring_edges",

@@ -10,6 +10,8 @@ ring_edges(r_min, r_max, width)
     Bin edges of equal width covering [r_min, r_max] (the last partial ring dropped).
 strain_summary(strain, *, strong=None)
     Fractions, means and quantiles of tensile and compressive element strains → dict.
+mean_profile(curves)
+    Geometric mean of several u(r) curves (e.g. the seeds of one model) on the first's radii.
 rigid_rotation(positions, u, *, centre, r_min, r_max)
     Least-squares rigid rotation angle (2D) of the nodes in an annulus.
 rotate_frame(positions, u, angle, *, centre)
@@ -21,14 +23,15 @@ in the same length unit.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["RingProfile", "rigid_rotation", "ring_average", "ring_edges", "rotate_frame",
-           "strain_summary"]
+__all__ = ["RingProfile", "mean_profile", "rigid_rotation", "ring_average", "ring_edges",
+           "rotate_frame", "strain_summary"]
 
 
 @dataclass(frozen=True)
@@ -198,3 +201,32 @@ def rotate_frame(positions: np.ndarray, u: np.ndarray, angle: float, *,
     """
     d = np.asarray(positions, dtype=np.float64) - np.asarray(centre, dtype=np.float64)
     return np.asarray(u, dtype=np.float64) - angle * np.stack([-d[:, 1], d[:, 0]], axis=1)
+
+
+def mean_profile(
+    curves: Sequence[tuple[np.ndarray, np.ndarray]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Geometric mean of several profiles u(r) on the first profile's radii.
+
+    Each curve is interpolated linearly in log u against log r; its points with u <= 0 or
+    non-finite u (no displacement to average in log space) are left out.
+
+    Parameters
+    ----------
+    curves : sequence of (r, u) pairs of 1D arrays
+        Radii (increasing) and displacement magnitudes, one pair per curve, any length unit.
+
+    Returns
+    -------
+    r, u : ndarray, float64, shape (k,)
+        The first curve's radii and the geometric mean of the curves there.
+    """
+    if not curves:
+        raise ValueError("mean_profile needs at least one curve")
+    r0 = np.asarray(curves[0][0], dtype=np.float64)
+    logs = []
+    for r, u in curves:
+        r, u = np.asarray(r, dtype=np.float64), np.asarray(u, dtype=np.float64)
+        good = np.isfinite(u) & (u > 0)
+        logs.append(np.interp(np.log(r0), np.log(r[good]), np.log(u[good])))
+    return r0, np.exp(np.mean(logs, axis=0))

@@ -16,6 +16,8 @@ from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
 
+from dvcpipe.network.analysis import mean_profile
+
 __all__ = ["plot_sweep", "plot_strain_map"]
 
 # Axis and legend names of the usual swept parameters (with units where they have one).
@@ -92,9 +94,10 @@ def plot_sweep(table, profiles: dict[str, tuple[np.ndarray, np.ndarray]], *,
         r_max = 2.5  # at least a short guide when every profile ends near 2a
         for i, xv in enumerate(xs):
             keys = sel.loc[sel[x] == xv, "key"]
-            curve = _mean_profile([profiles[k] for k in keys if k in profiles])
-            if curve is None:
+            curves = [profiles[k] for k in keys if k in profiles]
+            if not curves:
                 continue
+            curve = mean_profile(curves)
             r_max = max(r_max, float(np.max(curve[0])))
             ax_r.loglog(*curve, color=cmap(shade[i]), lw=1.0, label=_name_value(x, xv))
         _guides(ax_r, rho, r_max)
@@ -145,19 +148,6 @@ def _name_value(name: str, value) -> str:
     """``ρ = 0.1``: a parameter's symbol and its value to the digits it was given with."""
     text = f"{value:g}" if isinstance(value, float) else str(value)
     return f"{_NAMES.get(name, name)} = {text}"
-
-
-def _mean_profile(curves: list[tuple[np.ndarray, np.ndarray]]):
-    """Seed average on the first curve's radii (log–log interpolation)."""
-    if not curves:
-        return None
-    r0 = np.asarray(curves[0][0])
-    logs = []
-    for r, u in curves:
-        good = np.asarray(u) > 0
-        logs.append(np.interp(np.log(r0), np.log(np.asarray(r)[good]),
-                              np.log(np.asarray(u)[good])))
-    return r0, np.exp(np.mean(logs, axis=0))
 
 
 def _guides(ax, rho, r_max: float) -> None:
