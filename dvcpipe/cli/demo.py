@@ -11,6 +11,7 @@ HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → de
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``demo`` subcommand to `sub` and return its parser."""
     p = sub.add_parser(
         "demo", help=HELP,
         description="Write a synthetic confocal time series (4 stacks, 48x128x128 voxels of "
@@ -29,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe demo`` with parsed `args`; return the exit status."""
     import time
 
     import pandas as pd

@@ -12,6 +12,7 @@ HELP = "run a pipeline file (kind = decay, experiment, simulate, ...)"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``run`` subcommand to `sub` and return its parser."""
     p = sub.add_parser(
         "run", help=HELP, description="Run a TOML pipeline file. Its top-level 'kind' picks "
         "the pipeline; relative paths in it are relative to the file. The resolved "
@@ -30,6 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe run`` with parsed `args`; return the exit status."""
     from dvcpipe.io.atomic import json_safe
     from dvcpipe.pipelines import run_pipeline
 

@@ -1,6 +1,8 @@
-"""``dvcpipe simulate FILE.toml --out DIR``: run a network-model sweep (pipeline kind
-``simulate``), locally or on a dask.distributed scheduler; finished runs are kept and a rerun
-resumes."""
+"""``dvcpipe simulate FILE.toml --out DIR``: run a network-model sweep.
+
+The sweep is a pipeline of kind ``simulate``, run locally or on a dask.distributed
+scheduler; finished runs are kept and a rerun resumes.
+"""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ __all__ = ["add_parser", "run"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add the ``simulate`` subcommand to `subparsers` and return its parser."""
     p = subparsers.add_parser(
         "simulate",
         help="run a fibre-network model sweep (e.g. pipelines/fig3_circle.toml)",
@@ -31,6 +34,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe simulate`` with parsed `args`; return the exit status."""
     from dvcpipe.batch import BatchError
     from dvcpipe.errors import InputError
     from dvcpipe.pipelines import load_pipeline, run_pipeline

@@ -9,6 +9,7 @@ HELP = "show a correlate store (.zarr or .npz) in napari: reference volume, vect
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``view`` subcommand to `sub` and return its parser."""
     p = sub.add_parser(
         "view", help=HELP, description=HELP[0].upper() + HELP[1:] + ". Needs the napari "
         'extra: pip install "dvcpipe[napari]".',
@@ -23,6 +24,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe view`` with parsed `args`; return the exit status."""
     from dvcpipe.viewer import show_store
 
     show_store(args.store, vector_scale=args.vector_scale)

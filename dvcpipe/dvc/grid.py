@@ -27,14 +27,17 @@ class Grid:
 
     @property
     def centres(self) -> tuple[np.ndarray, ...]:
+        """Subset centres per axis (z, y, x), voxels."""
         # The geometric centre of an even window lies between two voxels.
         return tuple(s + (w - 1) / 2.0 for s, w in zip(self.starts, self.window, strict=True))
 
     @property
     def shape(self) -> tuple[int, int, int]:
+        """Grid shape (nz, ny, nx)."""
         return tuple(len(s) for s in self.starts)
 
     def all_starts(self) -> np.ndarray:
+        """Start corner of every subset, shape (nz * ny * nx, 3), int64, C order."""
         z, y, x = np.meshgrid(*self.starts, indexing="ij")
         return np.stack([z.ravel(), y.ravel(), x.ravel()], axis=1).astype(np.int64)
 

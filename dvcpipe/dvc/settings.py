@@ -474,7 +474,6 @@ def predicted_error(volume: np.ndarray, noise_sd: float, window: Sequence[int],
     n_subsets : int
         Subsets used.
     """
-
     v = np.asarray(volume)
     starts = make_grid(v.shape, window, spacing).all_starts()
     if len(starts) > max_subsets:

@@ -145,8 +145,10 @@ def fit_decay(
     model_valid: np.ndarray | None = None,
     u_err: np.ndarray | None = None,
 ) -> CellDecay:
-    """Fit one decay curve u(r): free power law, reference power, finite-domain form, the
-    bootstrap interval of n, and the verdict.
+    """Fit one decay curve u(r).
+
+    The free power law, the reference power, the finite-domain form, the bootstrap
+    interval of n, and the verdict.
 
     Parameters
     ----------
@@ -366,7 +368,7 @@ def _check_samples(samples: pd.DataFrame, labels: list) -> pd.DataFrame:
 
 def _unit_matrix(samples: pd.DataFrame, cell: Any, r: np.ndarray, u: np.ndarray,
                  o: FitOptions) -> np.ndarray:
-    """u of each unit at the cell's fitted r, shape (units, k), NaN where a unit has none."""
+    """U of each unit at the cell's fitted r, shape (units, k), NaN where a unit has none."""
     own = samples[samples["cell"].astype(str) == str(cell)]
     sr = own["r_um"].to_numpy(float)
     inside = np.ones(sr.size, dtype=bool)

@@ -51,8 +51,10 @@ _HELD_GUARD = threading.Lock()
 
 
 def lock_path(target: str | os.PathLike) -> Path:
-    """The lock file of `target`: ``<target>.lock`` beside it (outside a zarr directory,
-    so replacing the directory keeps the lock)."""
+    """The lock file of `target`: ``<target>.lock`` beside it.
+
+    It lies outside a zarr directory, so replacing the directory keeps the lock.
+    """
     target = Path(target)
     return target.with_name(target.name + ".lock")
 
@@ -125,6 +127,7 @@ class StoreLock:
 
     @property
     def held(self) -> bool:
+        """Whether this object holds the lock now."""
         return self._finalizer is not None and self._finalizer.alive
 
     def acquire(self) -> StoreLock:

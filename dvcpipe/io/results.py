@@ -204,6 +204,7 @@ class DisplacementStore:
         return len(self.done) == self.n_times
 
     def is_done(self, k: int) -> bool:
+        """Whether time point `k` is stored."""
         return k in self.done
 
     def read(self, k: int) -> DisplacementField:

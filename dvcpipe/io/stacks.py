@@ -98,6 +98,7 @@ class StackData:
 
     @property
     def ndim(self) -> int:
+        """Always 4: (time, z, y, x)."""
         return 4
 
     def __len__(self) -> int:

@@ -86,8 +86,7 @@ def write_vtk(directory: str | os.PathLike, fields: Sequence[DisplacementField],
 
 def vtk_outputs(directory: str | os.PathLike, n_fields: int,
                 name: str = "displacement") -> list[Path]:
-    """The files `write_vtk` writes for `n_fields` fields: the ``.vti`` files, then the
-    ``.pvd``."""
+    """The files `write_vtk` writes for `n_fields` fields: the ``.vti`` files, then ``.pvd``."""
     directory = Path(directory)
     return [directory / f"{name}_{k:04d}.vti" for k in range(n_fields)] + [
         directory / f"{name}.pvd"]

@@ -96,14 +96,17 @@ class Network:
 
     @property
     def n_nodes(self) -> int:
+        """Number of nodes N."""
         return int(self.nodes.shape[0])
 
     @property
     def n_elements(self) -> int:
+        """Number of elements M."""
         return int(self.elements.shape[0])
 
     @property
     def dim(self) -> int:
+        """Spatial dimension d (2 or 3)."""
         return int(self.nodes.shape[1])
 
     @property

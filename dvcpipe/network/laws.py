@@ -38,9 +38,11 @@ class Law(Protocol):
     the law's domain returns ``inf`` or ``nan``; the solver then shortens its step.
     """
 
-    def stress(self, eps: ArrayLike) -> NDArray[np.float64]: ...
+    def stress(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Normalised stress σ̂(ε) of log strains `eps` (elementwise, float64)."""
 
-    def tangent(self, eps: ArrayLike) -> NDArray[np.float64]: ...
+    def tangent(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Tangent dσ̂/dε at log strains `eps` (elementwise, float64)."""
 
 
 def _check_rho(rho: float) -> float:
@@ -83,10 +85,12 @@ class Bilinear:
         object.__setattr__(self, "rho", _check_rho(self.rho))
 
     def stress(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Normalised stress σ̂(ε) of log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
         return np.where(e >= 0.0, e, self.rho * e)
 
     def tangent(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Tangent dσ̂/dε at log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
         return np.where(e >= 0.0, 1.0, self.rho)
 
@@ -138,6 +142,7 @@ class WormLikeChain:
         object.__setattr__(self, "eps_c", eps_c)
 
     def stress(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Normalised stress σ̂(ε) of log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
         x = np.clip(e / self.eps_c, 0.0, None)
         inside = x < 1.0
@@ -147,6 +152,7 @@ class WormLikeChain:
         return np.where(e >= 0.0, tension, self.rho * e)
 
     def tangent(self, eps: ArrayLike) -> NDArray[np.float64]:
+        """Tangent dσ̂/dε at log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
         x = np.clip(e / self.eps_c, 0.0, None)
         inside = x < 1.0

@@ -90,7 +90,8 @@ class SparseSolver(Protocol):
     name: str
     requires_spd: bool
 
-    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]: ...
+    def solve(self, K: sp.csr_matrix, b: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Solve ``K x = b`` for x, shape (n,)."""
 
 
 def _installed(name: str) -> bool:

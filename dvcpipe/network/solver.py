@@ -642,7 +642,7 @@ class _Newton:
     def _admissible(
         self, base: NDArray[np.float64], du_full: NDArray[np.float64]
     ) -> tuple[NDArray[np.float64], dict, NDArray[np.float64]] | None:
-        """base + α du_full with the largest α = 2^-k (k <= 10) inside the law's domain."""
+        """Base + α du_full with the largest α = 2^-k (k <= 10) inside the law's domain."""
         t = self.truss
         alpha = 1.0
         for _ in range(11):

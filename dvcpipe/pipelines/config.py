@@ -180,11 +180,10 @@ def _toml_value(v: Any) -> str:
 
 
 def to_toml(sections: dict[str, Any], comment: str = "") -> str:
-    """TOML text of a pipeline file from ``{section: {key: value}}`` (a list: an array of
-    tables, e.g. ``cells``).
+    """TOML text of a pipeline file from ``{section: {key: value}}``.
 
-    Top-level scalars (e.g. ``kind``) come first; values are plain numbers, strings, bools
-    and lists of them.
+    A list of tables becomes an array of tables (e.g. ``cells``). Top-level scalars (e.g.
+    ``kind``) come first; values are plain numbers, strings, bools and lists of them.
     """
     lines = [f"# {line}" if line else "#" for line in comment.splitlines()]
     tables = {k: v for k, v in sections.items() if isinstance(v, dict | list)}

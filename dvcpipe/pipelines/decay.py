@@ -23,8 +23,10 @@ OUTPUTS = ("fits.csv", "summary.json", "decay.png", "config.resolved.json")
 
 @dataclass(frozen=True)
 class Config:
-    """A decay pipeline file: ``kind = "decay"``, ``input`` (CSV) and a ``[fit]`` table
-    (`dvcpipe.fit.FitOptions`)."""
+    """A decay pipeline file.
+
+    ``kind = "decay"``, ``input`` (CSV) and a ``[fit]`` table (`dvcpipe.fit.FitOptions`).
+    """
 
     input: Path
     kind: Literal["decay"] = "decay"

@@ -214,8 +214,10 @@ def _mean_sd(mean: float, sd: float) -> str:
 
 
 def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, Path]:
-    """Draw the sweep's decay-power figure (scenes with a u(r) profile) and the scene's own
-    figures (`dvcpipe.plots.scenes.scene_figures`); return their paths by name.
+    """Draw the sweep's figures and return their paths by name.
+
+    The decay-power figure (scenes with a u(r) profile) and the scene's own figures
+    (`dvcpipe.plots.scenes.scene_figures`).
     """
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.network import plot_sweep

@@ -1,5 +1,7 @@
-"""Decay figure: u(r) per cell on log–log axes with error bars, the fitted model, verdicts and
-continuum reference slopes."""
+"""Decay figure: u(r) per cell on log–log axes.
+
+Error bars, the fitted model, the verdicts and the continuum reference slopes.
+"""
 
 from __future__ import annotations
 

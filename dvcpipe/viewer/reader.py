@@ -90,7 +90,7 @@ def _reference_layer(store: Path, attrs: Mapping[str, Any]) -> tuple[LayerData |
 
 def store_layers(path: str | os.PathLike, *, vector_scale: float | None = None,
                  reference: bool = True) -> list[LayerData]:
-    """napari LayerData tuples for a correlate store.
+    """Napari LayerData tuples for a correlate store.
 
     Parameters
     ----------

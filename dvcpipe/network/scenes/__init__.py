@@ -67,11 +67,14 @@ class Scene(Protocol):
     NAME: str
     Params: type
 
-    def build(self, params: Any, /, *args: Any) -> Any: ...
+    def build(self, params: Any, /, *args: Any) -> Any:
+        """Build the scene's network and boundary conditions from its parameters."""
 
-    def simulate(self, params: Any, /) -> SceneResult: ...
+    def simulate(self, params: Any, /) -> SceneResult:
+        """Build and solve one run."""
 
-    def figures(self) -> dict[str, FigureSpec]: ...
+    def figures(self) -> dict[str, FigureSpec]:
+        """The scene's figures, by file stem."""
 
 
 def get_scene(name: str) -> Scene:

@@ -99,8 +99,10 @@ class Params(BaseParams):
 
 @dataclass(frozen=True)
 class ShearModel:
-    """The assembled strip: network, prescribed components (NaN = free), top and central
-    node masks."""
+    """The assembled strip.
+
+    The network, its prescribed components (NaN = free), and the top and central node masks.
+    """
 
     network: Network
     prescribed: np.ndarray
