@@ -167,7 +167,7 @@ def _initial_on(initial: DisplacementField, grid: Grid, voxel_size: np.ndarray) 
 # --------------------------------------------------------------------- the numba kernels
 
 _KERNEL_MODULES = (_warp, _fft, _refine, _outliers)
-# Measured compile time of every kernel on an empty cache (docs/dvc.md).
+# Compile time of every kernel on an empty cache, rounded up (docs/dvc.md, section "Speed").
 _COMPILE_ESTIMATE_S = 120
 _compile_notice_given = False
 

@@ -63,15 +63,15 @@ MIN_WINDOW = 4
 #: sides (the median test, the field's gradient in the midpoint mapping, sampling along
 #: paths). A volume that cannot hold that many is an error, never a coarser grid.
 MIN_GRID_POINTS = 3
-#: Smallest automatic subset edge along the coarsest voxel axis (voxels). Measured
-#: (docs/dvc.md): at 8 voxels at least 88 % of the grid points stay valid on fibre volumes
-#: of 0.6 and 1.5 voxels per PSF sd at 30 and 200 photons, at 6 voxels down to 78 %.
+#: Smallest automatic subset edge along the coarsest voxel axis (voxels): smaller windows
+#: lose many grid points to the validity tests on fibre volumes (docs/dvc.md, section
+#: "Settings, physical units and the automatic window").
 AUTO_MIN_EDGE = 8
 #: Random error of `correlate` (FFT increments, worst axis, RMS over grid points) over the
 #: Cramér–Rao bound as `predicted_error` computes it (global noise estimate, median over
-#: subsets): measured 0.7-1.47 over windows of 6-16 voxels on those volumes, up to 1.84 at
-#: 20 voxels on the most blurred, dimmest one (docs/dvc.md). The top of the common range
-#: makes the predicted error an upper estimate in all but that case.
+#: subsets). The value is the top of the range found on synthetic fibre volumes, so the
+#: predicted error is an upper estimate in all but the most blurred, dimmest case
+#: (the table is in docs/dvc.md, section "Settings, physical units and the automatic window").
 EFFICIENCY = 1.5
 # Subsets of the reference on which the error is predicted (spread evenly over the grid).
 _MAX_SUBSETS = 256
