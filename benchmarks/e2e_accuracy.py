@@ -84,8 +84,6 @@ def run_case(case: dict, settings: str) -> dict:
                "correlate_s": t1 - t0, "decay_s": t2 - t1}
         if status == 0:
             fit = pd.read_csv(work / "fits" / "fits.csv").iloc[0]
-            paths = json.loads((work / "fits" / "paths.json").read_text())
-            (cell,) = paths.values()
             row.update(n_fit=float(fit["n"]), ci_low=float(fit["n_ci_low"]),
                        ci_high=float(fit["n_ci_high"]), ok=bool(fit["ok"]),
                        reason="" if pd.isna(fit["reason"]) else str(fit["reason"]),

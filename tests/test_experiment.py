@@ -24,8 +24,7 @@ from dvcpipe.synthetic import write_series
 
 def test_end_to_end_recovers_decay_power(tmp_path):
     truth = write_series(tmp_path / "data", repeat=False, seed=1)
-    sections = demo_sections(truth)
-    sections["dvc"] = {"window": [6, 12, 12], "spacing": [2, 4, 4]}
+    sections = demo_sections(truth)   # the defaults: only the files and channels
     sections["fit"] = {"n_boot": 100}
     toml = tmp_path / "data" / "e2e.toml"
     toml.write_text(to_toml(sections))
@@ -50,16 +49,19 @@ def test_end_to_end_recovers_decay_power(tmp_path):
     paths = RadialPaths(centre_um=np.array(info["centre_um"]),
                         directions=np.array(info["directions_zyx"]),
                         r_um=table["r_um"].to_numpy(dtype=float),
-                        lengths_um=np.array(info["lengths_um"]))
+                        lengths_um=np.array(info["lengths_um"]),
+                        starts_um=np.array(info["start_um"]))
     a, n, u0 = truth["cell_radius_um"], truth["n"], np.array(truth["u0_um"])
     shape_r = (a / paths.r_um) ** n
     single = np.stack([sample_paths(f, paths) / (u * shape_r) - 1.0
                        for f, u in zip(fields, u0, strict=True)])
     averaged = table["u_um"].to_numpy() / (u0.mean() * shape_r) - 1.0
-    rms_single = np.sqrt(np.mean(single ** 2))
-    rms_avg = np.sqrt(np.mean(averaged ** 2))
-    # 6 paths x 3 time points: errors that differ between paths and time points average
-    # out, those shared (a common bias) do not, so demand a clear but modest gain.
+    # Errors that differ between paths and time points average out; the one they share
+    # (the ~3 % high far field of these undersampled images, docs/experiment.md) does not:
+    # compare the scatter about each one's own mean error. NaN: before a path's own start.
+    rms_single = np.sqrt(np.nanmean((single - np.nanmean(single)) ** 2))
+    rms_avg = np.sqrt(np.mean((averaged - averaged.mean()) ** 2))
+    # 8 paths x 3 time points: demand a clear but modest gain.
     assert rms_avg < 0.7 * rms_single, (rms_single, rms_avg)
     # And the averaged u(r) itself is within 5% of the truth at every sampled radius.
     assert np.all(np.abs(averaged) < 0.05), averaged

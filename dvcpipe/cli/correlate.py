@@ -17,13 +17,19 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from dvcpipe.cli._options import add_batch_options, channel, positive_float, triple
-from dvcpipe.errors import InputError
+from dvcpipe.cli._options import (
+    add_batch_options,
+    channel,
+    positive_float,
+    positive_int,
+    triple,
+)
 
 HELP = "3D displacement fields between a reference stack and each later stack (DVC)"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``correlate`` subcommand to `sub` and return its parser."""
     from dvcpipe.dvc import PRESETS, describe_presets
 
     p = sub.add_parser(
@@ -70,7 +76,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                       "on the stack's voxels, left out of every subset")
     p.add_argument("--vtk", type=Path, default=None, metavar="DIR",
                    help="also write one .vti per time point and a .pvd for ParaView")
-    p.add_argument("--threads", type=int, default=None, metavar="T",
+    p.add_argument("--threads", type=positive_int, default=None, metavar="T",
                    help="compute threads per worker (default: the CPUs shared out)")
     p.add_argument("--overwrite", action="store_true",
                    help="replace existing outputs (otherwise a finished or interrupted run "
@@ -80,6 +86,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe correlate`` with parsed `args`; return the exit status."""
     from dvcpipe.io import write_vtk
     from dvcpipe.io.atomic import check_outputs_free
     from dvcpipe.io.vtk import vtk_outputs
@@ -95,8 +102,6 @@ def run(args: argparse.Namespace) -> int:
     settings = {"preset": args.preset, "window": triple(args.window, "--window"),
                 "spacing": triple(args.spacing, "--spacing"),
                 "window_um": args.window_um, "spacing_um": args.spacing_um}
-    if args.threads is not None and args.threads < 1:
-        raise InputError(f"--threads must be >= 1, got {args.threads}")
     source = SeriesSource(tuple(str(p) for p in args.stacks), channel=args.channel,
                           voxel_size=tuple(args.voxel_size) if args.voxel_size else None,
                           axes=args.axes, scene=args.scene)
@@ -131,8 +136,11 @@ def run(args: argparse.Namespace) -> int:
 
 @contextlib.contextmanager
 def _terminate_as_interrupt() -> Iterator[None]:
-    """Turn SIGTERM (a plain ``kill``) into KeyboardInterrupt inside the block, so a killed
-    run stops like Ctrl-C: temporary files are removed and the finished time points kept."""
+    """Turn SIGTERM (a plain ``kill``) into KeyboardInterrupt inside the block.
+
+    A killed run then stops like Ctrl-C: temporary files are removed and the finished time
+    points kept.
+    """
     if threading.current_thread() is not threading.main_thread():
         yield
         return

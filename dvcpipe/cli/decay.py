@@ -18,6 +18,7 @@ HELP = "fit u = A r^-n, the reference power and A r^-n + B r^n to each cell's u(
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Add the ``decay`` subcommand to `sub` and return its parser."""
     p = sub.add_parser(
         "decay", help=HELP, description=HELP[0].upper() + HELP[1:] + ".",
     )
@@ -145,6 +146,7 @@ def _experiment(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    """Run ``dvcpipe decay`` with parsed `args`; return the exit status."""
     from dvcpipe.fit import FitOptions
     from dvcpipe.pipelines import run_pipeline
     from dvcpipe.pipelines.decay import Config

@@ -341,8 +341,11 @@ def run(
 
 
 def resolve(config: Config, summary: dict[str, Any]) -> Config:
-    """The configuration that reruns this analysis exactly: every cell's paths as placed,
-    the noise as measured; with ``input.stacks`` the rerun resumes the finished store."""
+    """The configuration that reruns this analysis exactly.
+
+    Every cell's paths as placed, the noise as measured; with ``input.stacks`` the rerun
+    resumes the finished store.
+    """
     placed = [CellPaths(label=label, paths=PathSpec(**spec))
               for label, spec in summary["placed"].items()]
     noise = NoiseConfig(method="given", point_sd_um=summary["noise"]["point_sd_um"],
