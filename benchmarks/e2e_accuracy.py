@@ -11,7 +11,8 @@ with nothing else given ("defaults"), or with the hand-tuned settings (``--setti
 windows of 8 µm on a 2 µm grid, paths from 2.5 cell radii). The commands run in-process
 (`dvcpipe.cli.main`), one case per worker process, one thread each.
 
-The grid: n in {0.3, 0.5, 1, 2}; isotropic 1 µm voxels and z 2.5x coarser; fibre images
+The grid: n in {0.3, 0.5, 1, 2}; isotropic 1 µm voxels and 1.0 x 0.4 x 0.4 µm (z 2.5x
+coarser, as on a 40x objective); fibre images
 sampled at 0.6 and 1.5 voxels per PSF SD; 200 and 50 photons; seeds 0, 1, 2. Per case the
 table gives the bias and SD of n over seeds, how often the 95 % interval covers the truth,
 how many fits were refused (ok = no) and the time.
@@ -45,7 +46,7 @@ EXTENT_UM = (40.0, 100.0, 100.0)
 CELL_RADIUS_UM = 6.0
 U0_UM = (0.5, 1.0, 1.5)
 POWERS = (0.3, 0.5, 1.0, 2.0)
-VOXELS = {"iso": (1.0, 1.0, 1.0), "aniso": (2.5, 1.0, 1.0)}
+VOXELS = {"iso": (1.0, 1.0, 1.0), "aniso": (1.0, 0.4, 0.4)}
 SAMPLING = (0.6, 1.5)           # voxels per PSF SD
 PHOTONS = (200.0, 50.0)
 TUNED_CORRELATE = ["--window-um", "8", "--spacing-um", "2"]

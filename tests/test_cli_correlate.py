@@ -329,11 +329,11 @@ def test_killed_process_resumes(tmp_path, monkeypatch, sig):
     finished = read_displacements(out, partial=True)
     assert len(finished) >= n_done
 
-    from dvcpipe.dvc import series as series_module
+    import dvcpipe.dvc
 
     calls = []
-    real_correlate = series_module.correlate
-    monkeypatch.setattr(series_module, "correlate",
+    real_correlate = dvcpipe.dvc.correlate
+    monkeypatch.setattr(dvcpipe.dvc, "correlate",
                         lambda *a, **kw: calls.append(1) or real_correlate(*a, **kw))
     assert run_cli(path, "--out", out, *SMALL) == 0
     assert len(calls) == len(shifts) - len(finished)
