@@ -133,21 +133,6 @@ def _midpoint_to_reference(u_mid: np.ndarray, grid: Grid) -> np.ndarray:
     return np.moveaxis(np.linalg.solve(lhs, rhs)[..., 0], -1, 0)
 
 
-def _warm_up() -> float:
-    """Load or compile every kernel on tiny inputs; returns the seconds it took."""
-    t0 = time.perf_counter()
-    z3 = np.zeros((2, 2, 2), dtype=np.float32)
-    f3 = np.zeros((3, 2, 2, 2), dtype=np.float32)
-    for name in _warp.INTERPOLATIONS:
-        _warp.warp(z3, f3, 0.5, interpolation=name)
-    _warp.grid_to_points(np.zeros((3, 1, 1, 1)), [0, 0, 0], [1, 1, 1],
-                         [np.zeros(2)] * 3)
-    _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
-    _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
-    _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
-    return time.perf_counter() - t0
-
-
 def _initial_on(initial: DisplacementField, grid: Grid, voxel_size: np.ndarray) -> np.ndarray:
     coords = [np.asarray(g, dtype=np.float64) / voxel_size[a]
               for a, g in enumerate(initial.grid)]

@@ -182,11 +182,7 @@ def fit_decay(
     """
     r = np.asarray(r, dtype=np.float64).ravel()
     u = np.asarray(u, dtype=np.float64).ravel()
-    keep = np.ones(r.size, dtype=bool)
-    if options.r_min is not None:
-        keep &= r >= options.r_min
-    if options.r_max is not None:
-        keep &= r <= options.r_max
+    keep = _in_range(r, options)
     r, u = r[keep], u[keep]
     if units is not None:
         units = np.asarray(units, dtype=np.float64)[:, keep]
@@ -371,11 +367,7 @@ def _unit_matrix(samples: pd.DataFrame, cell: Any, r: np.ndarray, u: np.ndarray,
     """U of each unit at the cell's fitted r, shape (units, k), NaN where a unit has none."""
     own = samples[samples["cell"].astype(str) == str(cell)]
     sr = own["r_um"].to_numpy(float)
-    inside = np.ones(sr.size, dtype=bool)
-    if o.r_min is not None:
-        inside &= sr >= o.r_min
-    if o.r_max is not None:
-        inside &= sr <= o.r_max
+    inside = _in_range(sr, o)
     own, sr = own[inside], sr[inside]
     # Each sample's column: the fitted radius it equals (to rounding).
     match = np.isclose(sr[:, None], r[None, :], rtol=1e-9, atol=0.0)
@@ -480,3 +472,13 @@ def _mean(values: pd.Series) -> float:
 
 def _sd(values: pd.Series) -> float:
     return float(values.std(ddof=1)) if len(values) > 1 else float("nan")
+
+
+def _in_range(r: np.ndarray, options: FitOptions) -> np.ndarray:
+    """Which radii lie in the options' fit range [r_min, r_max]."""
+    keep = np.ones(r.size, dtype=bool)
+    if options.r_min is not None:
+        keep &= r >= options.r_min
+    if options.r_max is not None:
+        keep &= r <= options.r_max
+    return keep
