@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from dvcpipe.cli._options import add_batch_options
+from dvcpipe.cli._options import HelpFormatter, add_batch_options
 
 HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → decay, truth vs fit"
 
@@ -20,7 +20,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "in a fibre network; plus a repeat scan of the reference) and the experiment.toml "
         "that analyses it, run that pipeline, and print the recovered decay power n next to "
         "the truth. Figures: results/field.png and results/decay/decay.png.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("--out", type=Path, default=Path("out/demo"), metavar="DIR",
                    help="where the stacks, experiment.toml and results/ go")

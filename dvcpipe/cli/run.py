@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from dvcpipe.cli._options import add_batch_options
+from dvcpipe.cli._options import HelpFormatter, add_batch_options
 
 HELP = "run a pipeline file (kind = decay, experiment, simulate, ...)"
 
@@ -19,7 +19,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "configuration is written beside the outputs as config.resolved.json. --workers N "
         "runs N tasks (model runs, cells, time points) at a time, each in its own worker "
         "process.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("pipeline", type=Path, metavar="FILE.toml", help="pipeline file")
     p.add_argument("--out", type=Path, default=None, metavar="DIR",

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dvcpipe.cli._options import HelpFormatter
+
 HELP = "show a correlate store (.zarr or .npz) in napari: reference volume, vectors, quality"
 
 
@@ -13,7 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "view", help=HELP, description=HELP[0].upper() + HELP[1:] + ". Needs the napari "
         'extra: pip install "dvcpipe[napari]".',
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=HelpFormatter,
     )
     p.add_argument("store", type=Path, metavar="STORE",
                    help="output of dvcpipe correlate (.zarr directory or .npz file)")
