@@ -34,7 +34,7 @@ def test_tutorial_runs_and_writes_what_it_promises(tmp_path, monkeypatch):
     promised = ["timelapse.ome.tif", "run.zarr", "run_api.zarr",
                 "fits/fits.csv", "fits/profiles.csv", "fits/decay.png", "fits/field.png",
                 "fits/config.resolved.json", "several/fits.csv", "several/decay.png",
-                *[f"several/cells/{c}/{f}" for c in ("cell", "gel_a", "gel_b")
+                *[f"several/cells/{c}/{f}" for c in ("c1", "gel_a", "gel_b")
                   for f in ("profiles.csv", "field.png")]]
     missing = [p for p in promised if not (tmp_path / p).exists()]
     assert not missing, missing
@@ -53,6 +53,12 @@ def test_tutorial_runs_and_writes_what_it_promises(tmp_path, monkeypatch):
     for a, b in zip(cli, api, strict=True):
         np.testing.assert_array_equal(a.valid, b.valid)
         np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-6)
+    # Several cells: the real one recovers n; the made-up points in the gel fit a flat
+    # u(r), n about 0.1, as the text warns.
+    several = namespace["several"].set_index("cell")
+    assert list(several.index) == ["c1", "gel_a", "gel_b"]
+    assert abs(float(several.loc["c1", "n"]) - 0.5) < 0.05
+    assert (several.loc[["gel_a", "gel_b"], "n"] < 0.25).all()
     # Bundled data: the published n = 0.52 (docs/decay.md).
     assert round(namespace["n_data"], 2) == 0.52
     # Microbuckling lowers the model's n, as the text says.
