@@ -142,7 +142,11 @@ def test_profile_recovers_analytic_field():
     f = contracting_field()
     prof = radial_profile(f, CENTRE, PathSpec(n_paths=3, length_um=70.0))
     t = prof.table
-    assert list(t.columns) == ["cell", "r_um", "u_um", "u_sd", "n_samples"]
+    assert list(t.columns) == ["cell", "r_um", "u_um", "u_sd", "n_samples",
+                               "radial_fraction", "model_valid"]
+    # A radial field points at the centre along every path (to interpolation error).
+    np.testing.assert_allclose(t.radial_fraction[t.r_um >= 20], 1.0, atol=1e-3)
+    assert t.model_valid.all()
     assert len(prof.paths.directions) == 3
     np.testing.assert_allclose(np.linalg.norm(prof.paths.directions, axis=1), 1.0)
     far = t[t.r_um >= 20.0]
@@ -384,3 +388,17 @@ def test_signal_reach():
     t = pd.DataFrame({"r_um": [10.0, 20.0, 30.0, 40.0], "u_um": [1.0, 0.5, 0.09, 0.2]})
     assert signal_reach(t, 0.02, snr=5.0) == 20.0      # 0.09 < 0.1 ends the profile
     assert signal_reach(t, 0.001) == float("inf")
+
+
+def test_a_field_that_does_not_point_at_the_centre_is_not_valid():
+    # A uniform translation along x, sampled along y and z: no radial component at all.
+    g = _grid()
+    shape = tuple(len(a) for a in g)
+    u = np.zeros((3, *shape))
+    u[2] = 0.3
+    f = DisplacementField(grid=g, u=u, quality=np.full(shape, 0.9), valid=np.ones(shape, bool))
+    prof = radial_profile(f, CENTRE, PathSpec(directions=[[0, 1, 0], [1, 0, 0]],
+                                              length_um=40, start_um=8))
+    np.testing.assert_allclose(prof.table.u_um, 0.3)
+    np.testing.assert_allclose(prof.table.radial_fraction, 0.0, atol=1e-12)
+    assert not prof.table.model_valid.any()

@@ -554,28 +554,45 @@ def make_paths(
                        starts_um=starts if auto else None)
 
 
-def sample_paths(field: DisplacementField, paths: RadialPaths) -> np.ndarray:
+def sample_paths(field: DisplacementField, paths: RadialPaths, *,
+                 radial: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """|u| along each path by trilinear interpolation over valid grid points only.
 
     Parameters
     ----------
     field : DisplacementField
     paths : RadialPaths
+    radial : bool
+        Also return the radial fraction |u · d| / |u| of each sample (d the path's
+        direction): 1 for a field pointing at the centre, 0.5 on average for a random one.
 
     Returns
     -------
     ndarray, float64, shape (n_paths, n_r)
         |u| in µm; NaN beyond a truncated path's end or where no valid grid point is near.
+        With `radial`, a pair (|u|, radial fraction) of that shape.
     """
     origin, spacing, _ = _grid_geometry(field)
     pts = paths.points()
-    vec = interpolate_field(field.u, field.valid, origin, spacing, pts.reshape(-1, 3))
-    mag = np.sqrt(np.sum(vec * vec, axis=1)).reshape(pts.shape[:2])
+    vec = interpolate_field(field.u, field.valid, origin, spacing,
+                            pts.reshape(-1, 3)).reshape(*pts.shape[:2], 3)
+    mag = np.sqrt(np.sum(vec * vec, axis=-1))
     mag[~paths.active()] = np.nan
-    return mag
+    if not radial:
+        return mag
+    along = np.abs(np.sum(vec * paths.directions[:, None, :], axis=-1))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(mag > 0, along / mag, np.nan)
+    return mag, frac
 
 
-def _table(samples: np.ndarray, paths: RadialPaths, cell) -> pd.DataFrame:
+#: Below this mean radial fraction at a radius the field there does not point at the centre
+#: (a random field gives 0.5): not the decay of this cell's displacements.
+MIN_RADIAL_FRACTION = 0.7
+
+
+def _table(samples: np.ndarray, paths: RadialPaths, cell,
+           radial: np.ndarray | None = None) -> pd.DataFrame:
     r = paths.r_um
     flat = samples.reshape(-1, samples.shape[-1])
     ok = np.isfinite(flat)
@@ -595,10 +612,21 @@ def _table(samples: np.ndarray, paths: RadialPaths, cell) -> pd.DataFrame:
         "u_sd": sd[keep],
         "n_samples": n[keep].astype(np.int64),
     })
+    valid = np.ones(len(r), dtype=bool)
     if paths.clear is not None:
-        # Valid where every path that has a sample there is clear of the cell.
+        # Valid where every path that has a sample there is clear of the cell ...
         sampled = np.isfinite(samples).any(axis=0)
-        table["model_valid"] = np.all(paths.clear | ~sampled, axis=0)[keep]
+        valid &= np.all(paths.clear | ~sampled, axis=0)
+    if radial is not None:
+        # ... and the field points at the centre.
+        ok_r = np.isfinite(radial) & np.isfinite(samples)
+        count = ok_r.reshape(-1, len(r)).sum(axis=0)
+        total = np.where(ok_r, radial, 0.0).reshape(-1, len(r)).sum(axis=0)
+        frac = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+        table["radial_fraction"] = frac[keep]
+        valid &= ~(frac < MIN_RADIAL_FRACTION)
+    if paths.clear is not None or radial is not None:
+        table["model_valid"] = valid[keep]
     return table
 
 
@@ -651,6 +679,8 @@ def radial_profile(
                              f"grid from the first")
     if paths is None:
         paths = make_paths(sel, centre, spec, voxel_size=voxel_size)
-    samples = np.stack([sample_paths(f, paths) for f in sel])
-    return RadialProfile(table=_table(samples, paths, cell), paths=paths,
+    pairs = [sample_paths(f, paths, radial=True) for f in sel]
+    samples = np.stack([m for m, _ in pairs])
+    radial = np.stack([f for _, f in pairs])
+    return RadialProfile(table=_table(samples, paths, cell, radial), paths=paths,
                          samples=samples, times=tuple(t + 1 for t in chosen))
