@@ -13,7 +13,6 @@ from dvcpipe.cli.demo import demo_sections
 from dvcpipe.dvc import DisplacementField
 from dvcpipe.errors import InputError
 from dvcpipe.io.results import read_displacements
-from dvcpipe.paths import RadialPaths, sample_paths
 from dvcpipe.pipelines import run_pipeline
 from dvcpipe.pipelines.config import to_toml
 from dvcpipe.pipelines.experiment import STORE
@@ -42,29 +41,22 @@ def test_end_to_end_recovers_decay_power(tmp_path):
     assert np.allclose(info["centre_um"], truth["centre_um"], atol=1.0)
     assert info["centre_method"] == "channel"
 
-    # Averaging over paths and time points lowers the scatter of u(r) about the truth.
-    fields = read_displacements(out / STORE)
+    # Averaging over paths lowers the scatter of u(r) about the truth: each path's
+    # time-averaged row of profiles.csv against the averaged row, both corrected for the
+    # correlation's transfer (summary["transfer"]).
+    assert summary["transfer"]["method"] == "calibrate" and summary["transfer"]["converged"]
     table = pd.read_csv(out / "profiles.csv")
-    table = table[table.path == "mean"]
-    paths = RadialPaths(centre_um=np.array(info["centre_um"]),
-                        directions=np.array(info["directions_zyx"]),
-                        r_um=table["r_um"].to_numpy(dtype=float),
-                        lengths_um=np.array(info["lengths_um"]),
-                        starts_um=np.array(info["start_um"]))
-    a, n, u0 = truth["cell_radius_um"], truth["n"], np.array(truth["u0_um"])
-    shape_r = (a / paths.r_um) ** n
-    single = np.stack([sample_paths(f, paths) / (u * shape_r) - 1.0
-                       for f, u in zip(fields, u0, strict=True)])
-    averaged = table["u_um"].to_numpy() / (u0.mean() * shape_r) - 1.0
-    # Errors that differ between paths and time points average out; the one they share
-    # (the ~3 % high far field of these undersampled images, docs/experiment.md) does not:
-    # compare the scatter about each one's own mean error. NaN: before a path's own start.
-    rms_single = np.sqrt(np.nanmean((single - np.nanmean(single)) ** 2))
-    rms_avg = np.sqrt(np.mean((averaged - averaged.mean()) ** 2))
-    # 8 paths x 3 time points: demand a clear but modest gain.
+    a, n, u0 = truth["cell_radius_um"], truth["n"], np.mean(truth["u0_um"])
+    table["err"] = table["u_um"] / (u0 * (a / table["r_um"]) ** n) - 1.0
+    mean = table[table.path == "mean"].set_index("r_um")["err"]
+    single = table[table.path != "mean"]
+    single = single[single["r_um"].isin(mean.index)]
+    rms_single = np.sqrt(np.mean((single["err"] - single["err"].mean()) ** 2))
+    rms_avg = np.sqrt(np.mean((mean - mean.mean()) ** 2))
+    # 8 paths: demand a clear but modest gain.
     assert rms_avg < 0.7 * rms_single, (rms_single, rms_avg)
     # And the averaged u(r) itself is within 5% of the truth at every sampled radius.
-    assert np.all(np.abs(averaged) < 0.05), averaged
+    assert np.all(np.abs(mean) < 0.05), mean
 
     assert summary["noise"]["sd_um"] > 0
     for name in ("profiles.csv", "paths.json", "field.png", "summary.json",

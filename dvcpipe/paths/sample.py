@@ -34,7 +34,7 @@ returns the local displacement (docs/experiment.md gives the measurement).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -121,12 +121,26 @@ class RadialProfile:
         The individual |u| samples, µm (NaN where none).
     times : tuple of int
         The time points averaged (stack numbering, 1 = first after the reference).
+    radial : ndarray, shape (n_times, n_paths, n_r), optional
+        The radial fraction of each sample (`sample_paths`).
     """
 
     table: pd.DataFrame
     paths: RadialPaths
     samples: np.ndarray
     times: tuple[int, ...]
+    radial: np.ndarray | None = None
+
+    def scaled(self, gain: np.ndarray) -> RadialProfile:
+        """The profile with each path's samples times `gain`, shape (n_paths, n_r)."""
+        gain = np.asarray(gain, dtype=np.float64)
+        if gain.shape != self.samples.shape[1:]:
+            raise ValueError(f"gain has shape {gain.shape}, the paths "
+                             f"{self.samples.shape[1:]}")
+        samples = self.samples * gain[None]
+        cell = self.table["cell"].iloc[0] if len(self.table) else None
+        return replace(self, samples=samples,
+                       table=_table(samples, self.paths, cell, self.radial))
 
     def units(self) -> pd.DataFrame:
         """u(r) of each path, averaged over the time points: the resampling units.
@@ -683,4 +697,4 @@ def radial_profile(
     samples = np.stack([m for m, _ in pairs])
     radial = np.stack([f for _, f in pairs])
     return RadialProfile(table=_table(samples, paths, cell, radial), paths=paths,
-                         samples=samples, times=tuple(t + 1 for t in chosen))
+                         samples=samples, times=tuple(t + 1 for t in chosen), radial=radial)

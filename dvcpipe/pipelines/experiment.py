@@ -14,8 +14,8 @@ configuration that reruns the analysis exactly (written as ``config.resolved.jso
 Public surface
 --------------
 Config (InputConfig, DVCConfig, cells: `dvcpipe.workflow.CellSpec`, paths:
-`dvcpipe.paths.PathSpec`, NoiseConfig, fit: `dvcpipe.fit.FitOptions`), run(config, out_dir,
-...) -> dict, resolve(config, summary) -> Config, OUTPUTS
+`dvcpipe.paths.PathSpec`, NoiseConfig, TransferConfig, fit: `dvcpipe.fit.FitOptions`),
+run(config, out_dir, ...) -> dict, resolve(config, summary) -> Config, OUTPUTS
 """
 
 from __future__ import annotations
@@ -35,7 +35,8 @@ from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 from dvcpipe.paths import PathSpec
 from dvcpipe.workflow import CellSpec
 
-__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig", "resolve", "run"]
+__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig", "TransferConfig",
+           "resolve", "run"]
 
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay")
 STORE, REPEAT = "displacements.zarr", "repeat.zarr"
@@ -118,6 +119,29 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
+class TransferConfig:
+    """The [transfer] section: correct the fields for what the correlation does to u(r).
+
+    ``"calibrate"``: the reference is moved by the fitted cell fields, correlated with the
+    run's settings, and the fields are scaled by the ratio of the model to what came back
+    (`dvcpipe.workflow.transfer`), until no cell's n changes by more than ``tolerance``,
+    at most ``max_rounds`` correlations. ``"none"``: the fields as measured; u(r) then
+    reads low next to the cells.
+    """
+
+    method: Literal["calibrate", "none"] = "calibrate"
+    tolerance: float = 0.01
+    max_rounds: int = 3
+
+    def __post_init__(self) -> None:
+        if not self.tolerance > 0:
+            raise InputError(f"'transfer.tolerance' must be > 0, got {self.tolerance}")
+        if not (isinstance(self.max_rounds, int) and self.max_rounds >= 1):
+            raise InputError(f"'transfer.max_rounds' must be an integer >= 1, got "
+                             f"{self.max_rounds}")
+
+
+@dataclass(frozen=True)
 class CellPaths:
     """Paths placed for one cell (what `resolve` records; overrides [paths] for it)."""
 
@@ -136,6 +160,7 @@ class Config:
     paths: PathSpec = field(default_factory=PathSpec)
     placed: list[CellPaths] = field(default_factory=list)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
     #: Where the fits go inside the output directory ("." for the directory itself).
     decay_dir: str = "decay"
@@ -295,6 +320,10 @@ def run(
     profiles = sample_cells(fields, plan.bodies, labels, [p.spec for p in first],
                             voxel_size=plan.voxel_size, point_sd=noise["point_sd_um"],
                             snr=config.noise.snr)
+    transfer = {"method": "none"}
+    if config.transfer.method == "calibrate":
+        profiles, transfer = _calibrate(config, plan, fields, profiles, noise["point_sd_um"],
+                                        workers=workers, echo=echo)
     table = pd.concat([p.table for p in profiles], ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
     units = pd.concat([p.units() for p in profiles], ignore_index=True)
@@ -330,6 +359,7 @@ def run(
         "noise": noise, "times": times, "cells": labels,
         "dvc_converged": converged, "dvc_all_converged": all(converged.values()),
         "valid_fraction": {t: float(fields[t - 1].valid.mean()) for t in times},
+        "transfer": transfer,
         "placed": {p.label: dataclasses.asdict(p.spec) for p in profiles},
     }
     write_json(out_dir / "summary.json", summary)
@@ -338,6 +368,93 @@ def run(
         print(f"WARNING: the correlation of time point(s) {bad} did not converge; "
               f"check them before using these fits")
     return summary
+
+
+def _run_settings(fld) -> Settings:
+    """The settings a stored field was correlated with, its window and spacing fixed."""
+    recorded = fld.info.get("settings") or {}
+    names = {f.name for f in dataclasses.fields(Settings)}
+    given = {k: tuple(v) if isinstance(v, list) else v for k, v in recorded.items()
+             if k in names and k not in ("window_um", "spacing_um") and v is not None}
+    return Settings(**given)
+
+
+def _reference(config: Config, plan: _Plan, fields) -> np.ndarray | None:
+    """The reference stack's matrix channel: the stacks', or the file a store records."""
+    from dvcpipe.workflow import SeriesSource
+
+    if plan.source is not None:
+        return np.asarray(plan.source.open().data[0])
+    attrs = fields[0].info.get("attrs", {})
+    files = attrs.get("files") or []
+    if not files or not Path(files[0]).exists():
+        return None
+    src = SeriesSource((files[0],), channel=config.input.channel or attrs.get("channel"),
+                       voxel_size=plan.voxel_size, axes=attrs.get("axes"),
+                       scene=attrs.get("scene"))
+    vol = np.asarray(src.open().data[0])
+    return vol if vol.shape == plan.shape else None
+
+
+def _calibrate(config: Config, plan: _Plan, fields, profiles, point_sd: float, *,
+               workers, echo: bool):
+    """The profiles corrected for the correlation's transfer, and its record."""
+    import pandas as pd
+
+    from dvcpipe.fit import fit_cells
+    from dvcpipe.paths import profile_noise
+    from dvcpipe.workflow import rescaled
+    from dvcpipe.workflow.transfer import CellModel, calibrate
+
+    reference = _reference(config, plan, fields)
+    if reference is None:
+        if echo:
+            print("WARNING: the reference stack is not readable, so u(r) is not corrected "
+                  "for the correlation's transfer and reads low next to the cells "
+                  "('transfer.method' = 'none' silences this)")
+        return profiles, {"method": "none", "reason": "reference stack not readable"}
+    signs = dict(zip([p.label for p in profiles], _field_signs(fields[-1], plan.bodies),
+                     strict=True))
+
+    def models_of(profs) -> dict:
+        table = pd.concat([p.table for p in profs], ignore_index=True)
+        opts = dataclasses.replace(config.fit, n_boot=10,
+                                   noise_sd=profile_noise(point_sd, table))
+        fits = fit_cells(table, opts).fits.set_index("cell")
+        out = {}
+        for p in profs:
+            A, n = float(fits.loc[p.label, "A"]), float(fits.loc[p.label, "n"])
+            radius = p.body.radius_um or 0.5 * float(p.profile.paths.r_um[0])
+            if np.isfinite(A) and np.isfinite(n) and A > 0:
+                out[p.label] = CellModel(tuple(map(float, p.body.centre_um)), radius, A, n,
+                                         signs[p.label])
+        return out
+
+    corrected, record = calibrate(
+        profiles, reference, models_of,
+        lambda cp, gain: rescaled(cp, gain, point_sd=point_sd, snr=config.noise.snr),
+        settings=_run_settings(fields[0]), mask=plan.mask, voxel_size=plan.voxel_size,
+        tolerance=config.transfer.tolerance, max_rounds=config.transfer.max_rounds,
+        workers=workers, log=print if echo else None)
+    if echo and not record.converged:
+        print(f"WARNING: the transfer calibration did not settle within "
+              f"{config.transfer.max_rounds} rounds (n by round: {record.powers})")
+    return corrected, record.record()
+
+
+def _field_signs(fld, bodies) -> list[float]:
+    """-1 where a cell's field points at it (contraction), +1 where it points away."""
+    grid = np.stack(np.meshgrid(*fld.grid, indexing="ij"))
+    u = np.asarray(fld.u, dtype=np.float64)
+    out = []
+    for body in bodies:
+        d = grid - np.asarray(body.centre_um, dtype=np.float64).reshape(3, 1, 1, 1)
+        r = np.sqrt(np.sum(d ** 2, axis=0))
+        radial = np.sum(u * d, axis=0) / np.maximum(r, 1e-9)
+        near = np.asarray(fld.valid, dtype=bool) & (r > 0)
+        out.append(-1.0 if float(np.sum(radial[near] / np.maximum(r[near], 1e-9))) < 0
+                   else 1.0)
+    return out
 
 
 def resolve(config: Config, summary: dict[str, Any]) -> Config:

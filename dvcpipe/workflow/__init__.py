@@ -8,7 +8,7 @@ SeriesSource, correlate_to_store, correlate_pair, file_id
 CellSpec, locate_cells, cells_mask, read_cells_table
     Where the cells are, from coordinates, mask files or the cell channel
     (`dvcpipe.workflow.cells`).
-CellProfile, sample_cells, point_noise, profiles_table, paths_record
+CellProfile, sample_cells, rescaled, point_noise, profiles_table, paths_record
     Every cell's u(r), the noise floor and the records written beside the fits
     (`dvcpipe.workflow.profiles`).
 
@@ -28,6 +28,7 @@ from dvcpipe.workflow.profiles import (
     paths_record,
     point_noise,
     profiles_table,
+    rescaled,
     sample_cells,
 )
 
@@ -43,6 +44,7 @@ __all__ = [
     "paths_record",
     "point_noise",
     "profiles_table",
+    "rescaled",
     "read_cells_table",
     "sample_cells",
 ]

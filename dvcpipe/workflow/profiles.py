@@ -9,6 +9,8 @@ sample_cells(fields, bodies, labels, spec, *, voxel_size, point_sd, snr) -> list
     |u| falls to `snr` noise SDs (`dvcpipe.paths.signal_reach`).
 point_noise(method, fields, bodies, *, repeat, given) -> dict
     The noise SD of one displacement component at one grid point, by the named method.
+rescaled(cell, gain, *, point_sd, snr) -> CellProfile
+    A profile with each path's samples scaled (the transfer correction), ended anew.
 profiles_table(profiles) -> DataFrame
     ``profiles.csv``: every cell's averaged u(r) (``path = "mean"``) and each path's
     time-averaged u(r), with SD and count, and which rows the fit uses.
@@ -36,7 +38,8 @@ from dvcpipe.paths import (
     signal_reach,
 )
 
-__all__ = ["CellProfile", "paths_record", "point_noise", "profiles_table", "sample_cells"]
+__all__ = ["CellProfile", "paths_record", "point_noise", "profiles_table", "rescaled",
+           "sample_cells"]
 
 
 @dataclass(frozen=True)
@@ -68,7 +71,8 @@ class CellProfile:
     def units(self) -> pd.DataFrame:
         """The per-path, time-averaged rows within the reach (the resampling units)."""
         units = self.profile.units()
-        return units[units["r_um"] <= self.reach_um + 1e-9].assign(cell=self.label)
+        kept = np.isin(np.round(units["r_um"], 9), np.round(self.table["r_um"], 9))
+        return units[kept].assign(cell=self.label)
 
 
 def _placed(spec: PathSpec, prof: RadialProfile) -> PathSpec:
@@ -120,13 +124,38 @@ def sample_cells(
             prof = radial_profile(fields, body, sp, voxel_size=voxel_size, cell=label)
         except InputError as exc:
             raise InputError(f"cell {label}: {exc}") from None
-        table = prof.table
-        reach = float("inf") if point_sd is None else signal_reach(table, point_sd, snr=snr)
-        out.append(CellProfile(label=label, body=body, profile=prof,
-                               table=table[table["r_um"] <= reach + 1e-9].reset_index(
-                                   drop=True),
-                               reach_um=reach, spec=_placed(sp, prof)))
+        out.append(_ended(label, body, prof, _placed(sp, prof), point_sd, snr))
     return out
+
+
+def min_paths(n_paths: int) -> int:
+    """Paths a radius needs to enter the fit: a quarter of them, at least 2 (1 if 1)."""
+    return min(n_paths, max(2, -(-n_paths // 4)))
+
+
+def _ended(label: str, body: CellBody, prof: RadialProfile, spec: PathSpec,
+           point_sd: float | None, snr: float) -> CellProfile:
+    table = prof.table
+    # A radius only one or two paths reach (the ends of unequal paths) has the weight of a
+    # full radius in the fit but the error of a single path, which the resampling of paths
+    # cannot estimate: it is left out.
+    n_paths = np.isfinite(prof.samples).any(axis=0).sum(axis=0)
+    reached = prof.paths.r_um[n_paths >= min_paths(prof.samples.shape[1])]
+    table = table[np.isin(np.round(table["r_um"], 9), np.round(reached, 9))]
+    reach = float("inf") if point_sd is None else signal_reach(table, point_sd, snr=snr)
+    return CellProfile(label=label, body=body, profile=prof,
+                       table=table[table["r_um"] <= reach + 1e-9].reset_index(drop=True),
+                       reach_um=reach, spec=spec)
+
+
+def rescaled(cell: CellProfile, gain: np.ndarray, *, point_sd: float | None = None,
+             snr: float = 5.0) -> CellProfile:
+    """`cell` with every path's samples times `gain` (n_paths, n_r), ended anew.
+
+    The correction of `dvcpipe.workflow.transfer`; `point_sd` and `snr` as in
+    `sample_cells`.
+    """
+    return _ended(cell.label, cell.body, cell.profile.scaled(gain), cell.spec, point_sd, snr)
 
 
 def point_noise(
@@ -181,8 +210,8 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
 
     Columns ``cell, path, r_um, u_um, u_sd, n_samples, model_valid, used``: ``path`` is
     ``"mean"`` for the average over paths and time points (what the fit sees where
-    ``used``), else the path number (1-based) with its mean over time points, the SD over
-    them and their number.
+    ``used``: within the signal's reach, and reached by `min_paths` paths), else the path
+    number (1-based) with its mean over time points, the SD over them and their number.
     """
     rows = []
     for cp in profiles:
@@ -190,7 +219,8 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
         t.insert(1, "path", "mean")
         if "model_valid" not in t.columns:
             t["model_valid"] = True
-        t["used"] = t["r_um"] <= cp.reach_um + 1e-9
+        fitted = np.round(cp.table["r_um"].to_numpy(), 9)
+        t["used"] = np.isin(np.round(t["r_um"].to_numpy(), 9), fitted)
         rows.append(t)
         s = cp.profile.samples                          # (n_times, n_paths, n_r)
         ok = np.isfinite(s)
@@ -208,7 +238,7 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
                 "cell": cp.label, "path": str(p + 1), "r_um": r[have], "u_um": mean[p, have],
                 "u_sd": sd[p, have], "n_samples": count[p, have],
                 "model_valid": clear[p, have] if clear is not None else True,
-                "used": r[have] <= cp.reach_um + 1e-9}))
+                "used": np.isin(np.round(r[have], 9), fitted)}))
     return pd.concat(rows, ignore_index=True)
 
 

@@ -1,0 +1,295 @@
+"""What the correlation returns for a known cell field, measured on the data's own images.
+
+A subset measures a texture-weighted average of the field over its window, and the grid's
+interpolation and the predictor's smoothing shape it further, so next to a cell, where u(r)
+is steep, the field reads low; with coarsely sampled images the whole field also reads a few
+per cent high (peak locking). Both depend on the images' texture, the window and the field's
+own shape, so no closed-form model matches them. They are measured instead: the reference
+stack is moved by the model field that the first fit gives (`move_volume`), correlated
+against itself with the run's settings and cell mask, and the ratio of the model to what came
+back, sampled along the cells' paths as the data are, is the gain of every sample
+(`sample_gain`): it holds the transfer and the paths' interpolation together. The data's
+samples times the gain are refitted, and the calibration repeats with the new fit until the
+power stops changing (`calibrate`).
+
+Public surface
+--------------
+CellModel
+    One cell's fitted field ``u = sign · A r^-n r̂`` (r ≥ the cell radius, linear inside).
+model_displacement(models, points_um) -> ndarray
+    The summed model field at points, µm.
+move_volume(volume, models, voxel_size) -> (ndarray, int)
+    The volume as imaged after its content moved by the model field.
+sample_gain(calibration, paths, models, voxel_size) -> ndarray
+    Gain |model| / |measured| of every path sample.
+Transfer
+    The record of a calibration: rounds, the powers per round, convergence, time.
+calibrate(profiles, reference, models_of, rescale, *, settings, mask, voxel_size, ...)
+    -> (profiles, Transfer)
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dvcpipe.errors import InputError
+
+__all__ = ["CellModel", "Transfer", "calibrate", "model_displacement", "move_volume",
+           "sample_gain"]
+
+#: Gains outside this range mean the calibration did not see the model field: the point is
+#: left out rather than scaled.
+GAIN_RANGE = (0.5, 2.0)
+#: Below this model amplitude (voxels) the calibration's own error is comparable to the
+#: field, so the gain fades to 1 (the far field, where the transfer is nearly flat).
+MIN_AMPLITUDE_VOX = 0.05
+
+
+@dataclass(frozen=True)
+class CellModel:
+    """A fitted cell field ``u(r) = sign · A r^-n r̂`` (µm; r in µm from the centre).
+
+    Inside ``radius_um`` the magnitude falls linearly to zero at the centre, so the field is
+    continuous and finite everywhere. ``sign`` is -1 for a field pointing at the cell
+    (contraction), +1 for one pointing away.
+    """
+
+    centre_um: tuple[float, float, float]
+    radius_um: float
+    A: float
+    n: float
+    sign: float = -1.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.A) and np.isfinite(self.n)):
+            raise InputError(f"cell model needs a finite fit, got A={self.A}, n={self.n}")
+        if not self.radius_um > 0:
+            raise InputError(f"cell model radius must be > 0 µm, got {self.radius_um}")
+
+
+def model_displacement(models: Sequence[CellModel], points_um: np.ndarray) -> np.ndarray:
+    """The summed model field of `models` at `points_um`.
+
+    Parameters
+    ----------
+    models : sequence of CellModel
+    points_um : ndarray, shape (3, ...)
+        Positions (z, y, x), µm.
+
+    Returns
+    -------
+    ndarray, float64, shape (3, ...)
+        Displacement (uz, uy, ux), µm.
+    """
+    p = np.asarray(points_um, dtype=np.float64)
+    out = np.zeros_like(p)
+    for m in models:
+        d = p - np.asarray(m.centre_um, dtype=np.float64).reshape(3, *([1] * (p.ndim - 1)))
+        r = np.sqrt(np.sum(d ** 2, axis=0))
+        a = float(m.radius_um)
+        safe = np.maximum(r, 1e-9 * a)
+        mag = np.where(r >= a, m.A * safe ** -m.n, m.A * a ** -m.n * r / a)
+        out += m.sign * mag * d / safe
+    return out
+
+
+def move_volume(volume: np.ndarray, models: Sequence[CellModel],
+                voxel_size: Sequence[float], *, tolerance_vox: float = 1e-3,
+                max_iterations: int = 50) -> tuple[np.ndarray, int]:
+    """The volume as imaged after its content moved by the model field.
+
+    Content at reference position X appears at ``X + u(X)``: every output voxel x samples
+    the input at the X that solves ``X = x - u(X)`` (fixed-point iteration), by quintic
+    B-spline. Output voxels whose X lies outside keep their input value.
+
+    Parameters
+    ----------
+    volume : ndarray, shape (nz, ny, nx)
+        Never modified.
+    models : sequence of CellModel
+    voxel_size : (dz, dy, dx)
+        µm.
+    tolerance_vox, max_iterations
+        Convergence of the inversion: the largest change of X below `tolerance_vox` voxels.
+
+    Returns
+    -------
+    moved : ndarray, float32, shape (nz, ny, nx)
+    iterations : int
+
+    Raises
+    ------
+    InputError
+        The inversion does not converge: the field folds the volume (|∇u| ≥ 1).
+    """
+    from dvcpipe.dvc import warp as _warp
+
+    vol = np.asarray(volume, dtype=np.float32)
+    vs = np.asarray(voxel_size, dtype=np.float64).reshape(3, 1, 1, 1)
+    x = np.indices(vol.shape, dtype=np.float64) * vs
+    X = x.copy()
+    it = 0
+    for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
+        new = x - model_displacement(models, X)
+        change = float(np.max(np.abs((new - X) / vs)))
+        X = new
+        if change < tolerance_vox:
+            break
+    else:
+        raise InputError("the fitted cell field folds the volume (its gradient reaches 1): "
+                         "no calibration of the correlation is possible")
+    offset = ((X - x) / vs).astype(np.float32)
+    moved = _warp.warp(_warp.prefilter(vol, 5), offset, 1.0, interpolation="quintic")
+    return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
+
+
+def sample_gain(calibration, paths, models: Sequence[CellModel],
+                voxel_size: Sequence[float]) -> np.ndarray:
+    """Gain ``|model| / |measured|`` of every path sample of a calibration field.
+
+    The calibration field is sampled along `paths` exactly as the data are
+    (`dvcpipe.paths.sample_paths`), so the gain holds the correlation's transfer and the
+    sampling's interpolation together; the model is evaluated at the sample points.
+
+    Parameters
+    ----------
+    calibration : DisplacementField
+        The correlation of the reference with `move_volume`'s output.
+    paths : dvcpipe.paths.RadialPaths
+    models : sequence of CellModel
+    voxel_size : (dz, dy, dx)
+        µm.
+
+    Returns
+    -------
+    ndarray, float64, shape (n_paths, n_r)
+        Fades to 1 where the model is below `MIN_AMPLITUDE_VOX`; NaN where the calibration
+        has no sample or its gain is outside `GAIN_RANGE` (the sample is then dropped).
+    """
+    from dvcpipe.paths import sample_paths
+
+    measured = sample_paths(calibration, paths)
+    pts = paths.points()
+    model = np.linalg.norm(model_displacement(models, np.moveaxis(pts, -1, 0)), axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        raw = model / measured
+    weight = np.clip(model / (MIN_AMPLITUDE_VOX * float(np.min(voxel_size))), 0.0, 1.0)
+    gain = 1.0 + weight * (raw - 1.0)
+    bad = ~np.isfinite(gain) | (gain < GAIN_RANGE[0]) | (gain > GAIN_RANGE[1])
+    return np.where(bad, np.nan, gain)
+
+
+@dataclass
+class Transfer:
+    """How the transfer calibration went.
+
+    Attributes
+    ----------
+    rounds : int
+        Calibration correlations run.
+    powers : list of dict
+        The fitted n of every cell: before any correction, then after each round.
+    converged : bool
+        The last round changed no cell's n by more than the tolerance.
+    seconds : float
+    tolerance : float
+    """
+
+    rounds: int = 0
+    powers: list[dict[str, float]] = field(default_factory=list)
+    converged: bool = False
+    seconds: float = 0.0
+    tolerance: float = 0.01
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {"method": "calibrate", "rounds": self.rounds, "powers": self.powers,
+                "converged": self.converged, "seconds": round(self.seconds, 2),
+                "tolerance": self.tolerance}
+
+
+def calibrate(
+    profiles: Sequence,
+    reference: np.ndarray,
+    models_of: Callable[[Sequence], dict[str, CellModel]],
+    rescale: Callable[[Any, np.ndarray], Any],
+    *,
+    settings,
+    mask: np.ndarray | None,
+    voxel_size: Sequence[float],
+    tolerance: float = 0.01,
+    max_rounds: int = 3,
+    workers: int | None = None,
+    log: Callable[[str], None] | None = None,
+) -> tuple[list, Transfer]:
+    """Correct the cells' u(r) for the correlation's transfer of their fields.
+
+    Parameters
+    ----------
+    profiles : sequence of dvcpipe.workflow.CellProfile
+        The measured profiles (all fields against `reference`); not modified.
+    reference : ndarray, shape (nz, ny, nx)
+        The reference stack's matrix channel.
+    models_of : callable
+        ``models_of(profiles) -> {label: CellModel}``: the cells' fits (a cell whose fit
+        fails is left out, and left uncorrected).
+    rescale : callable
+        ``rescale(profile, gain) -> profile`` (`dvcpipe.workflow.rescaled`).
+    settings : dvcpipe.dvc.Settings
+        The run's settings with its window and spacing fixed.
+    mask : ndarray of bool, optional
+        The cell bodies the run left out of its subsets.
+    voxel_size : (dz, dy, dx)
+        µm.
+    tolerance : float
+        Convergence: no cell's n changes by more than this in a round.
+    max_rounds : int
+        Cap on the calibration correlations.
+    workers : int, optional
+        Compute threads.
+    log : callable, optional
+        Receives one line per round.
+
+    Returns
+    -------
+    corrected : list of CellProfile
+    transfer : Transfer
+    """
+    from dvcpipe.dvc import correlate
+
+    t0 = time.perf_counter()
+    out = Transfer(tolerance=tolerance)
+    corrected = list(profiles)
+    models = models_of(corrected)
+    out.powers.append({k: float(m.n) for k, m in models.items()})
+    for _ in range(max_rounds):
+        if not models:
+            break
+        moved, _it = move_volume(reference, list(models.values()), voxel_size)
+        cal = correlate(reference, moved, voxel_size=voxel_size, settings=settings,
+                        mask=mask, workers=workers)
+        corrected = [
+            rescale(cp, sample_gain(cal, cp.profile.paths, list(models.values()),
+                                    voxel_size))
+            if cp.label in models else cp
+            for cp in profiles]
+        out.rounds += 1
+        new = models_of(corrected)
+        out.powers.append({k: float(m.n) for k, m in new.items()})
+        change = max((abs(new[k].n - models[k].n) for k in new if k in models),
+                     default=np.inf)
+        if log is not None:
+            powers = ", ".join(f"cell {k}: {m.n:.3f}" for k, m in new.items())
+            log(f"transfer calibration, round {out.rounds}: n = {powers} "
+                f"(change {change:.3f})")
+        models = new
+        if change <= tolerance:
+            out.converged = True
+            break
+    out.seconds = time.perf_counter() - t0
+    return corrected, out
