@@ -6,13 +6,14 @@ options.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import pandas as pd
 
 from dvcpipe.errors import InputError
+from dvcpipe.fit import DecayResult
 from dvcpipe.fit.options import FitOptions
 from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 
@@ -44,6 +45,7 @@ def run(
     table: pd.DataFrame | None = None,
     samples: pd.DataFrame | None = None,
     echo: bool = True,
+    cells_dir: Path | None = None,
 ) -> dict[str, Any]:
     """Fit the table named by `config` and write the outputs into `out_dir`.
 
@@ -64,6 +66,9 @@ def run(
         radial path each), resampled for the interval (`dvcpipe.fit.fit_cells`).
     echo : bool
         Print the fits table and summary.
+    cells_dir : Path, optional
+        With several cells, also draw each one alone (its points, fit and interval of n)
+        into ``cells_dir/<label>/decay.png``.
 
     Returns
     -------
@@ -83,25 +88,38 @@ def run(
     result = fit_cells(table, config.fit, samples=samples)
     summary = {**result.summary, "input": str(config.input)}
     fig = plot_decay(result)
+    # Every figure is drawn before anything is written: a failing plot leaves no output.
+    own = {} if cells_dir is None or len(result.cells) < 2 else {
+        label: plot_decay(_one_cell(result, label)) for label in result.cells}
 
     with atomic_path(out_dir / "fits.csv") as tmp:
         result.fits.to_csv(tmp, index=False, float_format="%.6g")
     write_json(out_dir / "summary.json", summary)
     write_json(out_dir / "config.resolved.json", config)
     save_figure(fig, out_dir / "decay.png")
+    for label, cell_fig in own.items():
+        save_figure(cell_fig, Path(cells_dir) / str(label) / "decay.png")
     if echo:
         print(format_table(result.fits, summary))
         print(f"wrote {', '.join(str(out_dir / n) for n in OUTPUTS)}")
     return summary
 
 
+def _one_cell(result: DecayResult, label: Any) -> DecayResult:
+    """`result` restricted to one cell: its own figure, titled with its n and interval."""
+    return replace(result, cells={label: result.cells[label]},
+                   fits=result.fits[result.fits["cell"] == label])
+
+
 def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
-             samples: pd.DataFrame | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
+             samples: pd.DataFrame | None = None,
+             cells_dir: Path | None = None) -> tuple[pd.DataFrame, dict[str, Any]]:
     """Fit `table` and put the outputs in ``out_dir / subdir`` once all of them are written.
 
     ``subdir`` names a directory of its own (replaced whole), or is ``"."`` for `out_dir`
     itself, where the caller's summary stands for the fits' (no ``summary.json`` goes
-    there). Returns the fits table and the summary.
+    there). `cells_dir` is passed to `run` (each cell's own figure). Returns the fits table
+    and the summary.
     """
     import os
     import shutil
@@ -111,7 +129,8 @@ def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
     out_dir.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=".decay.", dir=out_dir))
     try:
-        summary = run(config, tmp, overwrite=True, table=table, samples=samples, echo=False)
+        summary = run(config, tmp, overwrite=True, table=table, samples=samples, echo=False,
+                      cells_dir=cells_dir)
         fits = pd.read_csv(tmp / "fits.csv")
         target = out_dir / subdir
         if target.resolve() != out_dir.resolve():

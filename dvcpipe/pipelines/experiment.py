@@ -7,9 +7,10 @@ correlates every time point against stack 0 with the one runner
 samples each cell's u(r) (`dvcpipe.workflow.sample_cells`) from where the windows clear the
 cell to where the signal meets the noise, finds the noise (repeat scan, roughness, or given),
 fits (`dvcpipe.pipelines.decay`, into ``decay/``) and writes ``profiles.csv``, ``paths.json``,
-``field.png``, ``summary.json`` and, with several cells, ``cells/<label>/``. Inputs are checked
-before anything is written; outputs are written at the end, atomically. `resolve` gives the
-configuration that reruns the analysis exactly (written as ``config.resolved.json``).
+``field.png``, ``summary.json`` and, with several cells, ``cells/<label>/`` (its profiles,
+slice and decay fit). Inputs are checked before anything is written; outputs are written at
+the end, atomically. `resolve` gives the configuration that reruns the analysis exactly
+(written as ``config.resolved.json``).
 
 Public surface
 --------------
@@ -303,7 +304,7 @@ def run(
     # analysis output behind.
     fits, fit_summary = decay.fit_into(
         out_dir, config.decay_dir, decay.Config(input=out_dir / "profiles.csv", fit=fit),
-        table=table, samples=units)
+        table=table, samples=units, cells_dir=out_dir / "cells")
     if echo:
         print(decay.format_table(fits, fit_summary))
     last = profiles[0].profile.times[-1]
