@@ -99,6 +99,7 @@ def test_three_cells_in_one_call(fitted):
     paths = json.loads((fitted / "paths.json").read_text())
     for label, (centre, _, _) in CELLS.items():
         assert (fitted / "cells" / label / "field.png").exists()
+        assert (fitted / "cells" / label / "decay.png").read_bytes()[:4] == b"\x89PNG"
         np.testing.assert_allclose(paths[label]["centre_um"], centre)
 
 

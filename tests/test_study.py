@@ -6,6 +6,8 @@ series' u(r) is known and the series cannot be mixed up unnoticed (their amplitu
 """
 
 import json
+import shutil
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -16,7 +18,7 @@ from dvcpipe.batch import BatchError
 from dvcpipe.dvc import DisplacementField
 from dvcpipe.errors import InputError
 from dvcpipe.io.results import write_displacements
-from dvcpipe.pipelines import load_pipeline, run_pipeline
+from dvcpipe.pipelines import load_pipeline, run_pipeline, study
 from dvcpipe.synthetic import write_series
 
 # series name: (field scale, the cells of test_multicell it analyses)
@@ -146,9 +148,41 @@ def test_two_workers_give_the_same_numbers(studied, tmp_path):
     assert {s["status"] for s in summary["series"].values()} == {"ok"}
 
 
-def test_rerun_skips_finished_series(studied, tmp_path):
-    import shutil
+# How each series was asked to run its time points (filled by `_spy`).
+CALLS = []
+_RUN_SERIES = study._run_series
 
+
+def _spy(config, out_dir, overwrite, scheduler, workers, threads):
+    CALLS.append((Path(out_dir).name, {"scheduler": scheduler, "workers": workers,
+                                       "threads": threads}))
+    return _RUN_SERIES(config, out_dir, overwrite, scheduler, workers, threads)
+
+
+def test_parallel_series_run_their_time_points_on_one_worker(studied, tmp_path,
+                                                             monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    toml, one, _ = studied
+    monkeypatch.setattr(study, "_run_series", _spy)
+    CALLS.clear()
+    # Series on a dask cluster (in-process worker threads see the spy; the tasks still go
+    # through the scheduler and its futures): each runs its time points in its worker.
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False,
+                                  dashboard_address=None) as cluster:
+        run_pipeline(toml, tmp_path / "dask", scheduler=cluster.scheduler_address,
+                     progress=False)
+    assert sorted(name for name, _ in CALLS) == sorted(SERIES)
+    assert all(o == {"scheduler": None, "workers": 1, "threads": None} for _, o in CALLS)
+    pd.testing.assert_frame_equal(pd.read_csv(one / "fits.csv"),
+                                  pd.read_csv(tmp_path / "dask" / "fits.csv"))
+    # One series left to run: it runs here, fanning its own time points out.
+    CALLS.clear()
+    shutil.rmtree(tmp_path / "dask" / "b")
+    run_pipeline(toml, tmp_path / "dask", workers=3, progress=False)
+    assert CALLS == [("b", {"scheduler": None, "workers": 3, "threads": None})]
+
+
+def test_rerun_skips_finished_series(studied, tmp_path):
     toml, one, first = studied
     out = tmp_path / "again"
     shutil.copytree(one, out)
@@ -217,13 +251,26 @@ def test_foreign_outputs_are_not_replaced(tmp_path):
     assert not (out / "a").exists()
 
 
-def test_each_cell_figure_is_its_own_fit(bundled_table_path):
+def test_each_cell_figure_is_its_own_fit(bundled_table_path, tmp_path):
     from dvcpipe.fit import FitOptions, fit_cells
     from dvcpipe.io.tables import read_decay_table
+    from dvcpipe.pipelines import decay
     from dvcpipe.pipelines.decay import _one_cell
     from dvcpipe.plots.decay import plot_decay
 
-    result = fit_cells(read_decay_table(bundled_table_path), FitOptions(n_boot=20))
+    table = read_decay_table(bundled_table_path)
+    config = decay.Config(input=bundled_table_path, fit=FitOptions(n_boot=20))
+    labels = list(pd.unique(table["cell"]))
+    decay.run(config, tmp_path / "two", table=table[table["cell"].isin(labels[:2])],
+              cells_dir=tmp_path / "cells", echo=False)
+    assert sorted(p.parent.name for p in (tmp_path / "cells").glob("*/decay.png")) \
+        == sorted(map(str, labels[:2]))
+    # One cell: its figure is the run's decay.png, no second copy.
+    decay.run(config, tmp_path / "one", table=table[table["cell"] == labels[0]],
+              cells_dir=tmp_path / "cells_one", echo=False)
+    assert not (tmp_path / "cells_one").exists()
+
+    result = fit_cells(table, FitOptions(n_boot=20))
     label = list(result.cells)[2]
     fig = plot_decay(_one_cell(result, label))
     row = result.fits[result.fits["cell"] == label].iloc[0]
@@ -232,3 +279,17 @@ def test_each_cell_figure_is_its_own_fit(bundled_table_path):
                             f"{row['n_ci_high']:.2f}]")
     # One cell's points and line: one error-bar set, no other cell's.
     assert len(fig.axes[0].containers) == 1
+
+
+def test_the_documented_example_validates(tmp_path):
+    import textwrap
+
+    # The example in the module docstring is a valid study file.
+    block = study.__doc__.split("::\n\n", 1)[1].split("\n\nThe sections", 1)[0]
+    toml = tmp_path / "study.toml"
+    toml.write_text(textwrap.dedent(block))
+    _, config = load_pipeline(toml)
+    assert [s.name for s in config.series] == ["dish1", "dish2"]
+    assert [c.label for c in config.series[0].cells] == ["c1", "c2"]
+    assert config.series[1].input.store == tmp_path / "dish2" / "displacements.zarr"
+    assert study.series_config(config, config.series[0]).paths.n_paths == 8

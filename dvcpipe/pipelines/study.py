@@ -188,11 +188,12 @@ def run(
             if overwrite or not _finished(c, out_dir / name)]
     local = min(workers or default_workers(), len(todo))
     parallel = len(todo) > 1 and (scheduler is not None or local > 1)
-    inner = {"overwrite": overwrite, "scheduler": None if parallel else scheduler,
-             "workers": 1 if parallel else workers,
-             "threads": threads_per_worker(workers, len(todo))
-             if parallel and scheduler is None else None}
-    tasks = [Task(name, _run_series, (configs[name], str(out_dir / name)), inner)
+    # overwrite, scheduler, workers, threads of each series. Positional: a dask submit
+    # would take keywords such as `workers` for its own.
+    inner = (overwrite, None if parallel else scheduler, 1 if parallel else workers,
+             threads_per_worker(workers, len(todo)) if parallel and scheduler is None
+             else None)
+    tasks = [Task(name, _run_series, (configs[name], str(out_dir / name), *inner))
              for name in todo]
     seconds: dict[str, float] = {}
     failures: dict[str, BaseException] = {}
@@ -226,7 +227,7 @@ def resolve(config: Config, summary: dict[str, Any]) -> Config:
     return dataclasses.replace(config, series=series)
 
 
-def _run_series(config: experiment.Config, out_dir: str, *, overwrite: bool,
+def _run_series(config: experiment.Config, out_dir: str, overwrite: bool,
                 scheduler: str | None, workers: int | None, threads: int | None) -> float:
     """Run one series (a `dvcpipe.batch` task); returns its wall time in seconds."""
     from dvcpipe.batch import BatchError, thread_limit
