@@ -153,10 +153,10 @@ CALLS = []
 _RUN_SERIES = study._run_series
 
 
-def _spy(config, out_dir, overwrite, scheduler, workers, threads):
+def _spy(config, out_dir, overwrite, scheduler, workers, threads, progress):
     CALLS.append((Path(out_dir).name, {"scheduler": scheduler, "workers": workers,
                                        "threads": threads}))
-    return _RUN_SERIES(config, out_dir, overwrite, scheduler, workers, threads)
+    return _RUN_SERIES(config, out_dir, overwrite, scheduler, workers, threads, progress)
 
 
 def test_parallel_series_run_their_time_points_on_one_worker(studied, tmp_path,

@@ -188,11 +188,11 @@ def run(
             if overwrite or not _finished(c, out_dir / name)]
     local = min(workers or default_workers(), len(todo))
     parallel = len(todo) > 1 and (scheduler is not None or local > 1)
-    # overwrite, scheduler, workers, threads of each series. Positional: a dask submit
-    # would take keywords such as `workers` for its own.
+    # overwrite, scheduler, workers, threads, progress of each series. Positional: a dask
+    # submit would take keywords such as `workers` for its own.
     inner = (overwrite, None if parallel else scheduler, 1 if parallel else workers,
              threads_per_worker(workers, len(todo)) if parallel and scheduler is None
-             else None)
+             else None, progress and not parallel)
     tasks = [Task(name, _run_series, (configs[name], str(out_dir / name), *inner))
              for name in todo]
     seconds: dict[str, float] = {}
@@ -228,7 +228,8 @@ def resolve(config: Config, summary: dict[str, Any]) -> Config:
 
 
 def _run_series(config: experiment.Config, out_dir: str, overwrite: bool,
-                scheduler: str | None, workers: int | None, threads: int | None) -> float:
+                scheduler: str | None, workers: int | None, threads: int | None,
+                progress: bool) -> float:
     """Run one series (a `dvcpipe.batch` task); returns its wall time in seconds."""
     from dvcpipe.batch import BatchError, thread_limit
     from dvcpipe.pipelines import run_pipeline
@@ -237,7 +238,7 @@ def _run_series(config: experiment.Config, out_dir: str, overwrite: bool,
     try:
         with thread_limit(threads):
             run_pipeline(config, out_dir, overwrite=overwrite, scheduler=scheduler,
-                         workers=workers, progress=False, echo=False)
+                         workers=workers, progress=progress, echo=False)
     except BatchError as exc:
         # Failed time points: as a plain error, which travels back from a worker process.
         raise RuntimeError(str(exc)) from None
@@ -263,11 +264,15 @@ def _finished(config: experiment.Config, target: Path) -> bool:
 
     Its ``config.resolved.json`` must be what `config` resolves to with the recorded
     summary, and what `resolve` replaces must agree too: the noise (the same method, or the
-    very noise measured) and the paths of any cell `config` places.
+    very noise measured) and the paths of any cell `config` places. The files the pooled
+    outputs read must be there.
     """
     from dvcpipe.io.atomic import json_safe
     from dvcpipe.pipelines import RESOLVED_CONFIG
 
+    if not all((target / name).is_file() for name in
+               ("profiles.csv", f"{config.decay_dir}/fits.csv")):
+        return False
     try:
         recorded = json.loads((target / RESOLVED_CONFIG).read_text())
         summary = json.loads((target / "summary.json").read_text())
