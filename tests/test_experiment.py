@@ -48,6 +48,7 @@ def test_end_to_end_recovers_decay_power(tmp_path):
     table = pd.read_csv(out / "profiles.csv")
     a, n, u0 = truth["cell_radius_um"], truth["n"], np.mean(truth["u0_um"])
     table["err"] = table["u_um"] / (u0 * (a / table["r_um"]) ** n) - 1.0
+    table = table[table["used"]]
     mean = table[table.path == "mean"].set_index("r_um")["err"]
     single = table[table.path != "mean"]
     single = single[single["r_um"].isin(mean.index)]
@@ -146,6 +147,8 @@ def _toml(directory: Path, names, **over) -> Path:
                   "start_um": 3.0, "step_um": 1.0},
         "noise": {"method": "given", "point_sd_um": 0.01},
         "fit": {"n_boot": 20},
+        # The fields are the formula (the correlation is replaced): nothing to correct.
+        "transfer": {"method": "none"},
     }
     for key, value in over.items():
         section, _, name = key.partition("__")

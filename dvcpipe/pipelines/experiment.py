@@ -313,6 +313,8 @@ def run(
     labels = [c.label for c in config.cells]
     placed = {p.label: p.paths for p in config.placed}
     specs = [placed.get(label, config.paths) for label in labels]
+    reference = (_reference(config, plan, fields) if config.transfer.method == "calibrate"
+                 else None)
     # Noise first (it ends the profiles), from the fields outside the cells' near field.
     first = sample_cells(fields, plan.bodies, labels, specs, voxel_size=plan.voxel_size)
     noise = point_noise(config.noise.method, [fields[t - 1] for t in first[0].profile.times],
@@ -322,9 +324,15 @@ def run(
                             voxel_size=plan.voxel_size, point_sd=noise["point_sd_um"],
                             snr=config.noise.snr)
     transfer = {"method": "none"}
-    if config.transfer.method == "calibrate":
-        profiles, transfer = _calibrate(config, plan, fields, profiles, noise["point_sd_um"],
-                                        workers=workers, echo=echo)
+    if reference is not None:
+        profiles, transfer = _calibrate(config, plan, fields, profiles, reference,
+                                        noise["point_sd_um"], workers=workers, echo=echo)
+    elif config.transfer.method == "calibrate":
+        transfer["reason"] = "reference stack not readable"
+        if echo:
+            print("WARNING: the reference stack is not readable, so u(r) is not corrected "
+                  "for the correlation's transfer and reads low next to the cells "
+                  "('transfer.method' = 'none' silences this)")
     table = pd.concat([p.table for p in profiles], ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
     units = pd.concat([p.units() for p in profiles], ignore_index=True)
@@ -397,8 +405,8 @@ def _reference(config: Config, plan: _Plan, fields) -> np.ndarray | None:
     return vol if vol.shape == plan.shape else None
 
 
-def _calibrate(config: Config, plan: _Plan, fields, profiles, point_sd: float, *,
-               workers, echo: bool):
+def _calibrate(config: Config, plan: _Plan, fields, profiles, reference: np.ndarray,
+               point_sd: float, *, workers, echo: bool):
     """The profiles corrected for the correlation's transfer, and its record."""
     import pandas as pd
 
@@ -407,17 +415,13 @@ def _calibrate(config: Config, plan: _Plan, fields, profiles, point_sd: float, *
     from dvcpipe.workflow import rescaled
     from dvcpipe.workflow.transfer import CellModel, calibrate
 
-    reference = _reference(config, plan, fields)
-    if reference is None:
-        if echo:
-            print("WARNING: the reference stack is not readable, so u(r) is not corrected "
-                  "for the correlation's transfer and reads low next to the cells "
-                  "('transfer.method' = 'none' silences this)")
-        return profiles, {"method": "none", "reason": "reference stack not readable"}
     signs = dict(zip([p.label for p in profiles], _field_signs(fields[-1], plan.bodies),
                      strict=True))
 
     def models_of(profs) -> dict:
+        profs = [p for p in profs if len(p.table)]
+        if not profs:
+            return {}
         table = pd.concat([p.table for p in profs], ignore_index=True)
         opts = dataclasses.replace(config.fit, n_boot=10,
                                    noise_sd=profile_noise(point_sd, table))
@@ -437,6 +441,9 @@ def _calibrate(config: Config, plan: _Plan, fields, profiles, point_sd: float, *
         settings=_run_settings(fields[0]), mask=plan.mask, voxel_size=plan.voxel_size,
         tolerance=config.transfer.tolerance, max_rounds=config.transfer.max_rounds,
         workers=workers, log=print if echo else None)
+    if echo and record.uncorrected:
+        print(f"WARNING: cell(s) {sorted(record.uncorrected)} are not corrected for the "
+              f"correlation's transfer: its calibration lost most of their u(r)")
     if echo and not record.converged:
         print(f"WARNING: the transfer calibration did not settle within "
               f"{config.transfer.max_rounds} rounds (n by round: {record.powers})")

@@ -198,6 +198,8 @@ class Transfer:
         The last round changed no cell's n by more than the tolerance.
     seconds : float
     tolerance : float
+    uncorrected : set of str
+        Cells left as measured: the calibration lost most of their profile.
     """
 
     rounds: int = 0
@@ -205,12 +207,13 @@ class Transfer:
     converged: bool = False
     seconds: float = 0.0
     tolerance: float = 0.01
+    uncorrected: set[str] = field(default_factory=set)
 
     def record(self) -> dict[str, Any]:
         """JSON-ready summary."""
         return {"method": "calibrate", "rounds": self.rounds, "powers": self.powers,
                 "converged": self.converged, "seconds": round(self.seconds, 2),
-                "tolerance": self.tolerance}
+                "tolerance": self.tolerance, "uncorrected": sorted(self.uncorrected)}
 
 
 def calibrate(
@@ -273,11 +276,20 @@ def calibrate(
         moved, _it = move_volume(reference, list(models.values()), voxel_size)
         cal = correlate(reference, moved, voxel_size=voxel_size, settings=settings,
                         mask=mask, workers=workers)
-        corrected = [
-            rescale(cp, sample_gain(cal, cp.profile.paths, list(models.values()),
-                                    voxel_size))
-            if cp.label in models else cp
-            for cp in profiles]
+        corrected = []
+        for cp in profiles:
+            fixed = cp
+            if cp.label in models:
+                fixed = rescale(cp, sample_gain(cal, cp.profile.paths,
+                                                list(models.values()), voxel_size))
+                # A calibration that lost most of a profile did not see the model field
+                # there: the cell stays as measured, and the record says so.
+                if len(fixed.table) < max(1, len(cp.table) // 2):
+                    fixed = cp
+                    out.uncorrected.add(cp.label)
+                else:
+                    out.uncorrected.discard(cp.label)
+            corrected.append(fixed)
         out.rounds += 1
         new = models_of(corrected)
         out.powers.append({k: float(m.n) for k, m in new.items()})
