@@ -21,7 +21,7 @@ from dvcpipe.dvc import (
     describe_presets,
 )
 from dvcpipe.dvc import engine as _engine
-from dvcpipe.dvc.settings import AUTO_MIN_EDGE, grid_points
+from dvcpipe.dvc.settings import AUTO_GRID_POINTS, AUTO_MIN_EDGE, grid_points
 from dvcpipe.errors import InputError
 
 
@@ -128,7 +128,7 @@ def test_automatic_window_grows_with_noise_and_shrinks_with_texture():
     edges = {}
     # Fewer photons: more noise for the same texture. A sharper PSF: more texture (intensity
     # gradients) for the same photons.
-    for label, kw in {"bright": {}, "dim": {"photons": 15.0},
+    for label, kw in {"bright": {}, "dim": {"photons": 30.0},
                       "sharp": {"psf": 0.7}}.items():
         _, ref = _volume(shape, vs, **kw)
         resolved, choice = Settings().resolve(ref, vs)
@@ -246,3 +246,16 @@ def test_automatic_window_warns_when_the_volume_caps_it():
     assert choice.predicted_error > choice.target_error
     with pytest.warns(UserWarning, match="target NOT met"):
         correlate(ref, ref, voxel_size=vs, max_iterations=1)
+
+
+def test_automatic_window_leaves_five_points_where_the_volume_allows():
+    # 40 voxels along z hold 5 grid points for windows up to 13 voxels: dim images ask for
+    # more, and the cap keeps 5 (the 3-point fallback is the test above).
+    shape, vs = (40, 64, 64), (1.0, 1.0, 1.0)
+    _, ref = _volume(shape, vs, psf=1.5, photons=5.0)
+    resolved, choice = Settings().resolve(ref, vs)
+    assert not choice.met
+    assert choice.grid_shape[0] == AUTO_GRID_POINTS
+    assert resolved.window[0] == max(w for w in range(1, 41)
+                                     if grid_points(40, w, max(1, round(w / 2)))
+                                     >= AUTO_GRID_POINTS)

@@ -9,9 +9,9 @@ meets `target_error` (voxels, worst axis). The prediction is the Cramér–Rao b
 correlation (`dvcpipe.dvc.noise.cramer_rao_bound`: the reference's own intensity gradients
 and noise, over subsets outside the mask) times `EFFICIENCY`, the measured ratio of the
 engine's random error to that bound. The search starts at `AUTO_MIN_EDGE` voxels along the
-coarsest axis and stops where the grid would keep fewer than `MIN_GRID_POINTS` points along
-an axis. The spacing is half the window. See docs/dvc.md for the measurements behind the
-constants.
+coarsest axis and stops where the grid would keep fewer than `AUTO_GRID_POINTS` points along
+an axis (`MIN_GRID_POINTS` in volumes too small for that). The spacing is half the window.
+See docs/dvc.md for the measurements behind the constants.
 
 Public surface
 --------------
@@ -24,7 +24,8 @@ WindowChoice : the window and spacing used, their source, the predicted error, t
 PRESETS : dict name -> the preset's values ("fast", "balanced", "accurate")
 describe_presets() -> text: each preset's window/spacing rule and its other numbers
 predicted_error(volume, noise_sd, window, spacing, *, mask, texture) -> (error, n_subsets)
-MIN_WINDOW, MIN_GRID_POINTS, AUTO_MIN_EDGE, EFFICIENCY : the limits and the measured factor
+MIN_WINDOW, MIN_GRID_POINTS, AUTO_GRID_POINTS, AUTO_MIN_EDGE, EFFICIENCY : the limits and
+    the measured factor
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
 from dvcpipe.errors import InputError
 
 __all__ = [
+    "AUTO_GRID_POINTS",
     "AUTO_MIN_EDGE",
     "EFFICIENCY",
     "MIN_GRID_POINTS",
@@ -63,6 +65,11 @@ MIN_WINDOW = 4
 #: sides (the median test, the field's gradient in the midpoint mapping, sampling along
 #: paths). A volume that cannot hold that many is an error, never a coarser grid.
 MIN_GRID_POINTS = 3
+#: Grid points per axis the automatic window leaves where the volume allows (else
+#: `MIN_GRID_POINTS`): a field with an interior, and room for paths from a cell to reach
+#: twice the distance at which their windows clear it. In a 40 µm thick volume at low
+#: photon counts a larger window left no such path (docs/experiment.md).
+AUTO_GRID_POINTS = 5
 #: Smallest automatic subset edge along the coarsest voxel axis (voxels): smaller windows
 #: lose many grid points to the validity tests on fibre volumes (docs/dvc.md, section
 #: "Settings, physical units and the automatic window").
@@ -502,12 +509,18 @@ def _half(window: Sequence[int]) -> tuple[int, int, int]:
     return tuple(max(1, round(w / 2)) for w in window)
 
 
-def _largest_window(n: int, spacing: int | None) -> int:
-    """Largest window along an axis of `n` voxels that keeps `MIN_GRID_POINTS` points."""
+def _largest_window(n: int, spacing: int | None, points: int = MIN_GRID_POINTS) -> int:
+    """Largest window along an axis of `n` voxels that keeps `points` grid points."""
     for w in range(n, 0, -1):
-        if grid_points(n, w, spacing or max(1, round(w / 2))) >= MIN_GRID_POINTS:
+        if grid_points(n, w, spacing or max(1, round(w / 2))) >= points:
             return w
     return 0
+
+
+def _auto_cap(n: int, spacing: int | None) -> int:
+    """Largest automatic window along an axis: `AUTO_GRID_POINTS` points where possible."""
+    cap = _largest_window(n, spacing, AUTO_GRID_POINTS)
+    return cap if cap >= min(AUTO_MIN_EDGE, n) else _largest_window(n, spacing)
 
 
 def _too_small(axis: int, shape, window, spacing, vs, settings: Settings) -> InputError:
@@ -575,7 +588,7 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         reason = f"given in {source}"
     else:
         source = "automatic"
-        caps = [_largest_window(n, None if fixed_spacing is None else fixed_spacing[a])
+        caps = [_auto_cap(n, None if fixed_spacing is None else fixed_spacing[a])
                 for a, n in enumerate(shape)]
         coarse = float(np.max(vs))
 
@@ -606,8 +619,9 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         elif np.isnan(err):
             reason = "no textured subset: the smallest window"
         else:
-            reason = (f"target NOT met: the window is capped at {MIN_GRID_POINTS} grid "
-                      "points per axis")
+            reason = (f"target NOT met: the window is capped to leave {AUTO_GRID_POINTS} "
+                      f"grid points per axis (or {MIN_GRID_POINTS} where the volume is "
+                      "smaller)")
     grid_shape = tuple(grid_points(n, w, s) for n, w, s in zip(shape, window, spacing,
                                                                  strict=True))
     choice = WindowChoice(
@@ -625,8 +639,9 @@ def describe_presets() -> str:
     """The presets in words: window/spacing rule and the other numbers (for --help)."""
     lines = [f"window: automatic unless given; the smallest near-cubic window (µm) whose "
              f"predicted random error meets the preset's target, at least {AUTO_MIN_EDGE} "
-             f"voxels along the coarsest axis, at most what leaves {MIN_GRID_POINTS} grid "
-             f"points per axis; spacing: half the window"]
+             f"voxels along the coarsest axis, at most what leaves {AUTO_GRID_POINTS} grid "
+             f"points per axis ({MIN_GRID_POINTS} in small volumes); spacing: half the "
+             f"window"]
     for name, p in PRESETS.items():
         lines.append(
             f"{name}: target {p['target_error']:g} voxel, passes "
