@@ -128,7 +128,7 @@ def test_automatic_window_grows_with_noise_and_shrinks_with_texture():
     edges = {}
     # Fewer photons: more noise for the same texture. A sharper PSF: more texture (intensity
     # gradients) for the same photons.
-    for label, kw in {"bright": {}, "dim": {"photons": 30.0},
+    for label, kw in {"bright": {}, "dim": {"photons": 50.0},
                       "sharp": {"psf": 0.7}}.items():
         _, ref = _volume(shape, vs, **kw)
         resolved, choice = Settings().resolve(ref, vs)

@@ -608,7 +608,10 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         while not err <= target:
             edge += coarse
             nxt = window_at(edge)
-            if nxt == window:
+            # The window stays near-cubic: once one axis reaches its cap, the others stop
+            # too (a window long in-plane over a thin volume leaves cells no room for paths).
+            if nxt == window or any(
+                    round(edge / d) > c for c, d in zip(caps, vs, strict=True)):
                 break
             window = nxt
             err, n_sub = error_of(window)
