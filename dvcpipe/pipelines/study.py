@@ -34,8 +34,9 @@ its own cells). The file shares the analysis settings between the series and lis
     label = "c1"
     centre = [30.0, 40.0, 40.0]
 
-The sections ``[dvc]``, ``[paths]``, ``[noise]`` and ``[fit]`` have the schemas of the
-experiment kind (`dvcpipe.pipelines.experiment`); a series may carry its own ``noise`` table
+The sections ``[dvc]``, ``[paths]``, ``[noise]``, ``[transfer]`` and ``[fit]`` have the
+schemas of the experiment kind (`dvcpipe.pipelines.experiment`); a series may carry its own
+``noise`` table
 (a repeat scan of its own) and ``[[series.placed]]`` (each cell's paths as placed, what
 `resolve` records). Relative paths are relative to the file.
 
@@ -83,7 +84,13 @@ from dvcpipe.errors import InputError
 from dvcpipe.fit import FitOptions
 from dvcpipe.paths import PathSpec
 from dvcpipe.pipelines import experiment
-from dvcpipe.pipelines.experiment import CellPaths, DVCConfig, InputConfig, NoiseConfig
+from dvcpipe.pipelines.experiment import (
+    CellPaths,
+    DVCConfig,
+    InputConfig,
+    NoiseConfig,
+    TransferConfig,
+)
 from dvcpipe.workflow import CellSpec
 
 __all__ = ["OUTPUTS", "Config", "Series", "resolve", "run", "series_config"]
@@ -123,6 +130,7 @@ class Config:
     dvc: DVCConfig = field(default_factory=DVCConfig)
     paths: PathSpec = field(default_factory=PathSpec)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
 
     def __post_init__(self) -> None:
@@ -139,7 +147,8 @@ def series_config(config: Config, series: Series) -> experiment.Config:
     """The experiment that one series of `config` runs (e.g. to rerun it on its own)."""
     return experiment.Config(input=series.input, dvc=config.dvc, cells=series.cells,
                              paths=config.paths, placed=series.placed,
-                             noise=series.noise or config.noise, fit=config.fit)
+                             noise=series.noise or config.noise,
+                             transfer=config.transfer, fit=config.fit)
 
 
 def run(
