@@ -48,6 +48,7 @@ GAIN_RANGE = (0.5, 2.0)
 #: Below this model amplitude (voxels) the calibration's own error is comparable to the
 #: field, so the gain fades to 1 (the far field, where the transfer is nearly flat).
 MIN_AMPLITUDE_VOX = 0.05
+_SLAB_VOXELS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -121,6 +122,7 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
     -------
     moved : ndarray, float32, shape (nz, ny, nx)
     iterations : int
+        The most fixed-point iterations any slab needed.
 
     Raises
     ------
@@ -131,19 +133,25 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
 
     vol = np.asarray(volume, dtype=np.float32)
     vs = np.asarray(voxel_size, dtype=np.float64).reshape(3, 1, 1, 1)
-    x = np.indices(vol.shape, dtype=np.float64) * vs
-    X = x.copy()
+    offset = np.empty((3, *vol.shape), dtype=np.float32)
+    # Slabs along z bound the float64 work arrays (several per voxel) to about 50 MB each.
+    step = max(1, _SLAB_VOXELS // max(1, vol.shape[1] * vol.shape[2]))
     it = 0
-    for it in range(1, max_iterations + 1):  # noqa: B007 - the count is returned
-        new = x - model_displacement(models, X)
-        change = float(np.max(np.abs((new - X) / vs)))
-        X = new
-        if change < tolerance_vox:
-            break
-    else:
-        raise InputError("the fitted cell field folds the volume (its gradient reaches 1): "
-                         "no calibration of the correlation is possible")
-    offset = ((X - x) / vs).astype(np.float32)
+    for z0 in range(0, vol.shape[0], step):
+        z1 = min(vol.shape[0], z0 + step)
+        x = np.mgrid[z0:z1, 0:vol.shape[1], 0:vol.shape[2]].astype(np.float64) * vs
+        X = x.copy()
+        for k in range(1, max_iterations + 1):  # noqa: B007 - the count is kept
+            new = x - model_displacement(models, X)
+            change = float(np.max(np.abs((new - X) / vs)))
+            X = new
+            if change < tolerance_vox:
+                break
+        else:
+            raise InputError("the fitted cell field folds the volume (its gradient reaches "
+                             "1): no calibration of the correlation is possible")
+        it = max(it, k)
+        offset[:, z0:z1] = (X - x) / vs
     moved = _warp.warp(_warp.prefilter(vol, 5), offset, 1.0, interpolation="quintic")
     return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
 
