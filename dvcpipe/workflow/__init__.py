@@ -12,6 +12,10 @@ CellProfile, sample_cells, rescaled, point_noise, profiles_table, paths_record
     Every cell's u(r), the noise floor and the records written beside the fits
     (`dvcpipe.workflow.profiles`).
 
+The correction of u(r) for the correlation's transfer, measured on the reference stack
+(`CellModel`, `move_volume`, `sample_gain`, `calibrate`), is the module
+`dvcpipe.workflow.transfer`.
+
 This floor sits above `dvcpipe.io`, `dvcpipe.dvc` and `dvcpipe.paths` and below
 `dvcpipe.pipelines` and `dvcpipe.cli`.
 """

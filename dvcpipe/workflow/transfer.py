@@ -5,9 +5,9 @@ interpolation and the predictor's smoothing shape it further, so next to a cell,
 is steep, the field reads low; with coarsely sampled images the whole field also reads a few
 per cent high (peak locking). Both depend on the images' texture, the window and the field's
 own shape, so no closed-form model matches them. They are measured instead: the reference
-stack is moved by the model field that the first fit gives (`move_volume`), correlated
-against itself with the run's settings and cell mask, and the ratio of the model to what came
-back, sampled along the cells' paths as the data are, is the gain of every sample
+stack is moved by the model field that the first fit gives (`move_volume`), the reference is
+correlated with the moved copy using the run's settings and cell mask, and the ratio of the
+model to what came back, sampled along the cells' paths as the data are, is the gain of every sample
 (`sample_gain`): it holds the transfer and the paths' interpolation together. The data's
 samples times the gain are refitted, and the calibration repeats with the new fit until the
 power stops changing (`calibrate`).
