@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import functools
 import multiprocessing
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -179,7 +180,10 @@ def _run_dask(todo: Sequence[Task], scheduler: str, finish) -> None:
         ) from exc
     with Client(scheduler) as client:
         futures = {
-            client.submit(t.fn, *t.args, key=f"dvcpipe-{t.key}", pure=False, **t.kwargs): t.key
+            # The task's keywords go inside a partial: given to submit, one named like a
+            # submit option (workers, resources, retries, priority) would be taken by dask.
+            client.submit(functools.partial(t.fn, **t.kwargs), *t.args,
+                          key=f"dvcpipe-{t.key}", pure=False): t.key
             for t in todo
         }
         try:

@@ -15,3 +15,8 @@ def fail_on(x, bad):
 
 def pid(_):
     return os.getpid()
+
+
+def scaled(x, *, workers=1, priority=0):
+    """Keywords named like dask's own submit options: they must reach the task."""
+    return x * workers + priority

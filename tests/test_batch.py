@@ -1,7 +1,7 @@
 """dvcpipe.batch: skipping finished tasks, storing results as they arrive, failures, dask."""
 
 import pytest
-from _batch_tasks import fail_on, pid, square
+from _batch_tasks import fail_on, pid, scaled, square
 
 from dvcpipe.batch import BatchError, Task, run_tasks
 
@@ -45,3 +45,14 @@ def test_dask_local_cluster():
                         scheduler=cluster.scheduler_address, on_result=stored.__setitem__,
                         progress=False)
     assert out == stored == {f"d{i}": i * i for i in range(6)}
+
+
+def test_dask_task_keywords_reach_the_task():
+    # "workers" and "priority" are also options of dask's submit; the task must get them.
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=False,
+                                  dashboard_address=None) as cluster:
+        out = run_tasks([Task(f"k{i}", scaled, (i,), {"workers": 3, "priority": 1})
+                         for i in range(3)],
+                        scheduler=cluster.scheduler_address, progress=False)
+    assert out == {f"k{i}": 3 * i + 1 for i in range(3)}
