@@ -446,3 +446,22 @@ def test_resolved_config_reruns_to_the_same_fits(tmp_path):
     run_pipeline(out / "config.resolved.json", again, progress=False)
     for name in ("fits.csv", "profiles.csv"):
         pd.testing.assert_frame_equal(pd.read_csv(out / name), pd.read_csv(again / name))
+
+
+def test_collection_skips_a_finished_experiment(tmp_path, fake_correlate):
+    # The experiment records more than its file (the paths placed, the noise measured):
+    # a collection's rerun must still recognise it as finished and correlate nothing.
+    names = _write_stacks(tmp_path / "data", 3)
+    member = _toml(tmp_path / "data", names)
+    coll = tmp_path / "data" / "all.toml"
+    coll.write_text(f'kind = "collection"\npipelines = ["{member.name}"]\n')
+    run_pipeline(coll, tmp_path / "out", workers=1, progress=False)
+    assert fake_correlate["calls"] == [1, 2]
+    fake_correlate["calls"].clear()
+    run_pipeline(coll, tmp_path / "out", workers=1, progress=False, overwrite=True)
+    assert fake_correlate["calls"] == [1, 2]      # --overwrite redoes it
+    fake_correlate["calls"].clear()
+    run_pipeline(coll, tmp_path / "out", workers=1, progress=False)
+    assert fake_correlate["calls"] == []
+    table = pd.read_csv(tmp_path / "out" / "collection.csv")
+    assert table["status"].tolist() == ["done before"]

@@ -80,8 +80,8 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     import pandas as pd
 
     from dvcpipe.batch import BatchError
-    from dvcpipe.io.atomic import atomic_path, json_safe
-    from dvcpipe.pipelines import RESOLVED_CONFIG, load_pipeline, run_pipeline
+    from dvcpipe.io.atomic import atomic_path
+    from dvcpipe.pipelines import load_pipeline, run_pipeline
 
     out_dir = Path(out_dir)
     kinds = {}
@@ -89,14 +89,15 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         module, member = load_pipeline(path)
         if module.__name__ == __name__:
             raise InputError(f"{path}: a collection cannot contain another collection")
-        kinds[Path(path)] = (module.__name__.rsplit(".", 1)[-1], member)
+        kinds[Path(path)] = (module, member)
     rows, failures = [], {}
     t_all = time.perf_counter()
-    for path, (kind, member) in kinds.items():
+    for path, (module, member) in kinds.items():
+        kind = module.__name__.rsplit(".", 1)[-1]
         target = out_dir / path.stem
         t0 = time.perf_counter()
         error, status = "", "ok"
-        if not overwrite and _finished(target / RESOLVED_CONFIG, json_safe(member)):
+        if not overwrite and _finished(target, _resolved_now(module, member, target)):
             status = "done before"
         else:
             try:
@@ -119,16 +120,40 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             "seconds": time.perf_counter() - t_all, "table": str(table_path)}
 
 
-def _finished(resolved: Path, plain: dict) -> bool:
-    """Whether a member's outputs are complete for this very configuration.
+def _resolved_now(module, member, target: Path) -> dict | None:
+    """What `run_pipeline` would record for `member` given the summary in `target`.
 
-    ``config.resolved.json`` is written by `run_pipeline` only after the member succeeded,
-    so its presence with identical content marks a finished member.
+    A kind with a ``resolve`` (the experiment: the paths placed, the noise measured) records
+    more than its file says, so the file alone never matches a finished run's record.
     """
     import json
 
+    from dvcpipe.io.atomic import json_safe
+
+    resolve = getattr(module, "resolve", None)
+    if resolve is None:
+        return json_safe(member)
     try:
-        return json.loads(resolved.read_text()) == plain
+        summary = json.loads((target / "summary.json").read_text())
+        return json_safe(resolve(member, summary))
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _finished(target: Path, expected: dict | None) -> bool:
+    """Whether a member's outputs are complete for this very configuration.
+
+    ``config.resolved.json`` is written by `run_pipeline` only after the member succeeded,
+    so its presence with the expected content marks a finished member.
+    """
+    import json
+
+    from dvcpipe.pipelines import RESOLVED_CONFIG
+
+    if expected is None:
+        return False
+    try:
+        return json.loads((target / RESOLVED_CONFIG).read_text()) == expected
     except (OSError, ValueError):
         return False
 
