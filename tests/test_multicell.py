@@ -3,7 +3,7 @@
 The store holds an analytic field, three contracting cells superposed (each cell's u also
 carries its neighbours' fields), on a 1 µm grid. The paths run along grid lines with the
 grid's step, so every sample is a grid point and the expected u(r) of each cell is the mean
-of |u| over its paths and the time points, evaluated from the formula.
+of |u · d| (d the path direction) over its paths and time points, from the formula.
 """
 
 import json
@@ -56,12 +56,15 @@ def _store(tmp_path):
 
 
 def _expected_profile(label: str) -> np.ndarray:
-    """Mean of |u| over the four paths and the three time points at each radius in R_UM."""
+    """Mean of |u · d| over the four paths and three time points at each radius in R_UM."""
     centre = np.array(CELLS[label][0])
     mags = []
     for d in DIRECTIONS:
         pts = centre[:, None] + np.array(d, dtype=float)[:, None] * R_UM[None]
-        mags.append(np.linalg.norm(_base_field(*pts), axis=0))
+        # The profile is the displacement along the path, |u · d| (neighbours' fields
+        # turn u away from d).
+        mags.append(np.abs(np.sum(_base_field(*pts) * np.array(d, dtype=float)[:, None],
+                                  axis=0)))
     return np.mean(TIMES) * 0.1 * np.mean(mags, axis=0)
 
 

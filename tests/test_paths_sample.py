@@ -399,6 +399,7 @@ def test_a_field_that_does_not_point_at_the_centre_is_not_valid():
     f = DisplacementField(grid=g, u=u, quality=np.full(shape, 0.9), valid=np.ones(shape, bool))
     prof = radial_profile(f, CENTRE, PathSpec(directions=[[0, 1, 0], [1, 0, 0]],
                                               length_um=40, start_um=8))
-    np.testing.assert_allclose(prof.table.u_um, 0.3)
+    # The profile is the displacement along the paths: none. |u| is 0.3 everywhere.
+    np.testing.assert_allclose(prof.table.u_um, 0.0, atol=1e-12)
     np.testing.assert_allclose(prof.table.radial_fraction, 0.0, atol=1e-12)
     assert not prof.table.model_valid.any()

@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-from test_multicell import CELLS, DIRECTIONS, R_UM, SHAPE, TIMES, _base_field
+from test_multicell import CELLS, DIRECTIONS, SHAPE, TIMES, _base_field
+from test_multicell import _expected_profile as _multicell_expected
 
 from dvcpipe.batch import BatchError
 from dvcpipe.dvc import DisplacementField
@@ -74,11 +75,8 @@ def _study(directory, broken=False, noise_b=""):
 
 
 def _expected_profile(label, scale):
-    """test_multicell's expected mean |u| over the paths and time points, times `scale`."""
-    centre = np.array(CELLS[label][0])
-    mags = [np.linalg.norm(_base_field(*(centre[:, None] + np.array(d, float)[:, None]
-                                         * R_UM[None])), axis=0) for d in DIRECTIONS]
-    return scale * np.mean(TIMES) * 0.1 * np.mean(mags, axis=0)
+    """test_multicell's expected mean |u · d| over the paths and time points, × `scale`."""
+    return scale * _multicell_expected(label)
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ choose_directions(fields, centre_um, spec, ...)
     Directions through well-correlated matrix, spread apart, avoiding the cell body.
 make_paths(fields, centre, spec, ...)
     Validated paths from a `PathSpec`: given or automatic directions, start, length, step.
-sample_paths(field, paths)
-    |u| along each path, shape (n_paths, n_r).
+sample_paths(field, paths, *, radial, component)
+    |u · d| (or |u|) along each path, shape (n_paths, n_r).
 radial_profile(fields, centre, spec, ...)
     The averaged u(r) table (``cell, r_um, u_um, u_sd, n_samples[, model_valid]``) of one
     cell, with its per-path samples.
@@ -111,14 +111,15 @@ class RadialProfile:
     Attributes
     ----------
     table : pandas.DataFrame
-        Columns ``cell, r_um, u_um, u_sd, n_samples``: mean |u| (µm) at distance r (µm) over
-        every path and time point with a sample there, the standard deviation of those
+        Columns ``cell, r_um, u_um, u_sd, n_samples``: mean |u · d| (µm: the displacement
+        along the path d, `sample_paths`) at distance r (µm) over every path and time point
+        with a sample there, the standard deviation of those
         samples (ddof=1; NaN for a single sample), and their number; with a window record
         also ``model_valid`` (every sampled path is clear of the cell there). Radii without
         any sample are left out.
     paths : RadialPaths
     samples : ndarray, shape (n_times, n_paths, n_r)
-        The individual |u| samples, µm (NaN where none).
+        The individual |u · d| samples, µm (NaN where none).
     times : tuple of int
         The time points averaged (stack numbering, 1 = first after the reference).
     radial : ndarray, shape (n_times, n_paths, n_r), optional
@@ -568,9 +569,9 @@ def make_paths(
                        starts_um=starts if auto else None)
 
 
-def sample_paths(field: DisplacementField, paths: RadialPaths, *,
-                 radial: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
-    """|u| along each path by trilinear interpolation over valid grid points only.
+def sample_paths(field: DisplacementField, paths: RadialPaths, *, radial: bool = False,
+                 component: str = "along") -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+    """The displacement along each path, by trilinear interpolation over valid grid points only.
 
     Parameters
     ----------
@@ -579,25 +580,32 @@ def sample_paths(field: DisplacementField, paths: RadialPaths, *,
     radial : bool
         Also return the radial fraction |u · d| / |u| of each sample (d the path's
         direction): 1 for a field pointing at the centre, 0.5 on average for a random one.
+    component : {"along", "magnitude"}
+        ``"along"``: |u · d|, the displacement along the path (for a field pointing at the
+        centre, its magnitude). Noise across the path does not lift it, where it lifts |u|
+        by about σ²/|u| and flattens the far end of a steep profile. ``"magnitude"``: |u|.
 
     Returns
     -------
     ndarray, float64, shape (n_paths, n_r)
-        |u| in µm; NaN beyond a truncated path's end or where no valid grid point is near.
-        With `radial`, a pair (|u|, radial fraction) of that shape.
+        µm; NaN beyond a truncated path's end or where no valid grid point is near. With
+        `radial`, a pair (value, radial fraction) of that shape.
     """
+    if component not in ("along", "magnitude"):
+        raise ValueError(f"component must be 'along' or 'magnitude', got {component!r}")
     origin, spacing, _ = _grid_geometry(field)
     pts = paths.points()
     vec = interpolate_field(field.u, field.valid, origin, spacing,
                             pts.reshape(-1, 3)).reshape(*pts.shape[:2], 3)
     mag = np.sqrt(np.sum(vec * vec, axis=-1))
-    mag[~paths.active()] = np.nan
-    if not radial:
-        return mag
     along = np.abs(np.sum(vec * paths.directions[:, None, :], axis=-1))
+    value = along if component == "along" else mag
+    value[~paths.active()] = np.nan
+    if not radial:
+        return value
     with np.errstate(invalid="ignore", divide="ignore"):
         frac = np.where(mag > 0, along / mag, np.nan)
-    return mag, frac
+    return value, frac
 
 
 #: Below this mean radial fraction at a radius the field there does not point at the centre

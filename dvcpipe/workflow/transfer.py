@@ -21,7 +21,7 @@ model_displacement(models, points_um) -> ndarray
 move_volume(volume, models, voxel_size) -> (ndarray, int)
     The volume as imaged after its content moved by the model field.
 sample_gain(calibration, paths, models, voxel_size) -> ndarray
-    Gain |model| / |measured| of every path sample.
+    Gain |model · d| / |measured · d| of every path sample (d: the path's direction).
 Transfer
     The record of a calibration: rounds, the powers per round, convergence, time.
 calibrate(profiles, reference, models_of, rescale, *, settings, mask, voxel_size, ...)
@@ -158,7 +158,7 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
 
 def sample_gain(calibration, paths, models: Sequence[CellModel],
                 voxel_size: Sequence[float]) -> np.ndarray:
-    """Gain ``|model| / |measured|`` of every path sample of a calibration field.
+    """Gain ``|model · d| / |measured · d|`` of every path sample of a calibration field.
 
     The calibration field is sampled along `paths` exactly as the data are
     (`dvcpipe.paths.sample_paths`), so the gain holds the correlation's transfer and the
@@ -183,7 +183,9 @@ def sample_gain(calibration, paths, models: Sequence[CellModel],
 
     measured = sample_paths(calibration, paths)
     pts = paths.points()
-    model = np.linalg.norm(model_displacement(models, np.moveaxis(pts, -1, 0)), axis=0)
+    # The same quantity as the samples: the model's component along each path.
+    model = np.abs(np.sum(model_displacement(models, np.moveaxis(pts, -1, 0))
+                          * np.moveaxis(paths.directions, -1, 0)[:, :, None], axis=0))
     with np.errstate(divide="ignore", invalid="ignore"):
         raw = model / measured
     weight = np.clip(model / (MIN_AMPLITUDE_VOX * float(np.min(voxel_size))), 0.0, 1.0)
