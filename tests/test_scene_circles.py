@@ -43,6 +43,31 @@ def test_two_cells_tether_only_with_microbuckling():
     assert out[0.1]["tether_ratio"] > 2.0
     assert out[0.1]["tether_ratio"] > 2.5 * out[1.0]["tether_ratio"]
     assert out[0.1]["compression_ratio"] > out[1.0]["compression_ratio"]
+    assert out[0.1]["compression_peak_ratio"] > out[1.0]["compression_peak_ratio"]
+
+
+def test_band_numbers_peak_is_the_weighted_95th_percentile():
+    # Band: tensile strains 1..100 (weight 1), compressive -2..-200; a mirror-plane element
+    # (weight 0.5) counts half. Unweighted, the 95th percentile of 1..100 by midpoint steps
+    # is 95.5; the compressive one is twice that.
+    t = np.arange(1.0, 101.0)
+    eps = np.concatenate([t, -2.0 * t])
+    band = np.ones(eps.size, bool)
+    none = np.zeros(eps.size, bool)
+    out = two_cells.band_numbers(eps, {"band": band, "side": band, "far": band},
+                                 np.ones(eps.size))
+    assert out["band_tension_p95"] == pytest.approx(95.5)
+    assert out["band_compression_p95"] == pytest.approx(191.0)
+    assert out["compression_peak_ratio"] == pytest.approx(2.0)
+    assert out["compression_ratio"] == pytest.approx(2.0)
+    # The largest tensile value at half weight: total weight 99.5, value k sits at
+    # (k - 0.5) / 99.5 for k <= 99, so the 95th percentile is k = 0.95 * 99.5 + 0.5.
+    w = np.ones(eps.size)
+    w[99] = 0.5
+    out = two_cells.band_numbers(eps, {"band": band, "side": band, "far": band}, w)
+    assert out["band_tension_p95"] == pytest.approx(0.95 * 99.5 + 0.5)
+    assert np.isnan(two_cells.band_numbers(eps, {"band": none, "side": band, "far": band},
+                                           w)["compression_peak_ratio"])
 
 
 def test_results_do_not_depend_on_weak_stiffness():

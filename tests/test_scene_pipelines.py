@@ -1,14 +1,16 @@
 """The ``compare`` and ``collection`` pipeline kinds at toy sizes: outputs, resume, errors."""
 
 import json
+from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from dvcpipe.errors import InputError
 from dvcpipe.pipelines import run_pipeline
 
-ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[1]
 
 SPHERE = """
 [models]
@@ -61,6 +63,7 @@ def test_compare_table_figure_and_resume(tmp_path):
                     FitOptions(method="log", n_boot=20))
     assert cells["n"].to_numpy() == pytest.approx(ref.fits["n"].to_numpy(), rel=1e-12)
     assert set(table.loc[table["source"] == "continuum", "n"]) == {1.0, 2.0}
+    assert np.isnan(table.loc[table["source"] == "model", "n_se"]).all()  # one seed each
     # Normalised curves pass through 1 at r_ref (fitted value for cells, interpolated for
     # models): the measured points straddling 3a lie within the scatter of the fits (±10 %).
     prof = pd.read_csv(out / "profiles.csv")
@@ -74,6 +77,21 @@ def test_compare_table_figure_and_resume(tmp_path):
         "seeds = [0]", f'seeds = [0]\nreuse = ["{(out / "models").as_posix()}"]'))
     second = run_pipeline(again, tmp_path / "out2", workers=1, progress=False)
     assert second["computed"] == 0 and second["reused"] == 2
+
+
+def test_compare_band_is_the_seed_sd_of_the_normalised_log_curves():
+    from dvcpipe.pipelines.compare import _normalised_band
+
+    # u = 5 r^-1 and u = 7 r^-2, normalised at r = 3: log curves -k ln(r/3), k = 1, 2;
+    # mean -1.5 ln(r/3), SD over the pair |ln(r/3)| / sqrt(2).
+    r = np.geomspace(1.0, 10.0, 9)
+    _, u, lo, hi = _normalised_band([(r, 5.0 / r), (r * 1.0, 7.0 / r**2)], 3.0)
+    x = np.log(r / 3.0)
+    np.testing.assert_allclose(np.log(u), -1.5 * x, atol=1e-12)
+    np.testing.assert_allclose(np.log(hi) - np.log(u), np.abs(x) / np.sqrt(2), atol=1e-12)
+    np.testing.assert_allclose(np.log(u) - np.log(lo), np.abs(x) / np.sqrt(2), atol=1e-12)
+    single = _normalised_band([(r, 5.0 / r)], 3.0)
+    np.testing.assert_allclose(single[2], single[1])
 
 
 def test_compare_rejects_r_ref_outside_the_data(tmp_path):
@@ -111,3 +129,15 @@ def test_collection_checks_every_member_first(tmp_path):
     with pytest.raises(InputError, match=r"missing\.toml"):
         run_pipeline(tmp_path / "all.toml", tmp_path / "o", workers=1, progress=False)
     assert not (tmp_path / "o" / "two").exists()
+
+
+def test_shipped_pipeline_files_load_and_all_toml_lists_every_model_file():
+    from dvcpipe.pipelines import load_pipeline
+
+    files = sorted((ROOT / "pipelines").glob("*.toml"))
+    for path in files:
+        load_pipeline(path)  # schema, scene parameters and every sweep combination
+    members = load_pipeline(ROOT / "pipelines" / "all.toml")[1].pipelines
+    names = {Path(m).name for m in members}
+    models = {p.name for p in files if p.name.startswith(("fig", "model_vs_data"))}
+    assert names == models

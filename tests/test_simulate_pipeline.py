@@ -99,10 +99,48 @@ def test_changed_parameters_are_refused_unless_overwrite(tmp_path):
     ({"sweep": {"rho": [0.1]}}, "plot.x"),
     ({"params": {"rho": 0.1}, "sweep": {"connectivity": [4.0], "rho": [1.0]}}, "both"),
     ({"scene": "nowhere", "sweep": {"connectivity": [4.0]}}, "unknown scene"),
+    ({"sweep": []}, "empty list of grids"),
+    ({"sweep": [{"connectivity": [4.0], "seed": [0]}, {"seed": [1], "connectivity": [5.0]}]},
+     r"sweep\[1\]' sweeps seed, connectivity; every \[\[sweep\]\] grid must list "
+     "connectivity, seed"),
 ])
 def test_invalid_configs_are_input_errors(mapping, match):
     with pytest.raises(InputError, match=match):
         from_mapping(pipeline.Config, {"kind": "simulate", **mapping})
+
+
+def test_grids_run_their_union_once_and_summary_has_the_standard_error(tmp_path):
+    # Two grids sharing (C = 8, seed 0): 2 + 3 - 1 runs; C = 5 gets three seeds.
+    cfg = from_mapping(pipeline.Config, {
+        "kind": "simulate", "params": {**TINY, "rho": 0.1},
+        "sweep": [{"connectivity": [8.0], "seed": [0, 1]},
+                  {"connectivity": [5.0, 8.0], "seed": [0, 1, 2]}]})
+    keys = [k for k, _ in pipeline.runs(cfg)]
+    assert keys == ["connectivity-8.0__seed-0", "connectivity-8.0__seed-1",
+                    "connectivity-5.0__seed-0", "connectivity-5.0__seed-1",
+                    "connectivity-5.0__seed-2", "connectivity-8.0__seed-2"]
+    out = pipeline.run(cfg, tmp_path, workers=1, progress=False)
+    assert (out["runs"], out["computed"]) == (6, 6)
+    runs = pd.read_csv(tmp_path / "runs.csv")
+    summary = pd.read_csv(tmp_path / "summary.csv").set_index("connectivity")
+    c5 = runs[runs.connectivity == 5.0].n_power
+    assert summary.loc[5.0, "seeds"] == 3
+    assert summary.loc[5.0, "n_power_se"] == pytest.approx(c5.std(ddof=1) / np.sqrt(3))
+
+
+def test_reuse_copies_identical_runs_from_another_directory(tmp_path):
+    first = config(connectivity=[8.0], rho=[0.1], seed=[0, 1])
+    pipeline.run(first, tmp_path / "a", workers=1, progress=False)
+    # Another file that sweeps seed only (other keys) and asks for one more seed.
+    second = from_mapping(pipeline.Config, {
+        "kind": "simulate", "params": {**TINY, "connectivity": 8.0, "rho": 0.1},
+        "sweep": {"seed": [0, 1, 2]}, "plot": {"x": "seed"},
+        "reuse": [str(tmp_path / "a" / "runs"), str(tmp_path / "missing")]})
+    out = pipeline.run(second, tmp_path / "b", workers=1, progress=False)
+    assert (out["computed"], out["reused"]) == (1, 2)
+    a = pd.read_csv(tmp_path / "a" / "runs.csv").set_index("seed")
+    b = pd.read_csv(tmp_path / "b" / "runs.csv").set_index("seed")
+    assert b.loc[1, "n_power"] == a.loc[1, "n_power"]
 
 
 def test_cli_runs_the_sweep_and_reports_bad_files(tmp_path, capsys):

@@ -19,22 +19,26 @@ A TOML file such as ``pipelines/model_vs_data.toml``::
 
 The cells are fitted with ``u = A r^-n`` (`dvcpipe.fit.fit_cells` on
 `dvcpipe.io.read_decay_table`); each cell's curve is divided by its fitted value at
-``r_ref · a``. Each model (ρ × C) is the seed average of the sphere's in-plane ring profile
-(geometric mean), divided by its value at ``r_ref`` (log–log interpolation); its n is the
-mean ± SD over seeds of the sphere's ``n_power``. The continuum references are the lines
-``r^-2`` (3D linear elasticity) and ``r^-1`` (3D, zero compression stiffness).
+``r_ref · a``. Each model (ρ × C) is the seed average of the sphere's in-plane ring
+profiles, each divided by its value at ``r_ref`` (log–log interpolation; geometric mean),
+drawn with the band exp(mean ± SD) of the seeds' log curves; its n is the mean over seeds
+of the sphere's ``n_power``, with the SD and the standard error SD / sqrt(seeds). The
+continuum references are the lines ``r^-2`` (3D linear elasticity) and ``r^-1`` (3D, zero
+compression stiffness).
 
 Public surface: `Config`, `ModelConfig`, `run` (the protocol of ``dvcpipe run``).
 
 Outputs in ``out_dir``: ``models/<key>.json|.npz`` (one sphere run each, kept: a rerun only
 computes missing ones; ``models.reuse`` lists directories whose identical runs are copied
 instead of recomputed, e.g. those of ``pipelines/fig_sphere.toml``), ``comparison.csv``
-(one row per cell, model and continuum line: source, label, n, n_sd, rho, connectivity,
-runs), ``profiles.csv`` (the normalised curves: source, label, r_over_a, u_norm),
-``model_vs_data.png`` and (from `dvcpipe.pipelines.run_pipeline`) ``config.resolved.json``;
-the runs are stored through `dvcpipe.io.scenes.SceneStore`. As in the ``simulate`` kind, the
-derived table, curves and figure are rebuilt from the stored runs on every invocation; the
-runs themselves are only replaced with ``overwrite``.
+(one row per cell, model and continuum line: source, label, n, n_sd, n_se, rho,
+connectivity, runs; for a cell n_sd and n_se are the fit's standard error, for a model the
+SD over its ``runs`` converged seeds and SD / sqrt(runs)), ``profiles.csv`` (the
+normalised curves: source, label, r_over_a, u_norm), ``model_vs_data.png`` and (from
+`dvcpipe.pipelines.run_pipeline`) ``config.resolved.json``; the runs are stored through
+`dvcpipe.io.scenes.SceneStore`. As in the ``simulate`` kind, the derived table, curves and
+figure are rebuilt from the stored runs on every invocation; the runs themselves are only
+replaced with ``overwrite``.
 """
 
 from __future__ import annotations
@@ -152,7 +156,6 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     from dvcpipe.io import read_decay_table
     from dvcpipe.io.atomic import atomic_path
     from dvcpipe.io.scenes import SceneStore
-    from dvcpipe.network.analysis import mean_profile
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.scenes import plot_model_vs_data
 
@@ -169,8 +172,8 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         u = sub["u_um"].to_numpy(float) / (fit["A"] * (r_ref * a) ** -fit["n"])
         cells[str(fit["cell"])] = (r, u, float(fit["n"]))
         rows.append({"source": "cell", "label": str(fit["cell"]), "n": float(fit["n"]),
-                     "n_sd": float(fit["n_stderr"]), "rho": np.nan, "connectivity": np.nan,
-                     "runs": 1})
+                     "n_sd": float(fit["n_stderr"]), "n_se": float(fit["n_stderr"]),
+                     "rho": np.nan, "connectivity": np.nan, "runs": 1})
     out_dir = Path(out_dir)
     store = SceneStore(out_dir / "models")
     todo = model_runs(config)
@@ -193,20 +196,21 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             unconverged += len(group) - len(good)
             if not good:
                 continue
-            r, u = mean_profile([(res.arrays["r"], res.arrays["u"]) for res in good])
-            u_ref = float(np.exp(np.interp(np.log(r_ref), np.log(r), np.log(u))))
+            r, u, lo, hi = _normalised_band(
+                [(res.arrays["r"], res.arrays["u"]) for res in good], r_ref)
             n = np.array([res.scalars["n_power"] for res in good], dtype=np.float64)
+            n_sd = float(n.std(ddof=1)) if n.size > 1 else np.nan
             label = f"sphere C = {c:g}, ρ = {rho:g}" + (" (microbuckling)" if rho < 1 else "")
-            models[label] = (r, u / u_ref, float(n.mean()))
+            models[label] = (r, u, float(n.mean()), lo, hi, n_sd)
             rows.append({"source": "model", "label": label, "n": float(n.mean()),
-                         "n_sd": float(n.std(ddof=1)) if n.size > 1 else np.nan,
+                         "n_sd": n_sd, "n_se": n_sd / np.sqrt(n.size),
                          "rho": rho, "connectivity": c, "runs": len(good)})
     for p, name in ((2.0, "continuum 3D linear elastic, r^-2"),
                     (1.0, "continuum 3D without compression stiffness, r^-1")):
-        rows.append({"source": "continuum", "label": name, "n": p, "n_sd": 0.0,
+        rows.append({"source": "continuum", "label": name, "n": p, "n_sd": 0.0, "n_se": 0.0,
                      "rho": np.nan, "connectivity": np.nan, "runs": 0})
     for source, group in (("cell", cells), ("model", models)):
-        for label, (r, u, _) in group.items():
+        for label, (r, u, *_) in group.items():
             curves.extend({"source": source, "label": label, "r_over_a": ri, "u_norm": ui}
                           for ri, ui in zip(r, u, strict=True))
 
@@ -222,6 +226,25 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             "reused": len(reused),
             "unconverged": unconverged, "n_cells_mean": float(decay.fits["n"].mean()),
             **{k: str(v) for k, v in paths.items()}}
+
+
+def _normalised_band(curves: list[tuple[np.ndarray, np.ndarray]], r_ref: float):
+    """Seed ensemble of profiles, each normalised to 1 at `r_ref`, on the first one's radii.
+
+    Returns ``r, u, lo, hi``: the geometric mean of the normalised curves and the band
+    exp(mean ± SD) of their logarithms (lo = hi = u for one curve).
+    """
+    r0 = np.asarray(curves[0][0], dtype=np.float64)
+    logs = []
+    for r, u in curves:
+        r, u = np.asarray(r, dtype=np.float64), np.asarray(u, dtype=np.float64)
+        good = np.isfinite(u) & (u > 0)
+        log_u = np.interp(np.log(r0), np.log(r[good]), np.log(u[good]))
+        logs.append(log_u - np.interp(np.log(r_ref), np.log(r0), log_u))
+    logs = np.asarray(logs)
+    mean = logs.mean(axis=0)
+    sd = logs.std(axis=0, ddof=1) if len(logs) > 1 else np.zeros_like(mean)
+    return r0, np.exp(mean), np.exp(mean - sd), np.exp(mean + sd)
 
 
 def _sphere_task(params: dict):

@@ -17,6 +17,23 @@ A TOML file such as ``pipelines/fig3_circle.toml``::
     [plot]
     x = "connectivity"          # the swept parameter on the figure's horizontal axis
 
+An ensemble that needs more seeds in part of the sweep (where networks scatter) is written
+as several grids, ``[[sweep]]`` tables that list the same parameters in the same order; the
+runs are the union of their products (a run two grids share is run once)::
+
+    [[sweep]]                   # above rigidity percolation: seeds agree closely
+    connectivity = [6, 8]
+    rho = [0.1, 1.0]
+    seed = [0, 1, 2]
+    [[sweep]]                   # near it: ten seeds for a mean ± SE
+    connectivity = [3, 4, 5]
+    rho = [0.1, 1.0]
+    seed = [0, 1, 2, 3, 4, 5, 6, 7, 8, 9]
+
+``reuse = ["../results/all/fig3_circle/runs"]`` lists directories of stored runs (of the
+same scene) whose runs with exactly the parameters asked for are copied instead of
+recomputed.
+
 Public surface: `Config` (the file's schema), `run(config, out_dir, ...)` (the protocol of
 ``dvcpipe run``), `runs(config)` (the expanded list of ``(key, params)``),
 `format_summary(summary)` (the terminal table ``dvcpipe simulate`` prints).
@@ -30,9 +47,11 @@ Outputs in ``out_dir``:
 ``runs.csv``
     One row per run: swept parameters, convergence, exponents, strain summary.
 ``summary.csv``
-    Mean, SD and count over seeds (converged runs only) of ``n_power``, ``n_finite`` and
-    ``n_radial`` for each combination of the other swept parameters, with the number of
-    unconverged runs.
+    Mean, SD and standard error (SD / sqrt(seeds)) over seeds of the converged runs of
+    ``n_power``, ``n_finite``, ``n_radial`` and the scene's own numbers (its module's
+    ``SUMMARY``, e.g. the two-cell tether numbers) for each combination of the other swept
+    parameters, with the number of runs, of converged seeds (``seeds``) and of unconverged
+    runs.
 ``n_vs_<x>.png``
     For scenes with a u(r) profile: the exponents against `plot.x` (mean ± SD over seeds)
     beside the ring-averaged u(r) curves (`dvcpipe.plots.network.plot_sweep`).
@@ -86,60 +105,92 @@ class Config:
         Scene name (`dvcpipe.network.scenes.SCENES`).
     params : dict
         Scene parameters shared by every run (the scene's ``Params`` fields).
-    sweep : dict of lists
-        Swept scene parameters; the runs are the Cartesian product, in file order.
+    sweep : dict of lists, or list of them
+        Swept scene parameters; the runs are the Cartesian product, in file order. A list
+        of such grids (``[[sweep]]``, each naming the same parameters in the same order)
+        runs the union of their products.
+    reuse : list of Path
+        Directories of stored runs of this scene; a run stored there with exactly the
+        parameters asked for is copied instead of recomputed (missing directories are
+        skipped).
     plot : PlotConfig
     """
 
     kind: Literal["simulate"] = "simulate"
     scene: str = "circle"
     params: dict[str, Any] = field(default_factory=dict)
-    sweep: dict[str, list[Any]] = field(default_factory=dict)
+    sweep: dict[str, list[Any]] | list[dict[str, list[Any]]] = field(default_factory=dict)
+    reuse: list[Path] = field(default_factory=list)
     plot: PlotConfig = field(default_factory=PlotConfig)
 
     def __post_init__(self) -> None:
         from dvcpipe.network.scenes import get_scene
 
         fields = {f.name for f in dataclasses.fields(get_scene(self.scene).Params)}
-        for table in ("params", "sweep"):
-            for key in getattr(self, table):
+        grids = _grids(self)
+        if not grids:
+            raise InputError("'sweep' is an empty list of grids")
+        names = list(grids[0])
+        for i, grid in enumerate(grids):
+            where = "sweep" if isinstance(self.sweep, dict) else f"sweep[{i}]"
+            if list(grid) != names:
+                raise InputError(f"'{where}' sweeps {', '.join(grid) or 'nothing'}; every "
+                                 f"[[sweep]] grid must list {', '.join(names)} in this order")
+            for key, values in grid.items():
+                if not values:
+                    raise InputError(f"'{where}.{key}' is an empty list")
+        for table, keys in (("params", self.params), ("sweep", names)):
+            for key in keys:
                 if key not in fields:
                     raise InputError(f"unknown scene parameter '{table}.{key}' for scene "
                                      f"{self.scene!r}; allowed: {', '.join(sorted(fields))}")
-        both = set(self.params) & set(self.sweep)
+        both = set(self.params) & set(names)
         if both:
             raise InputError(f"parameter(s) {', '.join(sorted(both))} given in both "
                              "'params' and 'sweep'")
-        for key, values in self.sweep.items():
-            if not values:
-                raise InputError(f"'sweep.{key}' is an empty list")
-        if self.plot.x not in self.sweep:
+        if self.plot.x not in names:
             raise InputError(f"'plot.x' = {self.plot.x!r} is not a swept parameter; "
-                             f"swept: {', '.join(self.sweep) or 'none'}")
+                             f"swept: {', '.join(names) or 'none'}")
         runs(self)  # every combination must be a valid parameter set
 
 
+def swept(config: Config) -> list[str]:
+    """The swept parameter names, in file order."""
+    grids = _grids(config)
+    return list(grids[0]) if grids else []
+
+
+def _grids(config: Config) -> list[dict[str, list[Any]]]:
+    return [config.sweep] if isinstance(config.sweep, dict) else list(config.sweep)
+
+
 def runs(config: Config) -> list[tuple[str, Any]]:
-    """Expand the sweep: ``[(key, params), ...]`` with the scene's validated ``Params``."""
+    """Expand the sweep: ``[(key, params), ...]`` with the scene's validated ``Params``.
+
+    The grids' products in file order; a combination that an earlier grid already gave is
+    not repeated.
+    """
     from dvcpipe.network.scenes import get_scene
 
     params_cls = get_scene(config.scene).Params
-    names = list(config.sweep)
-    out = []
-    for values in itertools.product(*(config.sweep[k] for k in names)):
-        combo = dict(zip(names, values, strict=True))
-        where = "sweep(" + ", ".join(f"{k}={v!r}" for k, v in combo.items()) + ")"
-        try:
-            params = from_mapping(params_cls, {**config.params, **combo}, where)
-        except InputError as exc:
-            if str(exc).startswith(("unknown key", "missing", "'")):
-                raise
-            raise InputError(f"{where}: {exc}") from None
-        out.append((_run_key(combo), params))
-    keys = [k for k, _ in out]
-    if len(set(keys)) != len(keys):
-        raise InputError("the sweep lists repeat a value: two runs would share a key")
-    return out
+    out: dict[str, Any] = {}
+    for grid in _grids(config):
+        names = list(grid)
+        keys = []
+        for values in itertools.product(*(grid[k] for k in names)):
+            combo = dict(zip(names, values, strict=True))
+            where = "sweep(" + ", ".join(f"{k}={v!r}" for k, v in combo.items()) + ")"
+            try:
+                params = from_mapping(params_cls, {**config.params, **combo}, where)
+            except InputError as exc:
+                if str(exc).startswith(("unknown key", "missing", "'")):
+                    raise
+                raise InputError(f"{where}: {exc}") from None
+            keys.append(_run_key(combo))
+            out.setdefault(keys[-1], params)
+        if len(set(keys)) != len(keys):
+            raise InputError("the sweep lists repeat a value: two runs would share a key")
+    return list(out.items())
 
 
 def run(config: Config, out_dir: Path, *, overwrite: bool = False,
@@ -150,8 +201,9 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     Returns
     -------
     dict
-        ``runs`` (total), ``computed`` (this time), ``resumed`` (already stored),
-        ``unconverged``, and the output paths ``runs_csv``, ``summary_csv``, ``figure``.
+        ``runs`` (total), ``computed`` (this time), ``resumed`` (already stored, or
+        copied: ``reused`` of them), ``unconverged``, and the output paths ``runs_csv``,
+        ``summary_csv``, ``figure``.
     """
     from dvcpipe.batch import Task, run_tasks
 
@@ -160,13 +212,16 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     todo = runs(config)
     plain = {key: json_safe(p) for key, p in todo}
     stored = set() if overwrite else store.done(plain)
+    reused = store.reuse(config.reuse, {k: p for k, p in plain.items() if k not in stored},
+                         scene=config.scene)
+    stored |= reused
     tasks = [Task(key, _simulate_task, (config.scene, plain[key])) for key, _ in todo]
     computed = run_tasks(tasks, is_done=lambda key: key in stored, on_result=store.save,
                          scheduler=scheduler, workers=workers, progress=progress,
                          desc=f"simulate {config.scene}")
     results = {key: store.load(key) for key, _ in todo}
-    table = _runs_table(results, list(config.sweep))
-    summary = _summary_table(table, list(config.sweep))
+    table = _runs_table(results, swept(config))
+    summary = _summary_table(table, swept(config), _summarised(config.scene))
     paths = {"runs_csv": out_dir / "runs.csv", "summary_csv": out_dir / "summary.csv"}
     with atomic_path(paths["runs_csv"]) as tmp:
         table.to_csv(tmp, index=False)
@@ -174,6 +229,7 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         summary.to_csv(tmp, index=False)
     paths.update(_figures(config, table, results, out_dir))
     return {"runs": len(todo), "computed": len(computed), "resumed": len(todo) - len(computed),
+            "reused": len(reused),
             "unconverged": int((~table["converged"].astype(bool)).sum()),
             **{k: str(v) for k, v in paths.items()}}
 
@@ -189,13 +245,14 @@ def format_summary(summary: dict[str, Any]) -> str:
     import pandas as pd
 
     table = pd.read_csv(summary["summary_csv"])
-    cols = [c for c in table.columns if not c.endswith(("_mean", "_sd"))]
+    cols = [c for c in table.columns if not c.endswith(("_mean", "_sd", "_se"))]
     view = table[cols].copy()
     for name in (e for e in _EXPONENTS if f"{e}_mean" in table.columns):
         view[name] = [_mean_sd(m, sd) for m, sd in
                       zip(table[f"{name}_mean"], table[f"{name}_sd"], strict=True)]
+    reused = f" ({summary['reused']} copied)" if summary.get("reused") else ""
     lines = [f"{summary['runs']} runs: {summary['computed']} computed, "
-             f"{summary['resumed']} resumed, {summary['unconverged']} unconverged",
+             f"{summary['resumed']} resumed{reused}, {summary['unconverged']} unconverged",
              view.to_string(index=False) if len(view) else "(no runs)",
              "exponents: mean ± SD over seeds of the converged runs (no SD for one run)"]
     if summary["unconverged"]:
@@ -257,7 +314,14 @@ def _runs_table(results: dict, swept: list[str]):
     return pd.DataFrame(rows)
 
 
-def _summary_table(table, swept: list[str]):
+def _summarised(scene: str) -> tuple[str, ...]:
+    """The scalars aggregated over seeds: the exponents and the scene's own (``SUMMARY``)."""
+    from dvcpipe.network.scenes import get_scene
+
+    return _EXPONENTS + tuple(getattr(get_scene(scene), "SUMMARY", ()))
+
+
+def _summary_table(table, swept: list[str], names: tuple[str, ...] = _EXPONENTS):
     import pandas as pd
 
     groups = [k for k in swept if k != "seed"]
@@ -268,10 +332,14 @@ def _summary_table(table, swept: list[str]):
         good = ok.loc[ok.index.intersection(sub.index)]
         row = dict(zip(groups, combo, strict=True))
         row["runs"] = len(sub)
+        row["seeds"] = len(good)
         row["unconverged"] = len(sub) - len(good)
-        for name in (e for e in _EXPONENTS if e in table.columns):
-            row[f"{name}_mean"] = good[name].mean()
-            row[f"{name}_sd"] = good[name].std(ddof=1) if len(good) > 1 else float("nan")
+        for name in (e for e in names if e in table.columns):
+            values = good[name].dropna()
+            sd = values.std(ddof=1) if len(values) > 1 else float("nan")
+            row[f"{name}_mean"] = values.mean()
+            row[f"{name}_sd"] = sd
+            row[f"{name}_se"] = sd / np.sqrt(len(values))
         rows.append(row)
     return pd.DataFrame(rows)
 

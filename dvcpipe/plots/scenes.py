@@ -37,10 +37,14 @@ def scene_figures(scene: str, results: dict) -> dict[str, Figure]:
     from dvcpipe.network.scenes import get_scene
 
     ok = {k: r for k, r in results.items() if r.scalars.get("converged")}
-    if not ok:
-        return {}
-    return {name: _PLOTS[spec.kind](ok, **spec.options)
-            for name, spec in get_scene(scene).figures().items()}
+    figures = {}
+    for name, spec in get_scene(scene).figures().items():
+        runs = ok
+        if spec.kind == "strain_maps":  # only runs stored with their fields (store_fields)
+            runs = {k: r for k, r in ok.items() if "strain" in r.arrays}
+        if runs:
+            figures[name] = _PLOTS[spec.kind](runs, **spec.options)
+    return figures
 
 
 def _groups(results: dict, names=("rho", "connectivity", "law")) -> dict[tuple, list]:
@@ -180,8 +184,7 @@ def plot_two_cells(results: dict) -> Figure:
 
 
 def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
-                       models: dict[str, tuple[np.ndarray, np.ndarray, float]], *,
-                       r_ref: float = 2.0) -> Figure:
+                       models: dict[str, tuple], *, r_ref: float = 2.0) -> Figure:
     """Measured and modelled decay curves, normalised, with the continuum lines.
 
     Parameters
@@ -189,7 +192,9 @@ def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
     cells : dict
         Cell label → ``(r/a, u/u(r_ref), n)``: measured curves, already normalised.
     models : dict
-        Model label → ``(r/a, u/u(r_ref), n)``.
+        Model label → ``(r/a, u/u(r_ref), n)``, or ``(r/a, u/u(r_ref), n, lo, hi, n_sd)``
+        for a seed ensemble: the band ``lo``–``hi`` of the curves (drawn shaded) and the
+        SD of n over seeds (an error bar).
     r_ref : float
         The radius (units of a) where every curve is 1.
 
@@ -203,8 +208,12 @@ def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
     ax, ax_n = fig.subplots(1, 2, gridspec_kw={"width_ratios": [3, 2]})
     for i, (label, (r, u, _)) in enumerate(cells.items()):
         ax.loglog(r, u, "o", ms=3, color=_colour(i), mfc="none", label=f"cell {label}")
-    for j, (label, (r, u, _)) in enumerate(models.items()):
-        ax.loglog(r, u, "-", lw=1.6, color=("k", "0.45", "C9", "C8")[j % 4], label=label)
+    model_colours = [("k", "0.45", "C9", "C8")[j % 4] for j in range(len(models))]
+    for colour, (label, (r, u, *band)) in zip(model_colours, models.items(), strict=True):
+        ax.loglog(r, u, "-", lw=1.6, color=colour, label=label)
+        if len(band) >= 3:
+            ax.fill_between(r, band[1], band[2], color=colour, alpha=0.18, lw=0,
+                            label=f"{label}: ± SD over seeds" if len(models) < 3 else None)
     all_r = np.concatenate([v[0] for v in (*cells.values(), *models.values())])
     rr = np.geomspace(max(all_r.min(), 1.0), all_r.max(), 20)
     for p, ls in ((1, ":"), (2, "--")):
@@ -216,8 +225,10 @@ def plot_model_vs_data(cells: dict[str, tuple[np.ndarray, np.ndarray, float]],
     ax.legend(fontsize=6, ncol=2)
     labels = [f"cell {k}" for k in cells] + list(models)
     ns = [v[2] for v in cells.values()] + [v[2] for v in models.values()]
-    colours = [_colour(i) for i in range(len(cells))] + ["k"] * len(models)
-    ax_n.barh(range(len(ns)), ns, color=colours)
+    colours = [_colour(i) for i in range(len(cells))] + model_colours
+    errs = [0.0] * len(cells) + [v[5] if len(v) > 5 and np.isfinite(v[5]) else 0.0
+                                 for v in models.values()]
+    ax_n.barh(range(len(ns)), ns, color=colours, xerr=errs, ecolor="0.3", capsize=2)
     ax_n.set_yticks(range(len(ns)), labels, fontsize=7)
     for p in (1, 2):
         ax_n.axvline(p, color="0.5", ls=":" if p == 1 else "--", lw=0.9)

@@ -3,6 +3,8 @@
 Public surface
 --------------
 NAME = "two_cells"
+SUMMARY
+    The tether and densification numbers a sweep aggregates over seeds.
 Params
     Shared network parameters plus resolution a/h, the region size, the cell's height above
     the symmetry boundary, contraction, band geometry and fit range.
@@ -45,6 +47,11 @@ opposite the band (``|x| <= a``, ``d + a <= y <= 2d``). On the strong elements:
 ``compression_ratio``
     Mean magnitude of the compressive strains over the mean tensile strain in the band
     (the study: above 2 with microbuckling, densification of the band).
+``compression_peak_ratio``
+    The same with peak values: the 95th percentile of the compressive strain magnitudes
+    over that of the tensile strains in the band (``band_compression_p95``,
+    ``band_tension_p95``). A percentile rather than the largest element, so that one
+    element does not set it.
 ``far_ratio``
     Tensile strain in the band over that in the far band (same distance from the cell, the
     other side): what the neighbouring cell adds.
@@ -81,9 +88,14 @@ from dvcpipe.network.scenes._common import (
     strain_histogram,
 )
 
-__all__ = ["NAME", "Params", "TwoCellModel", "band_masks", "build", "figures", "simulate"]
+__all__ = ["NAME", "SUMMARY", "Params", "TwoCellModel", "band_masks", "build", "figures",
+           "simulate"]
 
 NAME = "two_cells"
+
+# Aggregated over seeds by the ``simulate`` pipeline (summary.csv).
+SUMMARY = ("tether_ratio", "tether_share", "far_ratio", "compression_ratio",
+           "compression_peak_ratio")
 
 PLANES = [Plane(0), Plane(1)]
 
@@ -194,8 +206,9 @@ def simulate(params: Params) -> SceneResult:
     -------
     SceneResult
         ``scalars``: convergence and size, ``tether_ratio``, ``tether_share``,
-        ``compression_ratio``, ``far_ratio``, ``band_tension_mean``,
-        ``band_compression_mean`` (NaN when unconverged), the ring-profile fits
+        ``compression_ratio``, ``compression_peak_ratio``, ``far_ratio``,
+        ``band_tension_mean``, ``band_compression_mean``, ``band_tension_p95``,
+        ``band_compression_p95`` (NaN when unconverged), the ring-profile fits
         ``n_power``, ``n_finite``, ... and ``strain_*``. ``arrays``: ``r``, ``u``, ``u_sd``,
         ``u_radial``, ``count``; ``strain_bins``, ``strain_counts``; with ``store_fields``
         (default) the fields for the maps.
@@ -229,7 +242,8 @@ def band_numbers(strain: np.ndarray, masks: dict[str, np.ndarray], weights: np.n
     (`_common.plane_weights`), so the numbers are those of the full two-cell network.
     """
     keys = ("tether_ratio", "tether_share", "far_ratio", "compression_ratio",
-            "band_tension_mean", "band_compression_mean")
+            "compression_peak_ratio", "band_tension_mean", "band_compression_mean",
+            "band_tension_p95", "band_compression_p95")
     if not valid:
         return dict.fromkeys(keys, float("nan"))
     eps = np.asarray(strain, dtype=np.float64)
@@ -239,15 +253,34 @@ def band_numbers(strain: np.ndarray, masks: dict[str, np.ndarray], weights: np.n
     ten, com = band > 0, band < 0
     mean_t = float(np.average(band[ten], weights=w[ten])) if ten.any() else float("nan")
     mean_c = float(-np.average(band[com], weights=w[com])) if com.any() else float("nan")
+    peak_t = _weighted_quantile(band[ten], w[ten], 0.95)
+    peak_c = _weighted_quantile(-band[com], w[com], 0.95)
     with np.errstate(divide="ignore", invalid="ignore"):
         return {
             "tether_ratio": tension["band"] / tension["side"],
             "tether_share": tension["band"] / (tension["band"] + tension["side"]),
             "far_ratio": tension["band"] / tension["far"],
             "compression_ratio": mean_c / mean_t,
+            "compression_peak_ratio": peak_c / peak_t,
             "band_tension_mean": mean_t,
             "band_compression_mean": mean_c,
+            "band_tension_p95": peak_t,
+            "band_compression_p95": peak_c,
         }
+
+
+def _weighted_quantile(values: np.ndarray, weights: np.ndarray, q: float) -> float:
+    """Quantile `q` of `values` with `weights` (NaN when empty).
+
+    The inverse of the weighted empirical distribution, each value at the middle of its
+    weight's step.
+    """
+    if values.size == 0:
+        return float("nan")
+    order = np.argsort(values)
+    v, w = values[order], weights[order].astype(np.float64)
+    cum = (np.cumsum(w) - 0.5 * w) / w.sum()
+    return float(np.interp(q, cum, v))
 
 
 def figures() -> dict[str, FigureSpec]:
