@@ -3,6 +3,8 @@
 Public surface
 --------------
 NAME = "tension"
+SUMMARY
+    The Poisson ratios at the first and last applied strain, aggregated over seeds.
 Params
     Shared network parameters plus the region size and the applied strains.
 build(params, strain) -> TensionModel
@@ -71,9 +73,13 @@ from dvcpipe.network.scenes._common import (
     solve_scene,
 )
 
-__all__ = ["NAME", "Params", "TensionModel", "build", "figures", "poisson_small_strain", "simulate"]
+__all__ = ["NAME", "SUMMARY", "Params", "TensionModel", "build", "figures",
+           "poisson_small_strain", "simulate"]
 
 NAME = "tension"
+
+# Aggregated over seeds by the ``simulate`` pipeline (summary.csv).
+SUMMARY = ("poisson_small", "poisson_large")
 
 PLANES = [Plane(0), Plane(1)]
 
