@@ -89,29 +89,44 @@ def _stat(runs: pd.DataFrame, column: str) -> tuple[float, float, int, float]:
     return float(v.mean()), sd / np.sqrt(v.size) if v.size > 1 else np.nan, v.size, sd
 
 
+def _robust(m: float, se: float, p: float, t: float, e: float) -> str:
+    """The verdict if it holds for m - e, m and m + e (e: the resolution error), else
+    inconclusive."""
+    verdicts = {_verdict(x, se, p, t) for x in (m - e, m, m + e)}
+    return verdicts.pop() if len(verdicts) == 1 else "inconclusive"
+
+
 def circle_rows(results: Path) -> list[Row]:
     runs = _pick(_runs(results, "fig3_circle"), law="bilinear")
     res = _runs(results, "fig_resolution")
     rows = []
-    # n at C = 5 from a/h = 3 to 4 (both rho): how far the near-percolation numbers move.
-    shift = {}
+    # The resolution error of a/h = 2 near percolation: n at C = 5, a/h = 4 minus a/h = 2
+    # (fig_resolution), per rho and column; applied to the C <= 5 rows.
+    error, fine = {}, {}
     for rho in (0.1, 1.0):
-        m3 = _stat(_pick(res, rho=rho, resolution=3.0), "n_power")[0]
-        m4 = _stat(_pick(res, rho=rho, resolution=4.0), "n_power")[0]
-        shift[rho] = abs(m4 - m3)
+        for col in ("n_power", "n_finite"):
+            m2 = _stat(_pick(res, rho=rho, resolution=2.0), col)[0]
+            fine[rho, col] = _stat(_pick(res, rho=rho, resolution=4.0), col)
+            error[rho, col] = abs(fine[rho, col][0] - m2)
     cmd = _command("fig3_circle")
     for cs, label in (((5.0, 6.0, 7.0, 8.0), "C = 5–8"), ((2.5, 3.0, 3.5), "C = 2.5–3.5")):
         parts, verdicts = [], []
         for c in cs:
             m, se, n, sd = _stat(_pick(runs, rho=0.1, connectivity=c), "n_power")
-            v = _verdict(m, se, 0.5, 0.05)
-            if c <= 5.0 and v != "inconclusive" and shift[0.1] > abs(m - 0.5) - 0.05:
-                v = "inconclusive"
+            e = error[0.1, "n_power"] if c <= 5.0 else 0.0
+            verdicts.append(_robust(m, se, 0.5, 0.05, e))
             parts.append(f"C = {c:g}: {_fmt(m, se, n)}")
-            verdicts.append(v)
         rows.append(Row(f"free circle, ρ = 0.1: n ≈ 0.5 over most C ({label})",
                         "circle, a/h = 2, b = 50a, A r^-n over 2a–10a", "; ".join(parts),
-                        _majority(verdicts), _reason(verdicts, "0.5 ± 0.05"), cmd))
+                        _majority(verdicts), _reason(verdicts, "0.5 ± 0.05")
+                        + (f"; C ≤ 5 must hold within the a/h = 2 resolution error "
+                           f"{error[0.1, 'n_power']:.2f} (measured at C = 5)"), cmd))
+    m, se, n, _ = fine[0.1, "n_power"]
+    rows.append(Row("free circle, ρ = 0.1: n ≈ 0.5 (C = 5, resolved)",
+                    "circle, C = 5, a/h = 4 (converged: a/h = 3 gives "
+                    f"{_stat(_pick(res, rho=0.1, resolution=3.0), 'n_power')[0]:.2f})",
+                    _fmt(m, se, n), _verdict(m, se, 0.5, 0.05), "against 0.5 ± 0.05",
+                    _command("fig_resolution")))
     # the drop from rho = 1 to 0.1, paired by seed
     parts, verdicts = [], []
     for c in (5.0, 6.0, 7.0, 8.0):
@@ -132,10 +147,16 @@ def circle_rows(results: Path) -> list[Row]:
     for c in (5.0, 6.0, 7.0, 8.0):
         m, se, n, sd = _stat(_pick(runs, rho=1.0, connectivity=c), "n_finite")
         parts.append(f"C = {c:g}: {_fmt(m, se, n)}")
-        verdicts.append(_verdict(m, se, 0.89, 0.04))
+        e = error[1.0, "n_finite"] if c <= 5.0 else 0.0
+        verdicts.append(_robust(m, se, 0.89, 0.04, e))
     rows.append(Row("free circle, ρ = 1: n = 0.89 ± 0.04 (A r^-n + B r^n)",
                     "circle; A r^-n + B r^n over 2a–40a", "; ".join(parts),
                     _majority(verdicts), _reason(verdicts, "0.89 ± 0.04"), cmd))
+    m, se, n, _ = fine[1.0, "n_finite"]
+    rows.append(Row("free circle, ρ = 1: n = 0.89 ± 0.04 (C = 5, resolved)",
+                    "circle, C = 5, a/h = 4, A r^-n + B r^n", _fmt(m, se, n),
+                    _verdict(m, se, 0.89, 0.04), "against 0.89 ± 0.04; 2 SE > 0.1 is "
+                    "inconclusive", _command("fig_resolution")))
     parts, verdicts = [], []
     for rho in (0.1, 1.0):
         m, se, n, sd = _stat(_pick(runs, rho=rho, connectivity=4.0), "n_power")
@@ -175,7 +196,7 @@ def rho_row(results: Path) -> Row:
     m1 = _stat(_pick(runs, rho=0.1, connectivity=8.0), "n_power")
     gap = m1[0] - m01[0]
     se = np.hypot(m01[1], m1[1])
-    return Row("any ρ well below 1 behaves like ρ = 0.1", "circle, C = 8 (and 5), ρ swept",
+    return Row("any ρ well below 1 behaves like ρ = 0.1", "circle, C = 8, ρ swept, 3 seeds",
                "C = 8: " + ", ".join(parts),
                "disagrees" if gap > 0.05 + 2 * se else "agrees",
                f"n(0.1) − n(0.01) = {gap:.2f} ± {se:.2f} at C = 8: n keeps falling with ρ",
@@ -186,18 +207,19 @@ def boundary_rows(results: Path) -> list[Row]:
     free = _pick(_runs(results, "fig3_circle"), law="bilinear")
     fixed = _runs(results, "fig_boundary")
     rows = []
-    for rho, p, col in ((0.1, 0.5, "n_power"), (1.0, 0.89, "n_finite")):
+    for rho, p, t, col in ((0.1, 0.5, 0.05, "n_power"), (1.0, 0.89, 0.04, "n_finite")):
         parts, closer = [], []
         for c in (5.0, 8.0):
             mf = _stat(_pick(free, rho=rho, connectivity=c), col)
             mx = _stat(_pick(fixed, rho=rho, connectivity=c, outer_ratio=50.0), col)
             parts.append(f"C = {c:g}: free {mf[0]:.2f} ± {mf[1]:.2f}, fixed {mx[0]:.2f} ± "
                          f"{mx[1]:.2f}")
-            closer.append("fixed" if abs(mx[0] - p) < abs(mf[0] - p) else "free")
+            closer.append(f"C = {c:g} free {_verdict(mf[0], mf[1], p, t)}, fixed "
+                          f"{_verdict(mx[0], mx[1], p, t)}")
         rows.append(Row(f"boundary: published free-edge n = {p} (ρ = {rho:g}) — free or "
-                        "fixed edge?", f"circle vs fixed_circle, b = 50a, {col}",
-                        "; ".join(parts), "—",
-                        f"nearer the published {p}: " + ", ".join(closer) + " (C = 5, 8)",
+                        "fixed edge?", f"circle vs fixed_circle, b = 50a, a/h = 2, {col}",
+                        "; ".join(parts), "—", "; ".join(closer)
+                        + " (docs/reproduction.md: the boundary question)",
                         _command("fig_boundary")))
     parts = []
     for rho in (0.1, 1.0):
@@ -214,14 +236,21 @@ def boundary_rows(results: Path) -> list[Row]:
 
 def resolution_row(results: Path) -> Row:
     res = _runs(results, "fig_resolution")
-    parts = []
+    parts, settled = [], []
     for rho in (0.1, 1.0):
         vals = [_stat(_pick(res, rho=rho, resolution=h), "n_power") for h in (2.0, 3.0, 4.0)]
         parts.append(f"ρ = {rho:g}: " + " → ".join(f"{m:.2f} ± {se:.2f}"
                                                    for m, se, _, _ in vals))
+        step = abs(vals[2][0] - vals[1][0])
+        settled.append(step <= 2 * np.hypot(vals[1][1], vals[2][1]))
+        parts[-1] += f" (3 → 4: {vals[2][0] - vals[1][0]:+.2f})"
     return Row("resolution at C = 5: does n converge by a/h = 4?",
-               "circle, C = 5, a/h = 2 → 3 → 4, 5 seeds", "; ".join(parts), "—",
-               "see docs/reproduction.md", _command("fig_resolution"))
+               "circle, C = 5, a/h = 2 → 3 → 4, 5 seeds, A r^-n over 2a–10a",
+               "; ".join(parts), "converges" if all(settled) else "not settled",
+               "a/h = 3 → 4 within 2 SE for " + ", ".join(
+                   f"ρ = {r:g}: {'yes' if ok else 'no'}"
+                   for r, ok in zip((0.1, 1.0), settled, strict=True))
+               + "; a/h = 2 reads lower", _command("fig_resolution"))
 
 
 def sphere_rows(results: Path) -> list[Row]:
@@ -261,17 +290,22 @@ def two_cell_rows(results: Path) -> list[Row]:
                     "band/side tension > 1.5 only with ρ = 0.1", _command("fig_two_cells")))
     mean = _stat(_pick(runs, rho=0.1), "compression_ratio")
     peak = _stat(_pick(runs, rho=0.1), "compression_peak_ratio")
-    far = [_stat(_pick(sep, rho=0.1, height=d), "compression_peak_ratio")[0]
-           for d in sorted(sep["height"].unique())]
+    by_sep = {2 * d: _stat(_pick(sep, rho=0.1, height=float(d)), "compression_peak_ratio")
+              for d in sorted(sep["height"].unique())}
+    above = [f"{k:g}a" for k, (m, se, _, _) in by_sep.items() if m - 2 * se > 2]
     v_mean = "agrees" if mean[0] - 2 * mean[1] > 2 else "disagrees"
     v_peak = "agrees" if peak[0] - 2 * peak[1] > 2 else "disagrees"
+    verdict = v_mean if v_mean == v_peak and not (above and v_mean == "disagrees") \
+        else "inconclusive"
     rows.append(Row("two cells: compressive strain in the band exceeds twice the tensile",
-                    "two_cells, C = 8, ρ = 0.1, cells 8a apart",
-                    f"mean ratio {_fmt(*mean)}; 95th-percentile ratio {_fmt(*peak)}",
-                    "disagrees" if "disagrees" in (v_mean, v_peak) and v_mean == v_peak
-                    else "inconclusive" if v_mean != v_peak else "agrees",
-                    f"band means: {v_mean}; peaks: {v_peak}; peak ratio over 4a–20a "
-                    f"separation {min(far):.2f}–{max(far):.2f}", _command("fig_two_cells")))
+                    "two_cells, C = 8, ρ = 0.1, cells 8a apart; and 4a–20a apart",
+                    f"8a apart: mean ratio {_fmt(*mean)}, 95th-percentile ratio "
+                    f"{_fmt(*peak)}; peak ratio 4a–20a apart: "
+                    + ", ".join(f"{k:g}a {m:.2f}" for k, (m, *_) in by_sep.items()),
+                    verdict,
+                    f"band means below 2 at every separation; peaks above 2 (by 2 SE) at "
+                    f"{', '.join(above) or 'none'}; the study's measure is not stated",
+                    _command("fig_two_cells") + ", " + _command("fig_two_cells_separation")))
     parts = []
     for d in sorted(sep["height"].unique()):
         m = _stat(_pick(sep, rho=0.1, height=float(d)), "tether_ratio")
@@ -310,11 +344,32 @@ def tension_row(results: Path) -> Row:
     text = "; ".join(f"C = {c:g}, ρ = {r:g}: {v:.2f}" for (c, r), v in sorted(parts.items()))
     c, r, s = best[1]
     return Row("uniaxial tension: ν > 1 (negative compressibility in 2D)",
-               "tension, 60 × 60 h, strains 0.1 %–50 %, C = 3, 4, 5, 8",
+               "tension, 60 × 60 h, strains 0.1 %–50 %, C = 5, 6, 8",
                "largest ν per (C, ρ): " + text,
                "agrees" if best[0] > 1 else "disagrees",
                f"largest ν {best[0]:.2f} at C = {c:g}, ρ = {r:g}, strain {s:.0%}",
                _command("fig_tension"))
+
+
+def ensemble_table(results: Path, stem: str, column: str = "n_power",
+                   law: str | None = "bilinear") -> str:
+    """Markdown table of one 2D sweep: mean ± SE (seed SD, converged/run) per C and ρ."""
+    table = pd.read_csv(results / stem / "runs.csv")
+    if law is not None and "law" in table.columns:
+        table = table[table["law"] == law]
+    lines = [f"`{stem}` — {column}: mean ± SE (seed SD; converged of run)", "",
+             "| C | ρ = 0.1 | ρ = 1 |", "|---|---|---|"]
+    for c in sorted(table["connectivity"].unique(), reverse=True):
+        cells = []
+        for rho in (0.1, 1.0):
+            sub = _pick(table, connectivity=float(c), rho=rho)
+            ok = sub[sub["converged"].astype(bool)]
+            m, se, n, sd = _stat(ok, column)
+            sd_text = f"{sd:.2f}" if np.isfinite(sd) else "–"
+            se_text = f"{se:.2f}" if np.isfinite(se) else "–"
+            cells.append(f"{m:.2f} ± {se_text} ({sd_text}; {n}/{len(sub)})")
+        lines.append(f"| {c:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
 
 
 def _majority(verdicts: list[str]) -> str:
@@ -330,9 +385,16 @@ def _reason(verdicts: list[str], target: str | None) -> str:
 
 def main(argv: list[str]) -> None:
     results = Path(argv[0]) if argv else ROOT / "results" / "all"
-    rows = [*circle_rows(results), wlc_row(results), rho_row(results),
-            *boundary_rows(results), resolution_row(results), *sphere_rows(results),
-            *two_cell_rows(results), tension_row(results)]
+    rows = []
+    for build in (circle_rows, wlc_row, rho_row, boundary_rows, resolution_row, sphere_rows,
+                  two_cell_rows, tension_row):
+        try:
+            made = build(results)
+        except FileNotFoundError as exc:
+            print(f"skipped {build.__name__}: {exc.filename} not found (run its pipeline)",
+                  file=sys.stderr)
+            continue
+        rows.extend(made if isinstance(made, list) else [made])
     table = pd.DataFrame([r.__dict__ for r in rows])
     OUT.parent.mkdir(parents=True, exist_ok=True)
     table.to_csv(OUT, index=False)
@@ -342,6 +404,10 @@ def main(argv: list[str]) -> None:
     for r in rows:
         print(f"| {r.claim} | {r.scene} | {r.model} | {r.verdict} | {r.reason} | "
               f"{r.command} |")
+    for stem in ("fig3_circle", "fig_fixed_boundary", "fig_ellipse"):
+        if (results / stem / "runs.csv").exists():
+            for column in ("n_power", "n_finite"):
+                print("\n" + ensemble_table(results, stem, column))
     print(f"\nwrote {OUT}")
 
 
