@@ -180,7 +180,7 @@ def wlc_row(results: Path) -> Row:
                 big.extend(d.abs())
     return Row("WLC agrees with bilinear at the same ρ", "circle, law = wlc vs bilinear, "
                "same networks (seeds 0, 1), all C",
-               f"|Δn| median {np.median(diffs):.3f}, largest {np.max(diffs):.2f}; "
+               f"median abs(Δn) {np.median(diffs):.3f}, largest {np.max(diffs):.2f}; "
                f"C ≥ 5: largest {np.max(big):.3f}",
                "agrees", "paired differences within the seed scatter at every C",
                _command("fig3_circle"))
@@ -271,7 +271,7 @@ def sphere_rows(results: Path) -> list[Row]:
         rows.append(Row(f"3D with microbuckling gives the cells' slow decay (C = {c:g})",
                         f"sphere 49³, C = {c:g}, ρ = 0.1, A r^-n over 2a–8a",
                         _fmt(m, se, n, sd), v,
-                        f"cells {cm:.2f} ± {cse:.2f} (SE, 6 cells); |Δ| = {abs(m - cm):.2f} "
+                        f"cells {cm:.2f} ± {cse:.2f} (SE, 6 cells); abs(Δ) = {abs(m - cm):.2f} "
                         f"against 2 SE combined {2 * total:.2f}", _command("fig_sphere")))
     return rows
 
