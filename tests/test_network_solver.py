@@ -371,6 +371,26 @@ def test_unconverged_solve_is_flagged():
               max_iterations=1, max_step_cuts=0, strict=True)
 
 
+def test_iteration_budget_stops_the_whole_solve():
+    # The diluted annulus needs more Newton iterations than this budget over all its load
+    # steps; with the budget spent the solve must stop unconverged, at the budget exactly
+    # (its last predictor included), and say why, however many cuts it has left.
+    nodes, elements, k, prescribed = diluted_annulus()
+    free = solve(nodes, elements, stiffness=k, law=Bilinear(0.01), prescribed=prescribed)
+    assert free.converged and free.iterations > 6
+    with pytest.warns(RuntimeWarning, match="did not converge"):
+        sol = solve(nodes, elements, stiffness=k, law=Bilinear(0.01), prescribed=prescribed,
+                    max_total_iterations=4, load_steps=4)
+    assert not sol.converged
+    assert sol.iterations == 4
+    assert "budget of 4 Newton iterations" in sol.info["message"]
+    # A budget the solve does not reach changes nothing.
+    same = solve(nodes, elements, stiffness=k, law=Bilinear(0.01), prescribed=prescribed,
+                 max_total_iterations=free.iterations)
+    assert same.converged and same.iterations == free.iterations
+    np.testing.assert_array_equal(same.u, free.u)
+
+
 # --------------------------------------------------------------------------- bad input
 
 
@@ -398,6 +418,7 @@ def _good():
         ({"stiffness": np.array([1.0, -1.0, 1.0])}, "positive"),
         ({"law": "bilinear"}, "law must provide"),
         ({"tol": 0.0}, "tol"),
+        ({"max_total_iterations": 0}, "max_total_iterations"),
     ],
 )
 def test_invalid_input_is_input_error(change, match):

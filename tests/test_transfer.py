@@ -14,7 +14,14 @@ from dvcpipe.errors import InputError
 from dvcpipe.paths import CellBody, PathSpec
 from dvcpipe.pipelines.experiment import TransferConfig
 from dvcpipe.workflow import rescaled, sample_cells, transfer
-from dvcpipe.workflow.transfer import CellModel, calibrate, model_displacement, move_volume
+from dvcpipe.workflow.transfer import (
+    CellModel,
+    _half_way_source,
+    calibrate,
+    calibration_pair,
+    model_displacement,
+    move_volume,
+)
 
 SHAPE, VS = (24, 72, 72), (1.0, 1.0, 1.0)
 CENTRE = tuple((s - 1) / 2 for s in SHAPE)
@@ -55,6 +62,31 @@ def test_move_volume_places_content_at_the_displaced_position(monkeypatch):
         X = optimize.fsolve(lambda X, xv=xv: X + model_displacement([m], X[:, None])[:, 0]
                             - xv, xv)
         assert moved[tuple(xv.astype(int))] == pytest.approx(volume(*X), abs=2e-3)
+
+
+def test_calibration_pair_is_displaced_by_the_model_field():
+    # First image: content of X at X - u(X)/2; second: at X + u(X)/2; so the pair's
+    # displacement at a point x of the first image is u(X) with X - u(X)/2 = x. X is solved
+    # independently (scipy root) and both images compared with the analytic volume.
+    k = 2 * np.pi / 18.0
+    z, y, x = np.indices(SHAPE, dtype=np.float64)
+
+    def volume(z, y, x):
+        return np.sin(k * y) * np.cos(k * x) + 0.5 * np.sin(k * z + 0.3)
+
+    m = CellModel(CENTRE, A_CELL, U0 * A_CELL ** N, N, -1.0)
+    first, second = calibration_pair(volume(z, y, x).astype(np.float32), [m], VS)
+    half = [CellModel(m.centre_um, m.radius_um, 0.5 * m.A, m.n, m.sign)]
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        xv = np.array([rng.integers(4, s - 4) for s in SHAPE], dtype=np.float64)
+        X1 = optimize.fsolve(lambda X, xv=xv: X - model_displacement(half, X[:, None])[:, 0]
+                             - xv, xv)
+        X2 = optimize.fsolve(lambda X, xv=xv: X + model_displacement(half, X[:, None])[:, 0]
+                             - xv, xv)
+        assert first[tuple(xv.astype(int))] == pytest.approx(volume(*X1), abs=2e-3)
+        assert second[tuple(xv.astype(int))] == pytest.approx(volume(*X2), abs=2e-3)
+        np.testing.assert_allclose(_half_way_source([m], xv[:, None])[:, 0], X1, atol=1e-6)
 
 
 def test_folding_field_is_refused():

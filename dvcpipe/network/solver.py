@@ -25,18 +25,18 @@ Load stepping: the prescribed displacements are applied as λ·ū with λ going 
 ``load_steps`` equal steps to start with. A step whose Newton iteration fails (iteration
 cap, or neither its best residual nor its smallest step has halved in 30 iterations) is
 halved, at most ``max_step_cuts`` times in a row; the step doubles again after a step that
-converged in at most 12 iterations. Each step begins with a tangent predictor (the free DOFs
-follow the prescribed increment through the tangent at the last equilibrium), then Newton
-corrections; the predictor and every correction are followed by a line search on the stored
-energy along the step:
-the directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by
-safeguarded regula falsi (Illinois), with halving of α while the trial state is outside the
-law's domain (an inverted element, a worm-like chain past its contour length) and doubling
-(up to α = 64) while the energy still falls steeply at the end of the step. The energy
-line search is what makes the kink of the bilinear law at ε = 0 harmless: where Newton would
-cycle between the two tangents of an element near zero strain, the step is shortened to the
-energy minimum along the line instead of overshooting, and the law is solved exactly (no
-smoothing).
+converged in at most 12 iterations. The whole solve stops, unconverged, once it has spent
+``max_total_iterations`` Newton iterations (default ten times the per-step cap). Each step
+begins with a tangent predictor (the free DOFs follow the prescribed increment through the
+tangent at the last equilibrium), then Newton corrections; the predictor and every
+correction are followed by a line search on the stored energy along the step: the
+directional derivative g(α) = f(u + α du)·du is driven to |g(α)| ≤ 0.5 |g(0)| by safeguarded
+regula falsi (Illinois), with halving of α while the trial state is outside the law's domain
+(an inverted element, a worm-like chain past its contour length) and doubling (up to α = 64)
+while the energy still falls steeply at the end of the step. The energy line search is what
+makes the kink of the bilinear law at ε = 0 harmless: where Newton would cycle between the
+two tangents of an element near zero strain, the step is shortened to the energy minimum
+along the line instead of overshooting, and the law is solved exactly (no smoothing).
 
 The tangent is positive definite at stable states but may be indefinite where compressed
 elements' geometric stiffness N/l < 0 outweighs the rest. Then (a Cholesky-type backend
@@ -513,9 +513,11 @@ class _Newton:
         tol: float,
         atol: float,
         max_iterations: int,
+        budget: int,
     ) -> None:
         self.truss, self.solver = truss, solver
         self.tol, self.atol, self.max_iterations = tol, atol, max_iterations
+        self.budget = budget
         self.count = _Counters()
         self._fallback_solver: SparseSolver | None = None
         self.failure = ""
@@ -699,6 +701,11 @@ class _Newton:
             if _stalled(progress) and _stalled(steps):
                 self.failure = f"no progress in {_STALL_WINDOW} Newton iterations"
                 return u, st, f, False
+            if self.count.iterations >= self.budget:
+                # Cutting the step again cannot give back what is spent: final.
+                self.failure = f"the budget of {self.budget} Newton iterations is spent"
+                self.fatal = True
+                return u, st, f, False
             rhs = -f[t.free_dofs]
             self.count.iterations += 1
             try:
@@ -736,6 +743,7 @@ def solve(
     tol: float = 1e-8,
     atol: float | None = None,
     max_iterations: int = 200,
+    max_total_iterations: int | None = None,
     load_steps: int = 1,
     max_step_cuts: int = 8,
     geometric: bool = True,
@@ -767,6 +775,11 @@ def solve(
         Newton iterations allowed per load step before the step is cut. A step is also cut
         as soon as neither its smallest out-of-balance force nor its smallest Newton step
         has halved over 30 iterations.
+    max_total_iterations : int, optional
+        Newton iterations allowed over the whole solve, all load steps and cut attempts
+        together; default ``10 * max_iterations``. Without it a step that keeps being
+        halved and regrown could creep towards full load without end; a solve that spends
+        it stops unconverged.
     load_steps : int, optional
         Initial number of equal load steps (adaptively cut and regrown).
     max_step_cuts : int, optional
@@ -823,8 +836,12 @@ def solve(
         raise InputError(f"tol must be a positive number, got {tol!r}")
     if atol is not None and not (np.isfinite(atol) and atol >= 0.0):
         raise InputError(f"atol must be a non-negative number, got {atol!r}")
-    if int(max_iterations) < 1 or int(load_steps) < 1 or int(max_step_cuts) < 0:
-        raise InputError("max_iterations and load_steps must be >= 1, max_step_cuts >= 0")
+    if max_total_iterations is None:
+        max_total_iterations = 10 * int(max_iterations)
+    if (int(max_iterations) < 1 or int(max_total_iterations) < 1 or int(load_steps) < 1
+            or int(max_step_cuts) < 0):
+        raise InputError("max_iterations, max_total_iterations and load_steps must be >= 1, "
+                         "max_step_cuts >= 0")
     fixed = ~np.isnan(P)
     _check_supported(E, fixed, X.shape[0])
     U0 = None
@@ -842,7 +859,8 @@ def solve(
         # is ~ε_mach (1 + |u|/L), whatever the size of the coordinates.
         scale = 1.0 + float(np.abs(ubar).max()) / float(truss.L.min())
         atol = 16.0 * np.finfo(np.float64).eps * float(k.max()) * scale
-    newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations))
+    newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations),
+                     int(max_total_iterations))
 
     u = np.zeros(truss.n * truss.d)
     lam, dlam = 0.0, 1.0 / int(load_steps)

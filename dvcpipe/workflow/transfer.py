@@ -5,10 +5,11 @@ interpolation and the predictor's smoothing shape it further, so next to a cell,
 is steep, the field reads low; with coarsely sampled images the whole field also reads a few
 per cent high (peak locking). Both depend on the images' texture, the window and the field's
 own shape, so no closed-form model matches them. They are measured instead: the reference
-stack is moved by the model field that the first fit gives (`move_volume`), the reference is
-correlated with the moved copy using the run's settings and cell mask, and the ratio of the
-model to what came back, sampled along the cells' paths as the data are, is the gain of every sample
-(`sample_gain`): it holds the transfer and the paths' interpolation together. The data's
+stack's content is moved by minus and plus half the model field that the first fit gives
+(`calibration_pair`, `move_volume`), the two images are correlated with the run's settings
+and cell mask, and the ratio of the model to what came back, sampled along the cells' paths
+as the data are, is the gain of every sample (`sample_gain`): it holds the transfer and the
+paths' interpolation together. The data's
 samples times the gain are refitted, and the calibration repeats with the new fit until the
 power stops changing (`calibrate`).
 
@@ -20,6 +21,8 @@ model_displacement(models, points_um) -> ndarray
     The summed model field at points, µm.
 move_volume(volume, models, voxel_size) -> (ndarray, int)
     The volume as imaged after its content moved by the model field.
+calibration_pair(reference, models, voxel_size) -> (ndarray, ndarray)
+    The reference's content moved by -u/2 and +u/2: a pair whose displacement is u.
 sample_gain(calibration, paths, models, voxel_size) -> ndarray
     Gain |model · d| / |measured · d| of every path sample (d: the path's direction).
 Transfer
@@ -30,6 +33,7 @@ calibrate(profiles, reference, models_of, rescale, *, settings, mask, voxel_size
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -39,8 +43,8 @@ import numpy as np
 
 from dvcpipe.errors import InputError
 
-__all__ = ["CellModel", "Transfer", "calibrate", "model_displacement", "move_volume",
-           "sample_gain"]
+__all__ = ["CellModel", "Transfer", "calibrate", "calibration_pair", "model_displacement",
+           "move_volume", "sample_gain"]
 
 #: Gains outside this range mean the calibration did not see the model field: the point is
 #: left out rather than scaled.
@@ -156,6 +160,36 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
     return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
 
 
+def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
+                     voxel_size: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+    """Two images of the reference's content, moved by -u/2 and by +u/2 of the model field.
+
+    Their displacement is the model field, as between the reference and a stack of the
+    series. Both images are interpolated once (`move_volume`), as both stacks of a data pair
+    are sampled alike; moving the reference alone would smooth only one image of the pair,
+    and with coarsely sampled images that alone shifts the correlation's sub-voxel bias
+    (docs/experiment.md, "The transfer calibration").
+
+    Parameters
+    ----------
+    reference : ndarray, shape (nz, ny, nx)
+        Never modified.
+    models : sequence of CellModel
+    voxel_size : (dz, dy, dx)
+        µm.
+
+    Returns
+    -------
+    first, second : ndarray, float32, shape (nz, ny, nx)
+    """
+    def half(sign: float) -> list[CellModel]:
+        return [dataclasses.replace(m, A=0.5 * m.A, sign=sign * m.sign) for m in models]
+
+    first, _ = move_volume(reference, half(-1.0), voxel_size)
+    second, _ = move_volume(reference, half(1.0), voxel_size)
+    return first, second
+
+
 def sample_gain(calibration, paths, models: Sequence[CellModel],
                 voxel_size: Sequence[float]) -> np.ndarray:
     """Gain ``|model · d| / |measured · d|`` of every path sample of a calibration field.
@@ -167,7 +201,7 @@ def sample_gain(calibration, paths, models: Sequence[CellModel],
     Parameters
     ----------
     calibration : DisplacementField
-        The correlation of the reference with `move_volume`'s output.
+        The correlation of the two images of `calibration_pair`.
     paths : dvcpipe.paths.RadialPaths
     models : sequence of CellModel
     voxel_size : (dz, dy, dx)
@@ -182,9 +216,11 @@ def sample_gain(calibration, paths, models: Sequence[CellModel],
     from dvcpipe.paths import sample_paths
 
     measured = sample_paths(calibration, paths)
-    pts = paths.points()
+    # The pair's first image holds at a path point the content of the reference position
+    # half a displacement further on; the displacement measured there is the model's at it.
+    pts = _half_way_source(models, np.moveaxis(paths.points(), -1, 0))
     # The same quantity as the samples: the model's component along each path.
-    model = np.abs(np.sum(model_displacement(models, np.moveaxis(pts, -1, 0))
+    model = np.abs(np.sum(model_displacement(models, pts)
                           * np.moveaxis(paths.directions, -1, 0)[:, :, None], axis=0))
     with np.errstate(divide="ignore", invalid="ignore"):
         raw = model / measured
@@ -192,6 +228,21 @@ def sample_gain(calibration, paths, models: Sequence[CellModel],
     gain = 1.0 + weight * (raw - 1.0)
     bad = ~np.isfinite(gain) | (gain < GAIN_RANGE[0]) | (gain > GAIN_RANGE[1])
     return np.where(bad, np.nan, gain)
+
+
+def _half_way_source(models: Sequence[CellModel], points_um: np.ndarray,
+                     iterations: int = 30) -> np.ndarray:
+    """The reference positions X whose content the half-way-back image holds at `points_um`.
+
+    The first image of `calibration_pair` is the content moved by -u/2, so its position x
+    holds what was at ``X = x + u(X)/2`` (fixed-point iteration; |∇u| < 1 where
+    `move_volume` succeeded), and the pair's displacement there is u(X).
+    """
+    x = np.asarray(points_um, dtype=np.float64)
+    X = x.copy()
+    for _ in range(iterations):
+        X = x + 0.5 * model_displacement(models, X)
+    return X
 
 
 @dataclass
@@ -283,8 +334,8 @@ def calibrate(
     for _ in range(max_rounds):
         if not models:
             break
-        moved, _it = move_volume(reference, list(models.values()), voxel_size)
-        cal = correlate(reference, moved, voxel_size=voxel_size, settings=settings,
+        first, second = calibration_pair(reference, list(models.values()), voxel_size)
+        cal = correlate(first, second, voxel_size=voxel_size, settings=settings,
                         mask=mask, workers=workers)
         corrected = []
         for cp in profiles:
