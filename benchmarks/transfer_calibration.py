@@ -9,8 +9,8 @@ median over grid points near the cell's mid-plane of |u| measured / |u| true at 
   by the true field itself (midpoint form) — the measurement's own bias, without the grid;
 - ``measured``: the engine's result;
 - ``corrected``: divided by the transfer that `dvcpipe.workflow.transfer` measures (the
-  reference moved by the model field, correlated with the same settings), here with the
-  true model, at grid points.
+  reference's content moved by -u/2 and +u/2 of the model field, `calibration_pair`,
+  correlated with the same settings), here with the true model, at grid points.
 
     python benchmarks/transfer_calibration.py
 
@@ -30,7 +30,7 @@ from dvcpipe.dvc import fft as _fft
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.grid import make_grid
-from dvcpipe.workflow.transfer import CellModel, move_volume
+from dvcpipe.workflow.transfer import CellModel, _half_way_source, calibration_pair
 
 OUT = Path(__file__).resolve().parent / "results" / "transfer_calibration.csv"
 SHAPE, VS = (40, 100, 100), (1.0, 1.0, 1.0)
@@ -87,17 +87,20 @@ def run_case(psf: float) -> list[dict]:
     kw = dict(voxel_size=VS, window=WINDOW, spacing=SPACING, mask=mask)
     measured = correlate(ref, dfm, **kw)
     model = CellModel(tuple(centre), A_CELL, U0 * A_CELL ** N, N, -1.0)
-    moved, _ = move_volume(ref, [model], VS)
-    calibration = correlate(ref, moved, **kw)
+    calibration = correlate(*calibration_pair(ref, [model], VS), **kw)
     g = np.stack(np.meshgrid(*measured.grid, indexing="ij"))
     truth = np.linalg.norm(np.stack(field(*g)), axis=0)
+    # The pair's displacement at a grid point of its first image is the model's half a
+    # displacement further on.
+    cal_truth = np.linalg.norm(np.stack(field(*_half_way_source([model], g))), axis=0)
     both = measured.valid & calibration.valid
     meas = np.linalg.norm(measured.u, axis=0)
     cal = np.linalg.norm(calibration.u, axis=0)
     rows = {
         "exact warp": _exact_warp_ratio(ref, dfm, field, centre),
         "measured": _shells(measured.grid, meas, truth, centre, both),
-        "corrected": _shells(measured.grid, meas * truth / np.where(cal > 0, cal, np.nan),
+        "corrected": _shells(measured.grid,
+                             meas * cal_truth / np.where(cal > 0, cal, np.nan),
                              truth, centre, both),
     }
     return [{"psf_vox_per_sd": psf, "row": k, **{f"r={r}": v for r, v in zip(RADII, vals,
