@@ -31,6 +31,12 @@ DIRECTIONS = [(0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1),
               (0, -0.7071, -0.7071)]
 
 
+def _smooth(z, y, x):
+    """A smooth analytic volume (period 18 voxels), for exact moved values."""
+    k = 2 * np.pi / 18.0
+    return np.sin(k * y) * np.cos(k * x) + 0.5 * np.sin(k * z + 0.3)
+
+
 def test_model_field_is_the_formula():
     m = CellModel(CENTRE, A_CELL, U0 * A_CELL ** N, N, -1.0)
     pts = np.array([[CENTRE[0], CENTRE[1] + 18.0, CENTRE[2]],
@@ -47,35 +53,23 @@ def test_move_volume_places_content_at_the_displaced_position(monkeypatch):
     # the analytic volume at X; quintic interpolation of this smooth volume is good to 1e-3.
     # Slabs of 5 planes, so the slab boundaries are crossed.
     monkeypatch.setattr(transfer, "_SLAB_VOXELS", 5 * SHAPE[1] * SHAPE[2])
-    k = 2 * np.pi / 18.0
-    z, y, x = np.indices(SHAPE, dtype=np.float64)
-
-    def volume(z, y, x):
-        return np.sin(k * y) * np.cos(k * x) + 0.5 * np.sin(k * z + 0.3)
-
     m = CellModel(CENTRE, A_CELL, U0 * A_CELL ** N, N, -1.0)
-    moved, iterations = move_volume(volume(z, y, x).astype(np.float32), [m], VS)
+    moved, iterations = move_volume(_smooth(*np.indices(SHAPE)).astype(np.float32), [m], VS)
     assert iterations < 50
     rng = np.random.default_rng(0)
     for _ in range(20):
         xv = np.array([rng.integers(4, s - 4) for s in SHAPE], dtype=np.float64)
         X = optimize.fsolve(lambda X, xv=xv: X + model_displacement([m], X[:, None])[:, 0]
                             - xv, xv)
-        assert moved[tuple(xv.astype(int))] == pytest.approx(volume(*X), abs=2e-3)
+        assert moved[tuple(xv.astype(int))] == pytest.approx(_smooth(*X), abs=2e-3)
 
 
 def test_calibration_pair_is_displaced_by_the_model_field():
     # First image: content of X at X - u(X)/2; second: at X + u(X)/2; so the pair's
     # displacement at a point x of the first image is u(X) with X - u(X)/2 = x. X is solved
     # independently (scipy root) and both images compared with the analytic volume.
-    k = 2 * np.pi / 18.0
-    z, y, x = np.indices(SHAPE, dtype=np.float64)
-
-    def volume(z, y, x):
-        return np.sin(k * y) * np.cos(k * x) + 0.5 * np.sin(k * z + 0.3)
-
     m = CellModel(CENTRE, A_CELL, U0 * A_CELL ** N, N, -1.0)
-    first, second = calibration_pair(volume(z, y, x).astype(np.float32), [m], VS)
+    first, second = calibration_pair(_smooth(*np.indices(SHAPE)).astype(np.float32), [m], VS)
     half = [CellModel(m.centre_um, m.radius_um, 0.5 * m.A, m.n, m.sign)]
     rng = np.random.default_rng(1)
     for _ in range(20):
@@ -84,8 +78,8 @@ def test_calibration_pair_is_displaced_by_the_model_field():
                              - xv, xv)
         X2 = optimize.fsolve(lambda X, xv=xv: X + model_displacement(half, X[:, None])[:, 0]
                              - xv, xv)
-        assert first[tuple(xv.astype(int))] == pytest.approx(volume(*X1), abs=2e-3)
-        assert second[tuple(xv.astype(int))] == pytest.approx(volume(*X2), abs=2e-3)
+        assert first[tuple(xv.astype(int))] == pytest.approx(_smooth(*X1), abs=2e-3)
+        assert second[tuple(xv.astype(int))] == pytest.approx(_smooth(*X2), abs=2e-3)
         np.testing.assert_allclose(_half_way_source([m], xv[:, None])[:, 0], X1, atol=1e-6)
 
 
