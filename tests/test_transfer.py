@@ -13,7 +13,7 @@ from dvcpipe.dvc import Settings, correlate
 from dvcpipe.errors import InputError
 from dvcpipe.paths import CellBody, PathSpec
 from dvcpipe.pipelines.experiment import TransferConfig
-from dvcpipe.workflow import rescaled, sample_cells, transfer
+from dvcpipe.workflow import rescaled, sample_cells
 from dvcpipe.workflow.transfer import (
     CellModel,
     _half_way_source,
@@ -47,12 +47,10 @@ def test_model_field_is_the_formula():
     np.testing.assert_allclose(u[:, 1], [0.0, 0.0, U0 * 3.0 / A_CELL], rtol=1e-12)
 
 
-def test_move_volume_places_content_at_the_displaced_position(monkeypatch):
+def test_move_volume_places_content_at_the_displaced_position():
     # A smooth volume moved by the model: content of X must sit at X + u(X). For sample
     # voxels x, X is solved independently (scipy root) and the moved value compared with
     # the analytic volume at X; quintic interpolation of this smooth volume is good to 1e-3.
-    # Slabs of 5 planes, so the slab boundaries are crossed.
-    monkeypatch.setattr(transfer, "_SLAB_VOXELS", 5 * SHAPE[1] * SHAPE[2])
     m = CellModel(CENTRE, A_CELL, U0 * A_CELL ** N, N, -1.0)
     moved, iterations = move_volume(_smooth(*np.indices(SHAPE)).astype(np.float32), [m], VS)
     assert iterations < 50

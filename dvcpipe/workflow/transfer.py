@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit, prange
 
 from dvcpipe.errors import InputError
 
@@ -52,7 +53,6 @@ GAIN_RANGE = (0.5, 2.0)
 #: Below this model amplitude (voxels) the calibration's own error is comparable to the
 #: field, so the gain fades to 1 (the far field, where the transfer is nearly flat).
 MIN_AMPLITUDE_VOX = 0.05
-_SLAB_VOXELS = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -92,15 +92,78 @@ def model_displacement(models: Sequence[CellModel], points_um: np.ndarray) -> np
         Displacement (uz, uy, ux), µm.
     """
     p = np.asarray(points_um, dtype=np.float64)
-    out = np.zeros_like(p)
-    for m in models:
-        d = p - np.asarray(m.centre_um, dtype=np.float64).reshape(3, *([1] * (p.ndim - 1)))
-        r = np.sqrt(np.sum(d ** 2, axis=0))
-        a = float(m.radius_um)
-        safe = np.maximum(r, 1e-9 * a)
-        mag = np.where(r >= a, m.A * safe ** -m.n, m.A * a ** -m.n * r / a)
-        out += m.sign * mag * d / safe
-    return out
+    flat = np.ascontiguousarray(p.reshape(3, -1))
+    out = np.empty_like(flat)
+    _field_at_points(flat, *_model_arrays(models), out)
+    return out.reshape(p.shape)
+
+
+def _model_arrays(models: Sequence[CellModel]) -> tuple[np.ndarray, ...]:
+    """The models as arrays for the compiled kernels: centres (K, 3), radius, A, n, sign."""
+    return (np.array([m.centre_um for m in models], dtype=np.float64).reshape(-1, 3),
+            np.array([m.radius_um for m in models], dtype=np.float64),
+            np.array([m.A for m in models], dtype=np.float64),
+            np.array([m.n for m in models], dtype=np.float64),
+            np.array([m.sign for m in models], dtype=np.float64))
+
+
+@njit(cache=True, inline="always")
+def _field(z, y, x, centres, radius, amp, power, sign):  # pragma: no cover - compiled
+    """The summed model field at one point (µm)."""
+    uz = uy = ux = 0.0
+    for k in range(radius.size):
+        dz, dy, dx = z - centres[k, 0], y - centres[k, 1], x - centres[k, 2]
+        r = np.sqrt(dz * dz + dy * dy + dx * dx)
+        a = radius[k]
+        safe = max(r, 1e-9 * a)
+        if r >= a:
+            mag = amp[k] * safe ** -power[k]
+        else:
+            mag = amp[k] * a ** -power[k] * r / a
+        f = sign[k] * mag / safe
+        uz += f * dz
+        uy += f * dy
+        ux += f * dx
+    return uz, uy, ux
+
+
+@njit(cache=True, parallel=True)
+def _field_at_points(points, centres, radius, amp, power, sign, out):  # pragma: no cover
+    for i in prange(points.shape[1]):
+        out[0, i], out[1, i], out[2, i] = _field(points[0, i], points[1, i], points[2, i],
+                                                 centres, radius, amp, power, sign)
+
+
+@njit(cache=True, parallel=True)
+def _inverse_offsets(shape, vs, centres, radius, amp, power, sign, tol_vox, max_iterations,
+                     offset, iterations):  # pragma: no cover - compiled
+    """Per voxel x, the X solving X = x - u(X) (fixed point), stored as (X - x) / vs.
+
+    ``iterations[z]`` gets the most any voxel of plane z needed, max_iterations + 1 where
+    one did not converge.
+    """
+    nz, ny, nx = shape[0], shape[1], shape[2]
+    for iz in prange(nz):
+        worst = 0
+        for iy in range(ny):
+            for ix in range(nx):
+                z, y, x = iz * vs[0], iy * vs[1], ix * vs[2]
+                Z, Y, X = z, y, x
+                used = max_iterations + 1
+                for k in range(1, max_iterations + 1):
+                    uz, uy, ux = _field(Z, Y, X, centres, radius, amp, power, sign)
+                    nZ, nY, nX = z - uz, y - uy, x - ux
+                    change = max(abs(nZ - Z) / vs[0], abs(nY - Y) / vs[1],
+                                 abs(nX - X) / vs[2])
+                    Z, Y, X = nZ, nY, nX
+                    if change < tol_vox:
+                        used = k
+                        break
+                worst = max(worst, used)
+                offset[0, iz, iy, ix] = (Z - z) / vs[0]
+                offset[1, iz, iy, ix] = (Y - y) / vs[1]
+                offset[2, iz, iy, ix] = (X - x) / vs[2]
+        iterations[iz] = worst
 
 
 def move_volume(volume: np.ndarray, models: Sequence[CellModel],
@@ -136,26 +199,15 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
     from dvcpipe.dvc import warp as _warp
 
     vol = np.asarray(volume, dtype=np.float32)
-    vs = np.asarray(voxel_size, dtype=np.float64).reshape(3, 1, 1, 1)
     offset = np.empty((3, *vol.shape), dtype=np.float32)
-    # Slabs along z bound the float64 work arrays (several per voxel) to about 50 MB each.
-    step = max(1, _SLAB_VOXELS // max(1, vol.shape[1] * vol.shape[2]))
-    it = 0
-    for z0 in range(0, vol.shape[0], step):
-        z1 = min(vol.shape[0], z0 + step)
-        x = np.mgrid[z0:z1, 0:vol.shape[1], 0:vol.shape[2]].astype(np.float64) * vs
-        X = x.copy()
-        for k in range(1, max_iterations + 1):  # noqa: B007 - the count is kept
-            new = x - model_displacement(models, X)
-            change = float(np.max(np.abs((new - X) / vs)))
-            X = new
-            if change < tolerance_vox:
-                break
-        else:
-            raise InputError("the fitted cell field folds the volume (its gradient reaches "
-                             "1): no calibration of the correlation is possible")
-        it = max(it, k)
-        offset[:, z0:z1] = (X - x) / vs
+    per_plane = np.zeros(vol.shape[0], dtype=np.int64)
+    _inverse_offsets(np.array(vol.shape, dtype=np.int64),
+                     np.asarray(voxel_size, dtype=np.float64), *_model_arrays(models),
+                     float(tolerance_vox), int(max_iterations), offset, per_plane)
+    it = int(per_plane.max(initial=0))
+    if it > max_iterations:
+        raise InputError("the fitted cell field folds the volume (its gradient reaches "
+                         "1): no calibration of the correlation is possible")
     moved = _warp.warp(_warp.prefilter(vol, 5), offset, 1.0, interpolation="quintic")
     return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
 
