@@ -7,9 +7,11 @@ from dvcpipe.dvc import DisplacementField, interpolate_field, interpolate_field_
 from dvcpipe.errors import InputError
 from dvcpipe.paths import (
     CellBody,
+    balanced,
     choose_directions,
     fibonacci_directions,
     make_paths,
+    path_scales,
     radial_profile,
     sample_paths,
 )
@@ -403,3 +405,49 @@ def test_a_field_that_does_not_point_at_the_centre_is_not_valid():
     np.testing.assert_allclose(prof.table.u_um, 0.0, atol=1e-12)
     np.testing.assert_allclose(prof.table.radial_fraction, 0.0, atol=1e-12)
     assert not prof.table.model_valid.any()
+
+
+def test_path_scales_balance_paths_that_reach_different_radii():
+    # Three paths with amplitudes 1.4, 1.0 and 0.6 of one power law, reaching different
+    # radii (NaN beyond / before), two time points. Averaged as measured, the near end is
+    # the mean of all three and the far end only the strong path's: a tilt that reads as a
+    # lower n. With the factors divided out the profile is mean(c) r^-n exactly.
+    r = np.linspace(10.0, 60.0, 11)
+    c = np.array([1.4, 1.0, 0.6])
+    samples = np.broadcast_to(c[None, :, None] * r[None, None, :] ** -N, (2, 3, 11)).copy()
+    samples[:, 1, 8:] = np.nan
+    samples[:, 2, 5:] = np.nan
+    samples[:, 0, :2] = np.nan
+    np.testing.assert_allclose(path_scales(samples), c / c.mean(), rtol=1e-8)
+    even = np.nanmean(balanced(samples), axis=(0, 1))
+    np.testing.assert_allclose(even, c.mean() * r ** -N, rtol=1e-8)
+    # Where every path reaches, nothing changes (radii 2-4 here).
+    np.testing.assert_allclose(balanced(samples)[:, :, 2:5], samples[:, :, 2:5], rtol=1e-12)
+    raw_slope = np.polyfit(np.log(r), np.log(np.nanmean(samples, axis=(0, 1))), 1)[0]
+    assert raw_slope > -N + 0.1                      # what the balancing removes
+    # Degenerate inputs: one path, or none, keep factors of 1.
+    np.testing.assert_array_equal(path_scales(samples[:, :1]), [1.0])
+    np.testing.assert_array_equal(path_scales(np.full((1, 2, 3), np.nan)), [1.0, 1.0])
+
+
+def test_profile_of_an_anisotropic_field_keeps_its_power():
+    # u = -U0 g(d) (A/r)^N r_hat with g = 1 + 0.4 d_x: amplitudes differ by direction, and
+    # the centre sits off the grid's middle in x, so the +x path runs 2.3 times as far as
+    # the -x one. The averaged profile must keep the slope -N (interpolation error only).
+    centre = np.array([80.0, 100.0, 60.0])
+    g = _grid()
+    z, y, x = np.meshgrid(*g, indexing="ij")
+    d = np.stack([z - centre[0], y - centre[1], x - centre[2]])
+    r = np.sqrt((d ** 2).sum(0))
+    valid = r >= A
+    rs = np.where(valid, r, 1.0)
+    u = -U0 * (1.0 + 0.4 * d[2] / rs) * (A / rs) ** N * d / rs
+    fld = DisplacementField(grid=g, u=np.where(valid, u, np.nan),
+                            quality=np.where(valid, 0.9, np.nan), valid=valid)
+    prof = radial_profile(fld, centre, PathSpec(directions=[[0, 0, 1], [0, 0, -1], [0, 1, 0]],
+                                                start_um=20.0))
+    t = prof.table[prof.table.n_samples > 0]
+    slope = np.polyfit(np.log(t.r_um), np.log(t.u_um), 1)[0]
+    assert slope == pytest.approx(-N, abs=0.01)
+    np.testing.assert_allclose(path_scales(prof.samples), np.array([1.4, 0.6, 1.0]),  # mean 1
+                               rtol=0.01)

@@ -10,9 +10,10 @@ PathSpec
     How paths are placed (number or directions, start, length, step, time points): the one
     validated specification shared by the API, the CLI and pipeline files.
 RadialPaths, RadialProfile, make_paths, choose_directions, fibonacci_directions,
-sample_paths, radial_profile
+sample_paths, radial_profile, path_scales, balanced
     Straight paths from the centre, |u| along them, averaged into a u(r) table with columns
-    ``cell, r_um, u_um, u_sd, n_samples[, model_valid]``.
+    ``cell, r_um, u_um, u_sd, n_samples[, model_valid]``, each radius rescaled for the
+    amplitudes of the paths that reach it.
 window_extent_um, clearance_box_um, clear_of_cell
     Where a sample's correlation windows miss the cell (its value is the local one).
 field_noise, roughness_noise, profile_noise, signal_reach
@@ -31,11 +32,13 @@ from dvcpipe.paths.sample import (
     TABLE_COLUMNS,
     RadialPaths,
     RadialProfile,
+    balanced,
     choose_directions,
     clear_of_cell,
     clearance_box_um,
     fibonacci_directions,
     make_paths,
+    path_scales,
     radial_profile,
     sample_paths,
     window_extent_um,
@@ -48,6 +51,7 @@ __all__ = [
     "PathSpec",
     "RadialPaths",
     "RadialProfile",
+    "balanced",
     "centre_from_channel",
     "centre_from_coordinates",
     "centre_from_mask",
@@ -57,6 +61,7 @@ __all__ = [
     "fibonacci_directions",
     "field_noise",
     "make_paths",
+    "path_scales",
     "profile_noise",
     "radial_profile",
     "roughness_noise",

@@ -13,6 +13,9 @@ make_paths(fields, centre, spec, ...)
     Validated paths from a `PathSpec`: given or automatic directions, start, length, step.
 sample_paths(field, paths, *, radial, component)
     |u · d| (or |u|) along each path, shape (n_paths, n_r).
+path_scales(samples), balanced(samples) -> ndarray
+    Each path's amplitude factor; the samples rescaled at radii only some paths reach, so
+    that every radius of the average keeps the amplitude of the whole set of paths.
 radial_profile(fields, centre, spec, ...)
     The averaged u(r) table (``cell, r_um, u_um, u_sd, n_samples[, model_valid]``) of one
     cell, with its per-path samples.
@@ -34,6 +37,7 @@ returns the local displacement (docs/experiment.md gives the measurement).
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -48,12 +52,14 @@ from dvcpipe.paths.spec import PathSpec
 __all__ = [
     "RadialPaths",
     "RadialProfile",
+    "balanced",
     "choose_directions",
     "clear_of_cell",
     "clearance_box_um",
     "fibonacci_directions",
     "first_clear_radius",
     "make_paths",
+    "path_scales",
     "radial_profile",
     "sample_paths",
     "window_extent_um",
@@ -113,13 +119,14 @@ class RadialProfile:
     table : pandas.DataFrame
         Columns ``cell, r_um, u_um, u_sd, n_samples``: mean |u · d| (µm: the displacement
         along the path d, `sample_paths`) at distance r (µm) over every path and time point
-        with a sample there, the standard deviation of those
+        with a sample there, rescaled where only some paths reach r (`balanced`), the
+        standard deviation of those
         samples (ddof=1; NaN for a single sample), and their number; with a window record
         also ``model_valid`` (every sampled path is clear of the cell there). Radii without
         any sample are left out.
     paths : RadialPaths
     samples : ndarray, shape (n_times, n_paths, n_r)
-        The individual |u · d| samples, µm (NaN where none).
+        The individual |u · d| samples as measured, µm (NaN where none).
     times : tuple of int
         The time points averaged (stack numbering, 1 = first after the reference).
     radial : ndarray, shape (n_times, n_paths, n_r), optional
@@ -146,6 +153,9 @@ class RadialProfile:
     def units(self) -> pd.DataFrame:
         """u(r) of each path, averaged over the time points: the resampling units.
 
+        Each radius is rescaled for the paths that reach it (`balanced`), as in `table`,
+        whose ``u_um`` is their mean over the paths at each r.
+
         All time points of a cumulative series share the reference scan's noise, so the
         samples of one path at different times are not independent; paths are.
 
@@ -156,9 +166,10 @@ class RadialProfile:
             only, NaN-free.
         """
         cell = self.table["cell"].iloc[0] if len(self.table) else None
-        ok = np.isfinite(self.samples)
+        even = balanced(self.samples)
+        ok = np.isfinite(even)
         count = ok.sum(axis=0)
-        total = np.where(ok, self.samples, 0.0).sum(axis=0)
+        total = np.where(ok, even, 0.0).sum(axis=0)
         keep = np.isin(np.round(self.paths.r_um, 9), np.round(self.table["r_um"], 9))
         p_idx, r_idx = np.nonzero((count > 0) & keep[None, :])
         return pd.DataFrame({
@@ -613,9 +624,93 @@ def sample_paths(field: DisplacementField, paths: RadialPaths, *, radial: bool =
 MIN_RADIAL_FRACTION = 0.7
 
 
+def path_scales(samples: np.ndarray, *, tol: float = 1e-10,
+                max_iterations: int = 200) -> np.ndarray:
+    """Each path's amplitude factor: ``u_p(r) ≈ c_p ū(r)``, the mean of ``c_p`` being 1.
+
+    Paths of one cell reach different radii (they end at the grid's edge and start where
+    their windows clear the cell), and each carries its own amplitude: the field's own
+    anisotropy around a real cell, or a per-path error of the correlation. Averaged as
+    they come, a profile then mixes different sets of paths at its near and far ends, and
+    their amplitudes tilt u(r): n is biased even where every path has the right power
+    (`balanced` removes that). The factors are the least-squares rank-one fit of the paths'
+    time-averaged samples (weighted by their counts; alternating least squares to a change
+    below `tol`).
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n_times, n_paths, n_r)
+        |u · d| samples, µm; NaN where none.
+
+    Returns
+    -------
+    ndarray, float64, shape (n_paths,)
+        1 for a path without samples, and for every path when there are fewer than two
+        sampled paths, the fit does not converge (with a `RuntimeWarning`) or a factor would
+        not be positive.
+    """
+    s = np.asarray(samples, dtype=np.float64)
+    ok = np.isfinite(s)
+    w = ok.sum(axis=0).astype(np.float64)                       # (n_paths, n_r)
+    u = np.where(w > 0, np.where(ok, s, 0.0).sum(axis=0) / np.maximum(w, 1.0), 0.0)
+    sampled = w.sum(axis=1) > 0
+    c = np.ones(s.shape[1])
+    if sampled.sum() < 2:
+        return c
+    for _ in range(max_iterations):
+        den = (w * c[:, None] ** 2).sum(axis=0)
+        profile = np.where(den > 0, (w * c[:, None] * u).sum(axis=0) / np.maximum(den, 1e-300),
+                           0.0)
+        norm = (w * profile[None, :] ** 2).sum(axis=1)
+        new = np.where(norm > 0, (w * u * profile[None, :]).sum(axis=1)
+                       / np.maximum(norm, 1e-300), 1.0)
+        new[~sampled] = 1.0
+        new /= new[sampled].mean()
+        if not np.all(new[sampled] > 0):
+            return np.ones(s.shape[1])
+        change = float(np.max(np.abs(new - c)))
+        c = new
+        if change < tol:
+            return c
+    warnings.warn("the paths' amplitude factors did not converge; the paths are averaged "
+                  "as measured", RuntimeWarning, stacklevel=2)
+    return np.ones(s.shape[1])
+
+
+def balanced(samples: np.ndarray) -> np.ndarray:
+    """The samples with each radius rescaled as if every path had a sample there.
+
+    At radius r the samples come from a subset of the paths; their mean amplitude factor
+    (`path_scales`, weighted by the samples' counts) against that of all sampled paths is
+    divided out of every sample there. Where every path has the same number of samples, as
+    along paths of equal reach, nothing changes; where some paths end, the radius keeps the
+    amplitude of the whole set.
+
+    Parameters
+    ----------
+    samples : ndarray, shape (n_times, n_paths, n_r)
+        |u · d| samples, µm; NaN where none.
+
+    Returns
+    -------
+    ndarray, float64, shape (n_times, n_paths, n_r)
+    """
+    s = np.asarray(samples, dtype=np.float64)
+    c = path_scales(s)
+    w = np.isfinite(s).sum(axis=0)                              # (n_paths, n_r)
+    sampled = w.sum(axis=1) > 0
+    if sampled.sum() < 2:
+        return s.copy()
+    # The factors' mean over the sampled paths is 1: the whole set's amplitude.
+    here = (w * c[:, None]).sum(axis=0) / np.maximum(w.sum(axis=0), 1)
+    k = np.where(here > 0, 1.0 / np.where(here > 0, here, 1.0), 1.0)
+    return s * k[None, None, :]
+
+
 def _table(samples: np.ndarray, paths: RadialPaths, cell,
            radial: np.ndarray | None = None) -> pd.DataFrame:
     r = paths.r_um
+    samples = balanced(samples)
     flat = samples.reshape(-1, samples.shape[-1])
     ok = np.isfinite(flat)
     n = ok.sum(axis=0)

@@ -208,11 +208,15 @@ def point_noise(
 def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
     """Averaged and per-path rows of every cell (``profiles.csv``).
 
-    Columns ``cell, path, r_um, u_um, u_sd, n_samples, model_valid, used``: ``path`` is
-    ``"mean"`` for the average over paths and time points (what the fit sees where
-    ``used``: within the signal's reach, and reached by `min_paths` paths), else the path
-    number (1-based) with its mean over time points, the SD over them and their number.
+    Columns ``cell, path, r_um, u_um, u_sd, n_samples, model_valid, used, path_scale``:
+    ``path`` is ``"mean"`` for the average over paths and time points (what the fit sees
+    where ``used``: within the signal's reach, and reached by `min_paths` paths), rescaled
+    at radii only some paths reach (`dvcpipe.paths.balanced`), else the path number
+    (1-based) with its mean over time points as measured, the SD over them, their number and
+    the path's amplitude factor (`dvcpipe.paths.path_scales`).
     """
+    from dvcpipe.paths import path_scales
+
     rows = []
     for cp in profiles:
         t = cp.profile.table.copy()
@@ -223,6 +227,7 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
         t["used"] = np.isin(np.round(t["r_um"].to_numpy(), 9), fitted)
         rows.append(t)
         s = cp.profile.samples                          # (n_times, n_paths, n_r)
+        scales = path_scales(s)
         ok = np.isfinite(s)
         count = ok.sum(axis=0)
         mean = np.where(count > 0, np.where(ok, s, 0.0).sum(axis=0) / np.maximum(count, 1),
@@ -238,7 +243,8 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
                 "cell": cp.label, "path": str(p + 1), "r_um": r[have], "u_um": mean[p, have],
                 "u_sd": sd[p, have], "n_samples": count[p, have],
                 "model_valid": clear[p, have] if clear is not None else True,
-                "used": np.isin(np.round(r[have], 9), fitted)}))
+                "used": np.isin(np.round(r[have], 9), fitted),
+                "path_scale": scales[p]}))
     return pd.concat(rows, ignore_index=True)
 
 
