@@ -419,3 +419,17 @@ def test_instrument_shape_in_fit_cells_and_bootstrap():
     assert set(calls) == {r.size}
     with pytest.raises(InputError, match="not in the table"):
         fit_cells(table, FitOptions(n_boot=20), shapes={"z": shape})
+
+
+def test_bootstrap_closed_form_matches_the_search():
+    # The plain power law's log refits take the straight-line slope; a shape callable that
+    # is the same r^-n forces the general search. Both must give the same resamples.
+    rng = np.random.default_rng(3)
+    r = np.linspace(8.0, 60.0, 9)
+    u = 2.0 * r ** -0.7 * np.exp(rng.normal(0.0, 0.05, r.size))
+    units = u[None, :] * np.exp(rng.normal(0.0, 0.05, (6, r.size)))
+    for kw in ({}, {"units": units}):
+        fast = bootstrap_power(r, u, method="log", n_boot=40, seed=1, **kw)
+        slow = bootstrap_power(r, u, method="log", n_boot=40, seed=1,
+                               shape=lambda rr, n: rr ** -n, **kw)
+        np.testing.assert_allclose(fast.samples, slow.samples, atol=1e-7)

@@ -401,7 +401,8 @@ def bootstrap_power(
             idx = rng.integers(0, k, size=k)
             if len(np.unique(r[idx])) < 3:
                 continue
-            samples[i] = _refit_n(u[idx], lambda n, idx=idx: full_shape(n)[idx], method, n0)
+            samples[i] = _refit_n(u[idx], lambda n, idx=idx: full_shape(n)[idx], method, n0,
+                                  r[idx] if shape is None else None)
             i += 1
         resampled = "points"
     else:
@@ -417,7 +418,8 @@ def bootstrap_power(
             ub = np.nanmean(drawn[:, seen], axis=0)
             if method == "log" and np.any(ub <= 0):
                 continue
-            samples[i] = _refit_n(ub, lambda n, seen=seen: full_shape(n)[seen], method, n0)
+            samples[i] = _refit_n(ub, lambda n, seen=seen: full_shape(n)[seen], method, n0,
+                                  r[seen] if shape is None else None)
         resampled = "units"
     ok = np.isfinite(samples)
     if ok.any():
@@ -430,9 +432,18 @@ def bootstrap_power(
 
 
 def _refit_n(u: np.ndarray, shape_at: Callable[[float], np.ndarray], method: str,
-             n0: float) -> float:
-    """Least-squares n with A profiled out (closed form); NaN when no minimum is found."""
+             n0: float, r: np.ndarray | None = None) -> float:
+    """Least-squares n with A profiled out (closed form); NaN when no minimum is found.
+
+    With `r` (the plain power law) and the log method the fit is the straight line through
+    (ln r, ln u): its slope is -n, with no search.
+    """
     y = np.log(u) if method == "log" else u
+    if method == "log" and r is not None:
+        x = np.log(r) - np.mean(np.log(r))
+        sxx = float(x @ x)
+        n = -float(x @ (y - y.mean())) / sxx if sxx > 0 else float("nan")
+        return n if np.isfinite(n) and _N_BOUNDS[0] < n < _N_BOUNDS[1] else float("nan")
 
     def cost(n: float) -> float:
         s = shape_at(n)
