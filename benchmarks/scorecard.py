@@ -326,28 +326,39 @@ def two_cell_rows(results: Path) -> list[Row]:
 
 
 def tension_row(results: Path) -> Row:
+    """ν against strain, mean over the seeds per (C, ρ); ν > 1 by 2 SE agrees."""
     out = results / "fig_tension"
     table = pd.read_csv(out / "runs.csv")
-    best = (-np.inf, None)
-    parts = {}
+    curves: dict[tuple, list] = {}
+    strains = None
     for _, run in table.iterrows():
         res = load_scene(out / "runs" / run["key"])
         ok = np.asarray(res.arrays["converged"], bool)
-        nu = np.where(ok, np.asarray(res.arrays["poisson"], float), np.nan)
+        curves.setdefault((run["connectivity"], run["rho"]), []).append(
+            np.where(ok, np.asarray(res.arrays["poisson"], float), np.nan))
         strains = np.asarray(res.arrays["applied"], float)
-        if np.any(np.isfinite(nu)):
-            i = int(np.nanargmax(nu))
-            key = (run["connectivity"], run["rho"])
-            parts[key] = max(parts.get(key, -np.inf), float(nu[i]))
-            if nu[i] > best[0]:
-                best = (float(nu[i]), (run["connectivity"], run["rho"], strains[i]))
-    text = "; ".join(f"C = {c:g}, ρ = {r:g}: {v:.2f}" for (c, r), v in sorted(parts.items()))
-    c, r, s = best[1]
+    parts, best, stiff = [], (-np.inf, None), -np.inf
+    for (c, r), nus in sorted(curves.items()):
+        a = np.array(nus)
+        n = np.isfinite(a).sum(axis=0)
+        mean = np.nanmean(a, axis=0)
+        se = np.where(n > 1, np.nanstd(a, axis=0, ddof=1) / np.sqrt(np.maximum(n, 1)), np.nan)
+        k = int(np.nanargmax(mean))
+        parts.append(f"C = {c:g}, ρ = {r:g}: {mean[k]:.2f} ± {se[k]:.2f} at "
+                     f"{100 * strains[k]:g} % (N = {int(n[k])})")
+        if r == 1.0:
+            stiff = max(stiff, float(mean[k]))
+        low = mean - 2 * np.nan_to_num(se, nan=np.inf)
+        if np.nanmax(low) > best[0]:
+            m = int(np.nanargmax(low))
+            best = (float(low[m]), (c, r, strains[m], float(mean[m])))
+    c, r, strain, nu = best[1]
     return Row("uniaxial tension: ν > 1 (negative compressibility in 2D)",
                "tension, 60 × 60 h, strains 0.1 %–50 %, C = 5, 6, 8",
-               "largest ν per (C, ρ): " + text,
+               "largest seed-mean ν per (C, ρ): " + "; ".join(parts),
                "agrees" if best[0] > 1 else "disagrees",
-               f"largest ν {best[0]:.2f} at C = {c:g}, ρ = {r:g}, strain {s:.0%}",
+               f"ν − 2 SE = {best[0]:.2f} at C = {c:g}, ρ = {r:g}, strain {100 * strain:g} % "
+               f"(ν = {nu:.2f}); without microbuckling (ρ = 1) ν is at most {stiff:.2f}",
                _command("fig_tension"))
 
 
