@@ -220,7 +220,7 @@ def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
     series. Both images are interpolated once (`move_volume`), as both stacks of a data pair
     are sampled alike; moving the reference alone would smooth only one image of the pair,
     and with coarsely sampled images that alone shifts the correlation's sub-voxel bias
-    (docs/experiment.md, "The transfer calibration").
+    (docs/experiment.md, "The correlation's transfer").
 
     Parameters
     ----------
