@@ -394,6 +394,23 @@ def test_decay_cli_bad_correlate_options(tmp_path, capsys, extra, message):
     assert not out.exists()
 
 
+def test_decay_cli_transfer_none_skips_the_calibration(tmp_path, capsys):
+    from dvcpipe.cli import main
+
+    store = _store(tmp_path)   # records no stack files: no reference to calibrate on
+    base = ["decay", str(store), "--centre", "6", "10", "10", "--noise-from", "given",
+            "--noise-sd", "0.01", *DECAY_FAST]
+    assert main([*base, "--out", str(tmp_path / "cal")]) == 0
+    assert "reference stack is not readable" in capsys.readouterr().out
+    assert main([*base, "--out", str(tmp_path / "none"), "--transfer", "none"]) == 0
+    assert "not readable" not in capsys.readouterr().out
+    for name, method in (("cal", "calibrate"), ("none", "none")):
+        resolved = json.loads((tmp_path / name / "config.resolved.json").read_text())
+        assert resolved["transfer"]["method"] == method
+    summary = json.loads((tmp_path / "none" / "summary.json").read_text())
+    assert summary["transfer"] == {"method": "none"}
+
+
 def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_path):
     from dvcpipe.cli import main
 
@@ -401,6 +418,9 @@ def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_
     assert main(["decay", str(bundled_table_path), "--out", str(out), "--centre", "1", "2",
                  "3"]) == 2
     assert "--centre apply only to a correlate output" in capsys.readouterr().err
+    assert main(["decay", str(bundled_table_path), "--out", str(out), "--transfer",
+                 "none"]) == 2
+    assert "--transfer apply only to a correlate output" in capsys.readouterr().err
     assert not out.exists()
 
 

@@ -91,10 +91,14 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
                    help="noise of the fields: from their roughness (default), or --noise-sd")
     g.add_argument("--snr", type=float, default=5.0, metavar="K",
                    help="end each profile before |u| falls below K noise SDs (default 5)")
+    g.add_argument("--transfer", choices=("calibrate", "none"), default=None,
+                   help="correct u(r) for the correlation's transfer by correlating the "
+                   "reference moved by the fitted field (default), or fit u(r) as measured "
+                   "(faster; reads low next to the cells)")
 
 
 _CORRELATE_ONLY = ("centre", "cell_channel", "cell_channel_index", "cell_mask", "cells",
-                   "direction", "path_step", "path_start", "path_length", "times")
+                   "direction", "path_step", "path_start", "path_length", "times", "transfer")
 
 
 def _cells(args: argparse.Namespace, attrs: dict):
@@ -142,6 +146,7 @@ def _experiment(args: argparse.Namespace):
         fit=FitOptions(method=args.method, reference_power=args.reference_power,
                        r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
                        seed=args.seed),
+        transfer=ex.TransferConfig(method=args.transfer or "calibrate"),
         dvc=ex.DVCConfig(mask_cells=False))
 
 
