@@ -339,3 +339,30 @@ def test_killed_process_resumes(tmp_path, monkeypatch, sig):
     assert len(calls) == len(shifts) - len(finished)
     for field, shift in zip(read_displacements(out), shifts, strict=True):
         np.testing.assert_allclose(median_shift_vox(field), shift, atol=0.05)
+
+
+def test_automatic_window_leaves_the_paths_room(tmp_path, capsys):
+    # 60 x 90 x 90 µm of 2.5 x 0.7 x 0.7 µm voxels: the automatic window's floor along z
+    # (8 voxels, 20 µm) starts the paths so far from the cell that none reaches twice its
+    # start inside the grid. With the cell known, the window is capped until 8 do, and the
+    # decay step places its paths.
+    from dvcpipe.io import read_store_attrs
+    from dvcpipe.synthetic import write_series
+
+    truth = write_series(tmp_path / "s", shape=(24, 128, 128), voxel_size=(2.5, 0.7, 0.7),
+                         cell_radius_um=6.0, u0_um=(1.0,), n=0.5,
+                         psf_sigma_um=(1.5, 0.6, 0.6), repeat=False, seed=3)
+    stacks = [str(tmp_path / "s" / f) for f in truth["stacks"]]
+    out = tmp_path / "run.zarr"
+    assert run_cli(*stacks, "--channel", "0", "--cell-channel", "1", "--out", str(out),
+                   "--workers", "1", "--no-progress") == 0
+    err = capsys.readouterr().err
+    assert "window capped at" in err and "8 paths from each cell" in err
+    choice = read_store_attrs(out)["window_choice"]
+    assert choice["window"][0] < 8 and max(choice["window_um"]) <= 20.0
+    assert main(["decay", str(out), "--out", str(tmp_path / "fits"), "--transfer", "none",
+                 "--bootstrap", "50"]) == 0
+    paths = json.loads((tmp_path / "fits" / "paths.json").read_text())["1"]
+    assert len(paths["directions_zyx"]) == 8
+    assert all(length >= start for length, start in zip(paths["lengths_um"],
+                                                        paths["start_um"], strict=True))

@@ -248,6 +248,29 @@ def test_automatic_window_warns_when_the_volume_caps_it():
         correlate(ref, ref, voxel_size=vs, max_iterations=1)
 
 
+def test_max_window_um_caps_the_automatic_window_below_its_floor():
+    # 2.5 µm z voxels: the automatic floor of AUTO_MIN_EDGE voxels is 20 µm along z.
+    shape, vs = (24, 96, 96), (2.5, 0.7, 0.7)
+    _, ref = _volume(shape, vs, psf=(1.5, 0.6, 0.6))
+    free, _ = Settings().resolve(ref, vs)
+    assert free.window[0] == AUTO_MIN_EDGE
+    capped, choice = Settings(max_window_um=12.5).resolve(ref, vs)
+    # Per axis at most floor(12.5 µm / voxel): 5 along z, 17 in-plane, near-cubic.
+    assert capped.window[0] == 5 and max(capped.window[1:]) <= 17
+    assert capped.spacing == tuple(max(1, round(w / 2)) for w in capped.window)
+    assert choice.source == "automatic"
+    # Below MIN_WINDOW voxels along z the cap stops there; the target then fails and the
+    # reason names the cap.
+    tight, c = Settings(max_window_um=4.0).resolve(ref, vs)
+    assert tight.window == (MIN_WINDOW, 5, 5)
+    assert not c.met and "capped at 4 µm (max_window_um)" in c.reason
+    # A given window ignores the cap; a cap must be positive.
+    given, _ = Settings(max_window_um=4.0, window=(6, 20, 20)).resolve(ref, vs)
+    assert given.window == (6, 20, 20)
+    with pytest.raises(InputError, match="max_window_um"):
+        Settings(max_window_um=0.0)
+
+
 def test_automatic_window_leaves_five_points_where_the_volume_allows():
     # 40 voxels along z hold 5 grid points for windows up to 13 voxels: dim images ask for
     # more, and the cap keeps 5 (the 3-point fallback is the test above).

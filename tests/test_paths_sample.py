@@ -13,6 +13,7 @@ from dvcpipe.paths import (
     make_paths,
     path_scales,
     radial_profile,
+    room_for_paths,
     sample_paths,
 )
 from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
@@ -451,3 +452,34 @@ def test_profile_of_an_anisotropic_field_keeps_its_power():
     assert slope == pytest.approx(-N, abs=0.01)
     np.testing.assert_allclose(path_scales(prof.samples), np.array([1.4, 0.6, 1.0]),  # mean 1
                                rtol=0.01)
+
+
+@pytest.mark.parametrize("window", [(8, 29, 29), (6, 21, 21), (4, 14, 14)])
+def test_room_for_paths_counts_what_path_placement_finds(window):
+    # A 6 µm cell in a 60 x 90 x 90 µm volume of 2.5 x 0.7 x 0.7 µm voxels: the larger
+    # windows start the paths so far out that none reaches twice its start in the grid.
+    from dvcpipe.dvc.grid import make_grid
+
+    shape, vs = (24, 128, 128), np.array([2.5, 0.7, 0.7])
+    spacing = tuple(max(1, round(w / 2)) for w in window)
+    centre = (np.array(shape) - 1) / 2 * vs + [1.0, -3.0, 2.0]
+    zz, yy, xx = np.meshgrid(*[np.arange(n) * d for n, d in zip(shape, vs, strict=True)],
+                             indexing="ij")
+    mask = (zz - centre[0]) ** 2 + (yy - centre[1]) ** 2 + (xx - centre[2]) ** 2 <= 36.0
+    body = CellBody(centre_um=centre, radius_um=6.0, mask=mask, method="mask")
+    room = room_for_paths(body, volume_shape=shape, voxel_size=vs, window=window,
+                          spacing=spacing)
+    grid = make_grid(shape, window, spacing)
+    g = [c * d for c, d in zip(grid.centres, vs, strict=True)]
+    n = tuple(len(c) for c in g)
+    f = _with_window(DisplacementField(grid=g, u=np.zeros((3, *n)), quality=np.full(n, 0.9),
+                                       valid=np.ones(n, bool)), window, tuple(vs))
+    # The placement of the decay step: more paths than there is room for is refused with
+    # the same count; as many as there is room for are placed.
+    with pytest.raises(InputError, match=rf"only {room} of 256 directions reach twice"):
+        choose_directions(f, centre, PathSpec(n_paths=room + 1), body=body, voxel_size=vs)
+    if room:
+        dirs = choose_directions(f, centre, PathSpec(n_paths=min(room, 8)), body=body,
+                                 voxel_size=vs)
+        assert len(dirs) == min(room, 8)
+    assert (room == 0) == (window[0] > 4)

@@ -107,12 +107,12 @@ def run(args: argparse.Namespace) -> int:
                           axes=args.axes, scene=args.scene)
     stack = source.open()
     vs, shape = tuple(stack.voxel_size), tuple(stack.shape[1:])
-    mask, provenance = None, {}
+    mask, provenance, cells = None, {}, None
     if args.cell_channel is not None or args.cell_mask is not None:
         spec = CellSpec(label="1", mask=args.cell_mask)
         [body] = locate_cells([spec], voxel_size=vs, shape=shape,
                               cell_volume=lambda: source.open(args.cell_channel).data[0])
-        mask = cells_mask([body], shape)
+        mask, cells = cells_mask([body], shape), [body]
         provenance["cell"] = {
             "stack": str(Path(args.stacks[0]).resolve()) if args.cell_channel is not None
             else None,
@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> int:
         check_outputs_free(vtk_outputs(args.vtk, n_times), args.overwrite)
     with _terminate_as_interrupt():
         fields = correlate_to_store(
-            source, args.out, settings=settings, mode=args.mode, mask=mask,
+            source, args.out, settings=settings, mode=args.mode, mask=mask, cells=cells,
             provenance=provenance, workers=args.workers, threads=args.threads,
             scheduler=args.scheduler, progress=not args.no_progress,
             overwrite=args.overwrite)

@@ -10,7 +10,8 @@ correlation (`dvcpipe.dvc.noise.cramer_rao_bound`: the reference's own intensity
 and noise, over subsets outside the mask) times `EFFICIENCY`, the measured ratio of the
 engine's random error to that bound. The search starts at `AUTO_MIN_EDGE` voxels along the
 coarsest axis and stops where the grid would keep fewer than `AUTO_GRID_POINTS` points along
-an axis (`MIN_GRID_POINTS` in volumes too small for that). The spacing is half the window.
+an axis (`MIN_GRID_POINTS` in volumes too small for that), or at ``max_window_um``. The
+spacing is half the window.
 See docs/dvc.md for the measurements behind the constants.
 
 Public surface
@@ -167,6 +168,11 @@ class Settings:
         from the data (see the module docstring) and the spacing is half the window.
     target_error : float
         Random error (voxels, worst axis) the automatic window aims at.
+    max_window_um : float, optional
+        Largest edge of an automatic window, µm (per axis at least `MIN_WINDOW` voxels),
+        below `AUTO_MIN_EDGE` voxels where needed; ignored when the window is given.
+        `dvcpipe.workflow.correlate_to_store` sets it so that paths from the cells have room
+        in the grid (`dvcpipe.paths.room_for_paths`).
     passes : tuple of int
         Window multiples of the coarse-to-fine passes, ending with 1.
     coarse_iterations, max_iterations : int
@@ -207,6 +213,7 @@ class Settings:
     window_um: float | None = None
     spacing_um: float | None = None
     target_error: float = 0.02
+    max_window_um: float | None = None
     passes: tuple[int, ...] = (2, 1)
     coarse_iterations: int = 3
     max_iterations: int = 8
@@ -241,6 +248,8 @@ class Settings:
             set_(self, "spacing_um", _positive_um(self.spacing_um, "spacing_um"))
         if not float(self.target_error) > 0:
             raise InputError(f"target_error must be > 0 voxels, got {self.target_error!r}")
+        if self.max_window_um is not None:
+            set_(self, "max_window_um", _positive_um(self.max_window_um, "max_window_um"))
         try:
             passes = tuple(int(p) for p in np.atleast_1d(self.passes))
         except (TypeError, ValueError):
@@ -594,16 +603,22 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         caps = [_auto_cap(n, None if fixed_spacing is None else fixed_spacing[a])
                 for a, n in enumerate(shape)]
         coarse = float(np.max(vs))
+        for a in range(3):
+            if caps[a] < min(AUTO_MIN_EDGE, shape[a]) or caps[a] < MIN_WINDOW:
+                raise _too_small(a, shape, (AUTO_MIN_EDGE,) * 3, spacing_for(
+                    (AUTO_MIN_EDGE,) * 3), vs, settings)
+        limit = settings.max_window_um
+        capped = limit is not None and any(
+            int(limit / d + 1e-9) < c for c, d in zip(caps, vs, strict=True))
+        if limit is not None:
+            caps = [min(c, max(MIN_WINDOW, int(limit / d + 1e-9)))
+                    for c, d in zip(caps, vs, strict=True)]
 
         def window_at(edge_um):
             return tuple(min(c, max(AUTO_MIN_EDGE, round(edge_um / d)))
                          for c, d in zip(caps, vs, strict=True))
 
         start = window_at(AUTO_MIN_EDGE * coarse)
-        for a in range(3):
-            if start[a] < min(AUTO_MIN_EDGE, shape[a]) or caps[a] < MIN_WINDOW:
-                raise _too_small(a, shape, (AUTO_MIN_EDGE,) * 3, spacing_for(
-                    (AUTO_MIN_EDGE,) * 3), vs, settings)
         # Grow the edge by one voxel of the coarsest axis at a time: the error falls about
         # as edge^-1.5, so the first window that meets the target is the smallest one.
         window, edge = start, AUTO_MIN_EDGE * coarse
@@ -624,6 +639,9 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
             reason = "the smallest near-cubic window that meets the target"
         elif np.isnan(err):
             reason = "no textured subset: the smallest window"
+        elif capped and any(w >= c for w, c in zip(window, caps, strict=True)):
+            reason = (f"target NOT met: the window is capped at {limit:.3g} µm "
+                      "(max_window_um)")
         else:
             reason = (f"target NOT met: the window is capped to leave {AUTO_GRID_POINTS} "
                       f"grid points per axis (or {MIN_GRID_POINTS} where the volume is "

@@ -16,6 +16,9 @@ sample_paths, radial_profile, path_scales, balanced
     amplitudes of the paths that reach it.
 window_extent_um, clearance_box_um, clear_of_cell
     Where a sample's correlation windows miss the cell (its value is the local one).
+room_for_paths
+    How many directions have room for a path on the grid a window would leave (before any
+    correlation: the automatic window is chosen small enough for the paths).
 field_noise, roughness_noise, profile_noise, signal_reach
     The noise of a field, of several away from the cells, of an averaged table; how far a
     profile stays above it.
@@ -40,6 +43,7 @@ from dvcpipe.paths.sample import (
     make_paths,
     path_scales,
     radial_profile,
+    room_for_paths,
     sample_paths,
     window_extent_um,
 )
@@ -64,6 +68,7 @@ __all__ = [
     "path_scales",
     "profile_noise",
     "radial_profile",
+    "room_for_paths",
     "roughness_noise",
     "sample_paths",
     "signal_reach",

@@ -61,6 +61,7 @@ __all__ = [
     "make_paths",
     "path_scales",
     "radial_profile",
+    "room_for_paths",
     "sample_paths",
     "window_extent_um",
 ]
@@ -477,6 +478,65 @@ def first_clear_radius(centre_um, directions, body: CellBody | None, half_um,
                     blocked.shape[1] - 1 - np.argmax(blocked[:, ::-1], axis=1), -1)
     out = np.where(last + 1 < len(r), r[np.minimum(last + 1, len(r) - 1)], np.inf)
     return np.where(last < 0, 0.0, out)
+
+
+def room_for_paths(body: CellBody, *, volume_shape, voxel_size, window, spacing,
+                   n_candidates: int = 256) -> int:
+    """How many directions have room for a path on the grid a window and spacing leave.
+
+    A path without a given length must reach at least twice the radius at which its samples
+    clear the cell (`choose_directions`); this counts the `n_candidates` Fibonacci directions
+    that do, on the grid `dvcpipe.dvc.correlate` would lay out, before any correlation. It
+    lets the automatic window be chosen small enough for the paths (the window decides both
+    where the paths start, half a window and a spacing from the cell, and how far the grid
+    reaches).
+
+    Parameters
+    ----------
+    body : CellBody
+        The cell (its mask, else its radius, else its centre alone).
+    volume_shape : (nz, ny, nx)
+        Voxels of the volume.
+    voxel_size : (dz, dy, dx)
+        µm.
+    window, spacing : (z, y, x) ints
+        Subset edge and grid spacing, voxels.
+    n_candidates : int
+        Candidate directions, as in `choose_directions`.
+
+    Returns
+    -------
+    int
+        0 when the centre lies outside the grid.
+    """
+    from dvcpipe.dvc.grid import make_grid
+
+    vs = np.asarray(voxel_size, dtype=np.float64)
+    grid = make_grid(tuple(volume_shape), tuple(window), tuple(spacing))
+    origin = np.array([c[0] for c in grid.centres]) * vs
+    last = np.array([c[-1] for c in grid.centres]) * vs
+    centre = np.asarray(body.centre_um, dtype=np.float64)
+    if np.any(centre < origin - 1e-9) or np.any(centre > last + 1e-9):
+        return 0
+    spacing_um = np.asarray(grid.spacing, dtype=np.float64) * vs
+    # The box a sample depends on, as `clearance_box_um` reads it from a field.
+    half = np.asarray(grid.window, dtype=np.float64) * vs / 2.0 + spacing_um
+    cand = fibonacci_directions(n_candidates)
+    exits = np.array([_exit_radius(centre, d, origin, last) for d in cand])
+    local, shifted = body, centre
+    if body.mask is not None and body.mask.any():
+        # Only the mask near the cell matters: crop it (with the box's reach) so that the
+        # box filter in `clear_of_cell` costs the cell's size, not the volume's.
+        reach = np.ceil(half / vs).astype(int) + 1
+        hits = np.nonzero(body.mask)
+        lo = np.maximum(np.array([h.min() for h in hits]) - reach, 0)
+        hi = np.minimum(np.array([h.max() for h in hits]) + reach + 1, body.mask.shape)
+        shifted = centre - lo * vs
+        local = replace(body, centre_um=shifted,
+                        mask=body.mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]])
+    starts = first_clear_radius(shifted, cand, local, half, vs, reach_um=float(exits.max()),
+                                resolution_um=float(spacing_um.min()) / 4.0)
+    return int(np.sum(exits >= 2.0 * starts))
 
 
 def _starts(field, centre, dirs, body, spec: PathSpec, voxel_size, reach: float,

@@ -243,8 +243,14 @@ def _correlate(config: Config, plan: _Plan, out_dir: Path, *, overwrite, schedul
     if plan.source is None:
         return plan.fields, None
     settings = config.dvc.settings()
+    # Automatic paths need room on the grid; given directions or radii are the user's.
+    automatic = all(spec.directions is None and spec.start_um is None
+                    and spec.length_um is None
+                    for spec in [config.paths, *(p.paths for p in config.placed)])
     fields = correlate_to_store(plan.source, out_dir / STORE, settings=settings,
-                                mode=config.dvc.mode, mask=plan.mask, workers=workers,
+                                mode=config.dvc.mode, mask=plan.mask,
+                                cells=plan.bodies if automatic else None,
+                                n_paths=config.paths.n_paths, workers=workers,
                                 scheduler=scheduler, progress=progress, overwrite=overwrite)
     if config.noise.method != "repeat":
         return fields, None

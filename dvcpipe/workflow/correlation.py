@@ -24,7 +24,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -139,6 +139,8 @@ def correlate_to_store(
     settings=None,
     mode: str = "cumulative",
     mask: np.ndarray | None = None,
+    cells: Sequence | None = None,
+    n_paths: int = 8,
     provenance: Mapping[str, Any] | None = None,
     workers: int | None = None,
     threads: int | None = None,
@@ -166,6 +168,14 @@ def correlate_to_store(
         (`dvcpipe.dvc.correlate_series`); run in order in this process.
     mask : ndarray of bool, shape (nz, ny, nx), optional
         Reference voxels left out of every subset (the cells).
+    cells : sequence of dvcpipe.paths.CellBody, optional
+        The cells whose decay will be measured. An automatic window is then capped (the
+        setting ``max_window_um``) where needed so that `n_paths` directions from every
+        cell have room for a path (`dvcpipe.paths.room_for_paths`); where even the
+        smallest window leaves none, the window stays as chosen and placing the paths
+        later says why.
+    n_paths : int
+        Paths per cell the window must leave room for.
     provenance : mapping, optional
         More attributes recorded in the store (e.g. how the mask was found); a rerun with
         different ones does not resume.
@@ -214,6 +224,23 @@ def correlate_to_store(
     n_times = len(stack) - 1
     # The window is chosen once, from the reference, and every time point uses it.
     resolved, choice = settings.resolve(stack.data[0], stack.voxel_size, mask=mask)
+    room_note = None
+    if cells and settings.window is None and settings.window_um is None \
+            and settings.max_window_um is None:
+        room, limit = _room_limit(cells, n_paths, resolved.window, stack, settings)
+        capped = settings
+        # A capped choice is smaller than the window tested for room along every axis but
+        # checked again all the same; each round lowers the cap.
+        while not room and limit is not None:
+            capped = capped.replace(max_window_um=limit)
+            trial = capped.resolve(stack.data[0], stack.voxel_size, mask=mask)
+            room, lower = _room_limit(cells, n_paths, trial[0].window, stack, capped)
+            if room:
+                settings, (resolved, choice) = capped, trial
+                room_note = (f"window capped at {limit:.3g} µm so that {n_paths} paths "
+                             "from each cell reach twice the radius where their windows "
+                             "clear it")
+            limit = lower
     fixed = settings.replace(window=resolved.window, spacing=resolved.spacing, window_um=None,
                              spacing_um=None)
     attrs = {
@@ -235,11 +262,50 @@ def correlate_to_store(
     with DisplacementStore(out, n_times, attrs=attrs, overwrite=overwrite) as store:
         return _fill(store, source, stack, fixed, choice, mode=mode, mask=mask,
                      workers=workers, threads=threads, scheduler=scheduler,
-                     progress=progress, out=out, log=log)
+                     progress=progress, out=out, log=log, note=room_note)
+
+
+def _room_limit(cells, n_paths: int, window, stack, settings) -> tuple[bool, float | None]:
+    """Whether `window` leaves paths room, and else the largest smaller edge (µm) that does.
+
+    The edge is None when no smaller window leaves `n_paths` directions room from every
+    cell.
+    """
+    from dvcpipe.dvc.settings import MIN_WINDOW
+    from dvcpipe.paths import room_for_paths
+
+    vs = np.asarray(stack.voxel_size, dtype=np.float64)
+    shape = tuple(int(n) for n in stack.shape[1:])
+    fixed_spacing = None
+    if settings.spacing is not None:
+        fixed_spacing = tuple(settings.spacing)
+    elif settings.spacing_um is not None:
+        fixed_spacing = tuple(max(1, round(settings.spacing_um / d)) for d in vs)
+
+    def room(w) -> bool:
+        # The automatic spacing is half the window (`dvcpipe.dvc.Settings`).
+        spacing = fixed_spacing or tuple(max(1, round(x / 2)) for x in w)
+        return all(room_for_paths(c, volume_shape=shape, voxel_size=vs, window=w,
+                                  spacing=spacing) >= n_paths for c in cells)
+
+    chosen = tuple(int(w) for w in window)
+    if room(chosen):
+        return True, None
+    step = float(vs.min())
+    edge = float(np.max(np.asarray(chosen) * vs)) - step
+    while edge >= MIN_WINDOW * step - 1e-9:
+        trial = tuple(min(c, max(MIN_WINDOW, int(edge / d + 1e-9)))
+                      for c, d in zip(chosen, vs, strict=True))
+        if room(trial):
+            return False, edge
+        if all(w == MIN_WINDOW for w in trial):
+            break
+        edge -= step
+    return False, None
 
 
 def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, scheduler,
-          progress, out, log) -> list:
+          progress, out, log, note=None) -> list:
     """Run the time points the store lacks and read the whole series back."""
     from dvcpipe import __version__
     from dvcpipe.dvc import correlate_series
@@ -251,6 +317,8 @@ def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, 
         + (f"; {int(mask.sum())} cell voxels left out of the subsets" if mask is not None
            else ""))
     log("  " + str(choice).replace("\n", "\n  "))
+    if note:
+        log(f"  {note}")
     done = store.finished()
     if done:
         log(f"  resuming {out}: {len(done)} of {n_times} time point(s) already done")
