@@ -358,6 +358,38 @@ def test_decay_cli_samples_a_correlate_output(tmp_path, fmt):
                                                                         rel=1e-5)
 
 
+def test_decay_cli_removes_stage_drift(tmp_path, capsys):
+    from dvcpipe.cli import main
+    from dvcpipe.io.results import write_displacements
+
+    drift = np.array([0.01, -0.02, 0.015])       # µm per time point
+    fields = []
+    for t in (1, 2, 3):
+        f = _analytic(0.1 * t)
+        f.u = np.where(f.valid, f.u + t * drift.reshape(3, 1, 1, 1), np.nan)
+        fields.append(f)
+    store = write_displacements(tmp_path / "run.zarr", fields,
+                                attrs={"voxel_size": [1.0, 1.0, 1.0],
+                                       "stack_shape": [4, *SHAPE]})
+    base = ["decay", str(store), "--centre", "6", "10", "10", "--noise-from", "given",
+            "--noise-sd", "0.01", *DECAY_FAST]
+    assert main([*base, "--out", str(tmp_path / "fit")]) == 0
+    assert "stage drift removed" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    for t in (1, 2, 3):
+        np.testing.assert_allclose(summary["drift"]["times"][str(t)]["shift_um"], t * drift,
+                                   atol=1e-4)
+    # The exact field once the drift is gone: n = 0.5 as without any drift.
+    fit = pd.read_csv(tmp_path / "fit" / "fits.csv").iloc[0]
+    assert fit["n"] == pytest.approx(0.5, abs=1e-3)
+    # Kept, the drift adds +-(D . d) to the two paths and the power is off.
+    assert main([*base, "--out", str(tmp_path / "raw"), "--drift", "none"]) == 0
+    raw = pd.read_csv(tmp_path / "raw" / "fits.csv").iloc[0]
+    assert abs(raw["n"] - 0.5) > 0.01
+    assert json.loads((tmp_path / "raw" / "summary.json").read_text())["drift"] == {
+        "method": "none"}
+
+
 def test_decay_cli_estimates_the_noise(tmp_path, capsys):
     from dvcpipe.cli import main
 

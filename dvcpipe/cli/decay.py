@@ -91,6 +91,9 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
                    help="noise of the fields: from their roughness (default), or --noise-sd")
     g.add_argument("--snr", type=float, default=5.0, metavar="K",
                    help="end each profile before |u| falls below K noise SDs (default 5)")
+    g.add_argument("--drift", choices=("fit", "none"), default=None,
+                   help="remove each time point's stage drift, the uniform translation "
+                   "fitted with the cells' fields (default), or keep the fields as measured")
     g.add_argument("--transfer", choices=("calibrate", "none"), default=None,
                    help="correct u(r) for the correlation's transfer by correlating the "
                    "reference moved by the fitted field (default), or fit u(r) as measured "
@@ -98,7 +101,8 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
 
 
 _CORRELATE_ONLY = ("centre", "cell_channel", "cell_channel_index", "cell_mask", "cells",
-                   "direction", "path_step", "path_start", "path_length", "times", "transfer")
+                   "direction", "path_step", "path_start", "path_length", "times", "drift",
+                   "transfer")
 
 
 def _cells(args: argparse.Namespace, attrs: dict):
@@ -146,6 +150,7 @@ def _experiment(args: argparse.Namespace):
         fit=FitOptions(method=args.method, reference_power=args.reference_power,
                        r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
                        seed=args.seed),
+        drift=ex.DriftConfig(method=args.drift or "fit"),
         transfer=ex.TransferConfig(method=args.transfer or "calibrate"),
         dvc=ex.DVCConfig(mask_cells=False))
 

@@ -4,7 +4,8 @@ Pipeline kind ``"experiment"`` (``dvcpipe run FILE.toml``; ``dvcpipe demo`` writ
 ``dvcpipe decay run.zarr`` runs one on a finished correlation, ``input.store``). It
 correlates every time point against stack 0 with the one runner
 (`dvcpipe.workflow.correlate_to_store`, resumable, cell bodies left out of the subsets),
-samples each cell's u(r) (`dvcpipe.workflow.sample_cells`) from where the windows clear the
+removes each time point's stage drift (`dvcpipe.workflow.drift`), samples each cell's u(r)
+(`dvcpipe.workflow.sample_cells`) from where the windows clear the
 cell to where the signal meets the noise, finds the noise (repeat scan, roughness, or given),
 fits (`dvcpipe.pipelines.decay`, into ``decay/``) and writes ``profiles.csv``, ``paths.json``,
 ``field.png``, ``summary.json`` and, with several cells, ``cells/<label>/`` (its profiles,
@@ -15,7 +16,8 @@ the end, atomically. `resolve` gives the configuration that reruns the analysis 
 Public surface
 --------------
 Config (InputConfig, DVCConfig, cells: `dvcpipe.workflow.CellSpec`, paths:
-`dvcpipe.paths.PathSpec`, NoiseConfig, TransferConfig, fit: `dvcpipe.fit.FitOptions`),
+`dvcpipe.paths.PathSpec`, NoiseConfig, DriftConfig, TransferConfig, fit:
+`dvcpipe.fit.FitOptions`),
 run(config, out_dir, ...) -> dict, resolve(config, summary) -> Config, OUTPUTS
 """
 
@@ -36,8 +38,8 @@ from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 from dvcpipe.paths import PathSpec
 from dvcpipe.workflow import CellSpec
 
-__all__ = ["OUTPUTS", "Config", "DVCConfig", "InputConfig", "NoiseConfig", "TransferConfig",
-           "resolve", "run"]
+__all__ = ["OUTPUTS", "Config", "DVCConfig", "DriftConfig", "InputConfig", "NoiseConfig",
+           "TransferConfig", "resolve", "run"]
 
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay")
 STORE, REPEAT = "displacements.zarr", "repeat.zarr"
@@ -143,6 +145,18 @@ class TransferConfig:
 
 
 @dataclass(frozen=True)
+class DriftConfig:
+    """The [drift] section: the stage's uniform translation of each time point.
+
+    ``"fit"``: estimated per time point from the field around the cells
+    (`dvcpipe.workflow.drift`) and removed before u(r) is sampled; ``"none"``: the fields as
+    measured (a drift then adds ``D · d`` to every path and the power reads low).
+    """
+
+    method: Literal["fit", "none"] = "fit"
+
+
+@dataclass(frozen=True)
 class CellPaths:
     """Paths placed for one cell (what `resolve` records; overrides [paths] for it)."""
 
@@ -161,6 +175,7 @@ class Config:
     paths: PathSpec = field(default_factory=PathSpec)
     placed: list[CellPaths] = field(default_factory=list)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
     #: Where the fits go inside the output directory ("." for the directory itself).
@@ -316,6 +331,16 @@ def run(
     check_outputs_free(outputs, overwrite)
     fields, repeat = _correlate(config, plan, out_dir, overwrite=overwrite,
                                 scheduler=scheduler, workers=workers, progress=progress)
+    drift = None
+    if config.drift.method == "fit":
+        from dvcpipe.workflow.drift import remove_drift
+
+        fields, drift = remove_drift(fields, plan.bodies)
+        if echo:
+            print("stage drift removed (µm, z y x): " + "; ".join(
+                f"t{t} ({', '.join(f'{v:.3f}' for v in d.shift_um)})"
+                for t, d in enumerate(drift, 1)) + " ± "
+                + f"{max((max(d.se_um) for d in drift), default=float('nan')):.2g}")
     labels = [c.label for c in config.cells]
     placed = {p.label: p.paths for p in config.placed}
     specs = [placed.get(label, config.paths) for label in labels]
@@ -374,6 +399,8 @@ def run(
         "noise": noise, "times": times, "cells": labels,
         "dvc_converged": converged, "dvc_all_converged": all(converged.values()),
         "valid_fraction": {t: float(fields[t - 1].valid.mean()) for t in times},
+        "drift": ({"method": "fit", "times": {t: d.record() for t, d in enumerate(drift, 1)}}
+                  if drift is not None else {"method": "none"}),
         "transfer": transfer,
         "placed": {p.label: dataclasses.asdict(p.spec) for p in profiles},
     }

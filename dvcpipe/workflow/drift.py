@@ -1,0 +1,224 @@
+"""Stage drift: the uniform translation of a whole stack, estimated and removed.
+
+Between time points a microscope stage, or the gel in its dish, moves: every voxel is then
+displaced by the same vector D on top of the cells' fields. Sampled along paths, D adds
+``D · d`` to the radial component of every path (d: the path's direction), with a sign that
+changes from path to path, so the averaged u(r) stops falling with r and the power reads low
+or the fit is refused. D is estimated per time point by least squares of the measured field
+against ``D + sum_k A_k r_k^-n_k r_k_hat`` (an amplitude and a power per cell: a scan of a
+shared power, then the powers refined together) over the valid grid points whose windows
+clear every cell, with one more pass without the points beyond 4 robust SDs; the field minus
+D is then what the cells did. A uniform translation is measured without the correlation's
+transfer loss, so the calibration of the remaining field is unchanged.
+
+Public surface
+--------------
+Drift
+    One time point's estimate: the shift and its standard error, µm, the cells' powers in
+    the model it was fitted with, the points used.
+estimate_drift(field, bodies) -> Drift
+remove_drift(fields, bodies) -> (fields, drifts)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+__all__ = ["Drift", "estimate_drift", "remove_drift"]
+
+#: Powers scanned for the model the drift is fitted with.
+_POWERS = np.arange(0.05, 3.0001, 0.05)
+#: Fewest grid points a drift is fitted to; below it the field is left as measured.
+MIN_POINTS = 30
+#: Overlapping windows make neighbouring grid points' errors correlated: the standard error
+#: of a mean over N points is about this many times the one for independent points
+#: (sqrt((window / spacing)^3) with the spacing half the window).
+_OVERLAP = np.sqrt(8.0)
+
+
+@dataclass(frozen=True)
+class Drift:
+    """The uniform translation of one time point.
+
+    Attributes
+    ----------
+    shift_um : (3,) floats
+        D (z, y, x), µm; zero where it was not estimated.
+    se_um : (3,) floats
+        Its standard error, µm (NaN where not estimated), allowing for the correlation of
+        neighbouring grid points.
+    powers : tuple of float
+        Each cell's power in the model it was fitted with (empty where not estimated).
+    points : int
+        Grid points used.
+    converged : bool
+        The powers' refinement met its tolerance within its step cap (False, too, where
+        nothing was estimated).
+    """
+
+    shift_um: tuple[float, float, float]
+    se_um: tuple[float, float, float]
+    powers: tuple[float, ...]
+    points: int
+    converged: bool
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {"shift_um": [round(v, 5) for v in self.shift_um],
+                "se_um": [None if not np.isfinite(v) else round(v, 5) for v in self.se_um],
+                "powers": [round(p, 3) for p in self.powers],
+                "points": self.points, "converged": self.converged}
+
+
+def _clear_points(field, bodies) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) µm and displacements (N, 3) µm of valid points clear of the cells."""
+    from dvcpipe.paths import clear_of_cell, clearance_box_um
+
+    pts = np.stack(np.meshgrid(*field.grid, indexing="ij"), axis=-1)
+    u = np.moveaxis(np.asarray(field.u, dtype=np.float64), 0, -1)
+    keep = np.asarray(field.valid, dtype=bool) & np.all(np.isfinite(u), axis=-1)
+    half = clearance_box_um(field)
+    for body in bodies:
+        c = np.asarray(body.centre_um, dtype=np.float64)
+        if half is not None:
+            keep &= clear_of_cell(pts, body, c, half, field.voxel_size)
+        else:
+            r = np.sqrt(np.sum((pts - c) ** 2, axis=-1))
+            keep &= r >= 2.0 * (body.radius_um or 0.0)
+    return pts[keep], u[keep]
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """What the least squares needs of the points, computed once for every power tried."""
+
+    n: int
+    log_r: np.ndarray      # (K, N)
+    unit: np.ndarray       # (K, N, 3), r_hat of each cell
+    along: np.ndarray      # (K, N), r_hat_k · u
+    dots: np.ndarray       # (K, K, N), r_hat_k · r_hat_l
+    u_sum: np.ndarray      # (3,)
+    u_ss: float
+
+    @classmethod
+    def of(cls, pts: np.ndarray, u: np.ndarray, centres: np.ndarray) -> _Geometry:
+        d = pts[None, :, :] - centres[:, None, :]
+        r = np.maximum(np.sqrt(np.sum(d * d, axis=-1)), 1e-9)
+        unit = d / r[..., None]
+        return cls(len(pts), np.log(r), unit, np.einsum("knc,nc->kn", unit, u),
+                   np.einsum("knc,lnc->kln", unit, unit), u.sum(axis=0),
+                   float(np.sum(u * u)))
+
+
+def _solve(geo: _Geometry, powers):
+    """Least squares of u = D + sum_k A_k r_k^-n_k r_hat_k: (coef, SS, normal matrix)."""
+    w = np.exp(-np.asarray(powers, dtype=np.float64)[:, None] * geo.log_r)   # (K, N)
+    k = len(w)
+    m = np.zeros((3 + k, 3 + k))
+    m[:3, :3] = geo.n * np.eye(3)
+    m[:3, 3:] = np.einsum("kn,knc->ck", w, geo.unit)
+    m[3:, :3] = m[:3, 3:].T
+    m[3:, 3:] = np.einsum("kn,ln,kln->kl", w, w, geo.dots)
+    rhs = np.concatenate([geo.u_sum, np.einsum("kn,kn->k", w, geo.along)])
+    coef = np.linalg.lstsq(m, rhs, rcond=None)[0]
+    return coef, float(geo.u_ss - coef @ rhs), m
+
+
+def _fit(pts, u, centres):
+    """Each cell's power and the solution: (powers, coef, matrix, converged).
+
+    A scan of one power shared by the cells finds the basin; the powers, one per cell, are
+    then refined together (Nelder–Mead on the residual sum of squares, at most 200 steps
+    per cell): neighbouring cells may decay differently, and a shared power would push the
+    difference into the drift.
+    """
+    from scipy.optimize import minimize
+
+    k = len(centres)
+    geo = _Geometry.of(pts, u, centres)
+    scan = [_solve(geo, np.full(k, p))[1] for p in _POWERS]
+    start = np.full(k, float(_POWERS[int(np.argmin(scan))]))
+    step = float(_POWERS[1] - _POWERS[0])
+    simplex = np.vstack([start, start + step * np.eye(k)])
+    res = minimize(lambda p: _solve(geo, np.clip(p, 1e-3, None))[1], start,
+                   method="Nelder-Mead",
+                   options={"initial_simplex": simplex, "xatol": 1e-6,
+                            "fatol": 1e-12 * max(min(scan), 1e-300), "maxiter": 200 * k})
+    powers = np.clip(res.x, 1e-3, None)
+    coef, _, m = _solve(geo, powers)
+    return powers, coef, m, bool(res.success)
+
+
+def _residual(pts, u, centres, powers, coef) -> np.ndarray:
+    """The measured field minus the fitted model, shape (N, 3)."""
+    d = pts[None, :, :] - centres[:, None, :]
+    r = np.maximum(np.sqrt(np.sum(d * d, axis=-1)), 1e-9)
+    g = d * (r ** (-np.asarray(powers)[:, None] - 1.0))[..., None]
+    return u - coef[:3] - np.einsum("k,knc->nc", coef[3:], g)
+
+
+def estimate_drift(field, bodies: Sequence) -> Drift:
+    """The uniform translation of one field around its cells.
+
+    Parameters
+    ----------
+    field : dvcpipe.dvc.DisplacementField
+        µm, with its window record (`dvcpipe.paths.clearance_box_um`) where available.
+    bodies : sequence of dvcpipe.paths.CellBody
+        The cells; their centres carry the model's radial fields.
+
+    Returns
+    -------
+    Drift
+        Zero shift with NaN errors where fewer than `MIN_POINTS` grid points are clear of
+        the cells.
+    """
+    pts, u = _clear_points(field, bodies)
+    if len(pts) < MIN_POINTS or not bodies:
+        return Drift((0.0, 0.0, 0.0), (np.nan,) * 3, (), len(pts), False)
+    centres = np.array([np.asarray(b.centre_um, dtype=np.float64) for b in bodies])
+    powers, coef, m, converged = _fit(pts, u, centres)
+    res = _residual(pts, u, centres, powers, coef)
+    # One pass without the points beyond 4 robust SDs (outliers the correlation missed).
+    sd = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+    if sd > 0:
+        bad = np.any(np.abs(res) > 4.0 * sd, axis=1)
+        if bad.any() and len(pts) - bad.sum() >= MIN_POINTS:
+            pts, u = pts[~bad], u[~bad]
+            powers, coef, m, converged = _fit(pts, u, centres)
+            res = _residual(pts, u, centres, powers, coef)
+    dof = max(1, res.size - len(coef))
+    cov = float(np.sum(res * res)) / dof * np.linalg.pinv(m)
+    se = _OVERLAP * np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
+    return Drift(tuple(float(v) for v in coef[:3]), tuple(float(v) for v in se),
+                 tuple(float(p) for p in powers), len(pts), converged)
+
+
+def remove_drift(fields: Sequence, bodies: Sequence) -> tuple[list, list[Drift]]:
+    """Every field minus its estimated uniform translation (`estimate_drift`).
+
+    Parameters
+    ----------
+    fields : sequence of dvcpipe.dvc.DisplacementField
+        Not modified.
+    bodies : sequence of dvcpipe.paths.CellBody
+
+    Returns
+    -------
+    fields : list of DisplacementField
+        New fields; ``info["drift_um"]`` records the shift removed.
+    drifts : list of Drift
+    """
+    out, drifts = [], []
+    for f in fields:
+        d = estimate_drift(f, bodies)
+        shift = np.asarray(d.shift_um, dtype=np.float32).reshape(3, 1, 1, 1)
+        out.append(dataclasses.replace(f, u=np.asarray(f.u, dtype=np.float32) - shift,
+                                       info={**f.info, "drift_um": list(d.shift_um)}))
+        drifts.append(d)
+    return out, drifts
