@@ -34,7 +34,7 @@ its own cells). The file shares the analysis settings between the series and lis
     label = "c1"
     centre = [30.0, 40.0, 40.0]
 
-The sections ``[dvc]``, ``[paths]``, ``[noise]``, ``[transfer]`` and ``[fit]`` have the
+The sections ``[dvc]``, ``[paths]``, ``[noise]``, ``[drift]``, ``[transfer]`` and ``[fit]`` have the
 schemas of the experiment kind (`dvcpipe.pipelines.experiment`); a series may carry its own
 ``noise`` table
 (a repeat scan of its own) and ``[[series.placed]]`` (each cell's paths as placed, what
@@ -86,6 +86,7 @@ from dvcpipe.paths import PathSpec
 from dvcpipe.pipelines import experiment
 from dvcpipe.pipelines.experiment import (
     CellPaths,
+    DriftConfig,
     DVCConfig,
     InputConfig,
     NoiseConfig,
@@ -130,6 +131,7 @@ class Config:
     dvc: DVCConfig = field(default_factory=DVCConfig)
     paths: PathSpec = field(default_factory=PathSpec)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
+    drift: DriftConfig = field(default_factory=DriftConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
 
@@ -147,7 +149,7 @@ def series_config(config: Config, series: Series) -> experiment.Config:
     """The experiment that one series of `config` runs (e.g. to rerun it on its own)."""
     return experiment.Config(input=series.input, dvc=config.dvc, cells=series.cells,
                              paths=config.paths, placed=series.placed,
-                             noise=series.noise or config.noise,
+                             noise=series.noise or config.noise, drift=config.drift,
                              transfer=config.transfer, fit=config.fit)
 
 
