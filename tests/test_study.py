@@ -56,6 +56,9 @@ def _study(directory, broken=False, noise_b=""):
             "[paths]", f"directions = {json.dumps(DIRECTIONS)}",
             "start_um = 2.0", "length_um = 8.0", "step_um = 1.0",
             "[noise]", 'method = "given"', "point_sd_um = 0.001",
+            # The fields are the formula, without drift; each series lists only two of the
+            # three cells, whose third field a drift fit would partly take for a drift.
+            "[drift]", 'method = "none"',
             "[fit]", "n_boot = 20"]
     for name, (scale, cells) in SERIES.items():
         if not (directory / f"{name}.zarr").exists():
@@ -89,11 +92,13 @@ def studied(tmp_path_factory):
 
 def test_pooled_fits_are_every_series_own_fits(studied):
     _, out, summary = studied
-    pooled = pd.read_csv(out / "fits.csv", dtype={"cell": str})
+    # Text columns read as text: a series whose cells are all ok has an empty "reason".
+    text = {"cell": str, "reason": str}
+    pooled = pd.read_csv(out / "fits.csv", dtype=text)
     # Independent of the pooling code: each series' own decay/fits.csv, read and stacked.
     own = []
     for name in SERIES:
-        fits = pd.read_csv(out / name / "decay" / "fits.csv", dtype={"cell": str})
+        fits = pd.read_csv(out / name / "decay" / "fits.csv", dtype=text)
         own.append(fits.assign(series=name)[["series", *fits.columns]])
     pd.testing.assert_frame_equal(pooled, pd.concat(own, ignore_index=True))
     assert list(zip(pooled["series"], pooled["cell"], strict=True)) == [
