@@ -390,6 +390,37 @@ def test_decay_cli_removes_stage_drift(tmp_path, capsys):
         "method": "none"}
 
 
+@pytest.mark.parametrize("second", [False, True])
+def test_a_second_cell_in_the_cell_channel_is_a_reason(tmp_path, capsys, second):
+    # The field is one cell's; the cell channel holds a second, smaller body. Its
+    # field would add to the first's u(r), so the fit is not ok and says why.
+    import tifffile
+
+    from dvcpipe.cli import main
+
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in SHAPE], indexing="ij")
+    channel = np.zeros(SHAPE, np.float32)
+    channel[(z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 <= 4.0] = 100
+    if second:
+        channel[(z - 6.0) ** 2 + (y - 3.0) ** 2 + (x - 16.0) ** 2 <= 2.25] = 100
+    tifffile.imwrite(tmp_path / "cell.tif", channel, imagej=True, metadata={"axes": "ZYX"})
+    store = _store(tmp_path)
+    out = tmp_path / "fit"
+    assert main(["decay", str(store), "--out", str(out), "--cell-channel",
+                 str(tmp_path / "cell.tif"), "--cell-channel-index", "0", "--noise-from",
+                 "given", "--noise-sd", "0.01",
+                 "--transfer", "none", *DECAY_FAST]) == 0
+    printed = capsys.readouterr().out
+    fit = pd.read_csv(out / "fits.csv").iloc[0]
+    # (The short exact profile is not ok anyway: 4 points, a zero-width interval.)
+    if second:
+        assert not fit["ok"] and "another cell in the cell channel, 9 µm away" in fit["reason"]
+        assert "WARNING: cell 1: another cell" in printed
+    else:
+        assert "another cell" not in str(fit["reason"]) and "another cell" not in printed
+    assert fit["n"] == pytest.approx(0.5, abs=1e-3)   # the fit itself is the same
+
+
 def test_decay_cli_estimates_the_noise(tmp_path, capsys):
     from dvcpipe.cli import main
 

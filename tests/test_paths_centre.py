@@ -108,3 +108,22 @@ def test_mask_errors():
         centre_from_mask(np.zeros(SHAPE, bool), VS)
     with pytest.raises(InputError, match="3D"):
         centre_from_mask(np.ones((4, 5), bool), VS)
+
+
+def test_channel_bodies_lists_the_cells_largest_first():
+    from dvcpipe.paths import channel_bodies
+
+    shape = (20, 40, 40)
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in shape], indexing="ij")
+    vol = np.zeros(shape, np.float32)
+    vol[(z - 10) ** 2 + (y - 10) ** 2 + (x - 28) ** 2 <= 9.0] = 50.0      # radius 3
+    vol[(z - 10) ** 2 + (y - 28) ** 2 + (x - 12) ** 2 <= 16.0] = 50.0     # radius 4
+    vol[2, 2, 2] = 50.0                                                   # a speck
+    bodies = channel_bodies(vol, (1.0, 1.0, 1.0), sigma_um=0.0)
+    # The speck is below a quarter of the largest body; the two balls remain, larger first.
+    assert len(bodies) == 2
+    np.testing.assert_allclose(bodies[0].centre_um, (10.0, 28.0, 12.0))
+    np.testing.assert_allclose(bodies[1].centre_um, (10.0, 10.0, 28.0))
+    assert bodies[0].radius_um > bodies[1].radius_um
+    first = centre_from_channel(vol, (1.0, 1.0, 1.0), sigma_um=0.0)
+    np.testing.assert_allclose(first.centre_um, bodies[0].centre_um)

@@ -12,7 +12,9 @@ when any of these holds (`FitOptions` sets the thresholds):
 - the interval of n is degenerate: a bound is NaN, its width is zero (below 1e-8, what the
   refits resolve), or fewer than half of the bootstrap refits succeeded;
 - the free or the reference power-law fit did not converge (a free n on its bound ±10
-  counts as not converged).
+  counts as not converged);
+- the table has a text column ``flag`` and it is not empty for the cell: a reason found
+  outside the fit (e.g. another cell's field in this one's u(r)), given as the reason.
 
 Means and SDs over cells are taken over the ok cells only.
 """
@@ -219,8 +221,9 @@ def fit_cells(
     ----------
     table : pandas.DataFrame
         Columns ``cell, r_um, u_um`` (one row per point); optional ``model_valid`` (bool:
-        False where the model does not hold), ``u_sd`` and ``n_samples`` (plotted error
-        bars u_sd / sqrt(n_samples)). The index labels rows in error messages
+        False where the model does not hold), ``flag`` (text: a reason, found outside the
+        fit, why the cell is not ok; empty or NaN for none), ``u_sd`` and ``n_samples``
+        (plotted error bars u_sd / sqrt(n_samples)). The index labels rows in error messages
         (`dvcpipe.io.read_decay_table` uses the line number in the file).
     options : FitOptions
         Each cell's bootstrap uses ``options.seed`` plus its position in the table, so cells
@@ -286,12 +289,24 @@ def fit_cells(
         fit = fit_decay(r, u, dataclasses.replace(o, seed=o.seed + i),
                         shape=shape_of.get(str(cell)), units=units, model_valid=valid,
                         u_err=_point_errors(pts, o.noise_sd))
+        flags = _flags(table[table["cell"] == cell])
+        if flags:
+            fit = dataclasses.replace(fit, ok=False,
+                                      reason="; ".join([*filter(None, [fit.reason]), *flags]))
         cells[cell] = fit
         rows.append(_row(cell, fit))
     fits = pd.DataFrame(rows, columns=FITS_COLUMNS)
     return DecayResult(cells=cells, fits=fits, summary=_summary(fits, o, samples is not None,
                                                                  sorted(shape_of)),
                        options=o)
+
+
+def _flags(rows: pd.DataFrame) -> list[str]:
+    """The distinct non-empty texts of a cell's ``flag`` column, in order."""
+    if "flag" not in rows.columns:
+        return []
+    texts = [str(v) for v in rows["flag"] if isinstance(v, str) and v.strip()]
+    return list(dict.fromkeys(texts))
 
 
 def _verdict(r: np.ndarray, u: np.ndarray, o: FitOptions, power: PowerLawFit,

@@ -2,7 +2,7 @@
 
 Public surface
 --------------
-CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask
+CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask, channel_bodies
     Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask
     array (mask files are read by `dvcpipe.io.read_mask`; `dvcpipe.workflow.locate_cells`
     does both).
@@ -29,6 +29,7 @@ from dvcpipe.paths.centre import (
     centre_from_channel,
     centre_from_coordinates,
     centre_from_mask,
+    channel_bodies,
 )
 from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
 from dvcpipe.paths.sample import (
@@ -59,6 +60,7 @@ __all__ = [
     "centre_from_channel",
     "centre_from_coordinates",
     "centre_from_mask",
+    "channel_bodies",
     "choose_directions",
     "clear_of_cell",
     "clearance_box_um",

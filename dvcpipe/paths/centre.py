@@ -6,6 +6,8 @@ CellBody
     Centre (z, y, x) in µm, equivalent-sphere radius, the body mask, how it was found.
 centre_from_coordinates(centre, voxel_size, shape, *, units="um")
 centre_from_channel(volume, voxel_size, *, sigma_um=1.0)
+channel_bodies(volume, voxel_size, *, sigma_um=1.0, min_fraction=0.25)
+    Every body of the cell channel, largest first (the others are cells left out).
 centre_from_mask(mask, voxel_size)
 
 A mask file is read with `dvcpipe.io.read_mask` (paths imports no io).
@@ -27,6 +29,7 @@ from dvcpipe.errors import InputError
 __all__ = [
     "CellBody",
     "centre_from_channel",
+    "channel_bodies",
     "centre_from_coordinates",
     "centre_from_mask",
 ]
@@ -147,10 +150,50 @@ def centre_from_channel(volume: np.ndarray, voxel_size, *, sigma_um: float = 1.0
     InputError
         The channel is not 3D, is empty (constant or non-finite), or has no foreground.
     """
+    vs = _voxel_size(voxel_size)
+    return _body(_largest_component(_foreground(volume, vs, sigma_um)), vs, "channel")
+
+
+def channel_bodies(volume: np.ndarray, voxel_size, *, sigma_um: float = 1.0,
+                   min_fraction: float = 0.25) -> list[CellBody]:
+    """Every body of the cell channel at least `min_fraction` of the largest, largest first.
+
+    The segmentation of `centre_from_channel` (whose body is the first here); the others
+    are cells it leaves out, whose fields still reach the first one's paths.
+
+    Parameters
+    ----------
+    volume, voxel_size, sigma_um
+        As in `centre_from_channel`.
+    min_fraction : float
+        Smallest body kept, as a fraction of the largest's voxel count (smaller pieces are
+        noise or fragments).
+
+    Returns
+    -------
+    list of CellBody
+
+    Raises
+    ------
+    InputError
+        As `centre_from_channel`.
+    """
+    from skimage.measure import label
+
+    vs = _voxel_size(voxel_size)
+    labels = label(_foreground(volume, vs, sigma_um), connectivity=1)
+    counts = np.bincount(labels.ravel())
+    counts[0] = 0
+    order = [int(k) for k in np.argsort(-counts, kind="stable")
+             if counts[k] > 0 and counts[k] >= min_fraction * counts.max()]
+    return [_body(labels == k, vs, "channel") for k in order]
+
+
+def _foreground(volume: np.ndarray, vs: np.ndarray, sigma_um: float) -> np.ndarray:
+    """The smoothed, Otsu-thresholded cell channel (bool); raises on an unusable channel."""
     from scipy.ndimage import gaussian_filter
     from skimage.filters import threshold_otsu
 
-    vs = _voxel_size(voxel_size)
     vol = np.asarray(volume)
     if vol.ndim != 3:
         raise InputError(f"cell channel must be a 3D (z, y, x) volume, got shape {vol.shape}")
@@ -165,10 +208,10 @@ def centre_from_channel(volume: np.ndarray, voxel_size, *, sigma_um: float = 1.0
     # Below this contrast Otsu splits noise, not a cell: call the channel empty.
     if not hi - lo > 1e-6 * max(abs(hi), abs(lo), 1.0):
         raise InputError("cell channel is empty (constant intensity): no cell to segment")
-    body = _largest_component(vol > threshold_otsu(vol))
-    if not body.any():
+    fg = vol > threshold_otsu(vol)
+    if not fg.any():
         raise InputError("cell channel has no foreground above the Otsu threshold")
-    return _body(body, vs, "channel")
+    return fg
 
 
 def centre_from_mask(mask, voxel_size) -> CellBody:

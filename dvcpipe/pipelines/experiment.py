@@ -190,6 +190,8 @@ class _Plan:
     bodies: list
     mask: np.ndarray | None
     source: Any
+    #: Bodies of the cell channel that no listed cell is: (centre µm, radius µm).
+    unlisted: list = field(default_factory=list)
 
 
 def _prepare(config: Config) -> _Plan:
@@ -245,8 +247,20 @@ def _prepare(config: Config) -> _Plan:
     if noise.method == "repeat" and inp.store is not None:
         raise InputError("'noise.method' = 'repeat' needs the stacks, not a store")
     mask = cells_mask(bodies, shape) if config.dvc.mask_cells else None
+    unlisted = []
+    segmented = [(c, b) for c, b in zip(config.cells, bodies, strict=True)
+                 if b.method == "channel"]
+    if segmented:
+        from dvcpipe.paths import channel_bodies
+
+        sigma = segmented[0][0].sigma_um
+        for other in channel_bodies(cell_volume(), vs, sigma_um=sigma)[1:]:
+            # A fragment of a listed cell lies within two of its radii.
+            if all(np.linalg.norm(other.centre_um - b.centre_um) > 2.0 * (b.radius_um or 0.0)
+                   for b in bodies):
+                unlisted.append((other.centre_um, float(other.radius_um or 0.0)))
     return _Plan(fields=None if source else fields, voxel_size=vs, shape=shape,
-                 bodies=bodies, mask=mask, source=source)
+                 bodies=bodies, mask=mask, source=source, unlisted=unlisted)
 
 
 def _correlate(config: Config, plan: _Plan, out_dir: Path, *, overwrite, scheduler, workers,
@@ -364,7 +378,8 @@ def run(
             print("WARNING: the reference stack is not readable, so u(r) is not corrected "
                   "for the correlation's transfer and reads low next to the cells "
                   "('transfer.method' = 'none' silences this)")
-    table = pd.concat([p.table for p in profiles], ignore_index=True)
+    table = pd.concat([_flagged(p, plan.unlisted, echo) for p in profiles],
+                      ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
     units = pd.concat([p.units() for p in profiles], ignore_index=True)
     fit = dataclasses.replace(config.fit, noise_sd=noise["sd_um"])
@@ -410,6 +425,25 @@ def run(
         print(f"WARNING: the correlation of time point(s) {bad} did not converge; "
               f"check them before using these fits")
     return summary
+
+
+def _flagged(cp, unlisted, echo: bool):
+    """A cell's table, with a ``flag`` when the cell channel holds cells left out.
+
+    Another cell's field adds to this one's u(r) along every path (fields of slowly
+    decaying powers reach across the volume): its n is then not the cell's own, and the fit
+    is not ok (`dvcpipe.fit.fit_cells`, column ``flag``).
+    """
+    if not unlisted:
+        return cp.table
+    near = min(unlisted, key=lambda o: np.linalg.norm(o[0] - cp.body.centre_um))
+    dist = float(np.linalg.norm(near[0] - cp.body.centre_um))
+    text = (f"another cell in the cell channel, {dist:.0f} µm away (radius "
+            f"{near[1]:.1f} µm), is not analysed: its field adds to this u(r)")
+    if echo:
+        print(f"WARNING: cell {cp.label}: {text}; give every cell (--cells) and check that "
+              "their fields are apart")
+    return cp.table.assign(flag=text)
 
 
 def _run_settings(fld) -> Settings:
