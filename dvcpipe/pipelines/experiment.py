@@ -24,6 +24,7 @@ run(config, out_dir, ...) -> dict, resolve(config, summary) -> Config, OUTPUTS
 from __future__ import annotations
 
 import dataclasses
+import functools
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -222,6 +223,8 @@ def _prepare(config: Config) -> _Plan:
         shape = tuple(attrs["stack_shape"][1:]) if "stack_shape" in attrs else tuple(
             round(g[-1] / d) + 1 for g, d in zip(fields[0].grid, vs, strict=True))
 
+    # Read once: the cell is segmented from it, and its other bodies are listed from it.
+    @functools.cache
     def cell_volume() -> np.ndarray:
         if inp.cell_channel is None:
             raise InputError("no 'input.cell_channel' (--cell-channel) to segment")
