@@ -140,13 +140,17 @@ def test_find_peaks_matches_reference_and_recovers_a_shift(volume):
     assert got[2][0] == pytest.approx(1.0, abs=1e-5)
 
 
-def test_zncc_peaks_batches_give_the_same_answer(volume):
+def test_zncc_peaks_chunks_and_threads_give_the_same_answer(volume):
     b = np.roll(volume, (1, 0, -2), axis=(0, 1, 2))
     starts = np.array([[z, y, 2] for z in (0, 2, 4) for y in (0, 3, 6)], dtype=np.int64)
-    one = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=64)
-    many = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=1e-3)  # 1 per batch
-    np.testing.assert_array_equal(one.lag, many.lag)
-    np.testing.assert_allclose(one.neighbourhood, many.neighbourhood, atol=1e-6)
+    one = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=64, workers=1)
+    # One subset per chunk, on one thread and on three side by side: the same bits.
+    for workers in (1, 3):
+        many = fft.zncc_peaks(volume, b, starts, (8, 8, 8), memory_mb=1e-3, workers=workers)
+        np.testing.assert_array_equal(one.lag, many.lag)
+        np.testing.assert_array_equal(one.neighbourhood, many.neighbourhood)
+        np.testing.assert_array_equal(one.stats, many.stats)
+    assert sum(one.timings.values()) > 0
 
 
 def _peak_samples(offset, fn):

@@ -2,9 +2,10 @@
 
 Subsets are cut from two volumes, centred on their valid voxels, normalised to unit norm and
 zero-padded to an FFT-friendly size (`scipy.fft.next_fast_len`); their circular
-cross-correlation comes from one batched `rfftn`/`irfftn` over the subset axis. The peak of
-the correlation is the ZNCC at that lag (1 = perfect match). Batches are sized to a memory
-budget. The compiled kernels have pure-numpy references (``*_reference``) used by the tests.
+cross-correlation comes from batched `rfftn`/`irfftn` over the subset axis. The peak of
+the correlation is the ZNCC at that lag (1 = perfect match). Subsets go through in chunks
+small enough to stay in a core's cache, one chunk per thread at a time. The compiled
+kernels have pure-numpy references (``*_reference``) used by the tests.
 
 Public surface
 --------------
@@ -18,16 +19,23 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import scipy.fft
-from numba import njit, prange
+from numba import njit
 
 __all__ = ["SubsetPeaks", "extract_subsets", "fft_shape", "find_peaks", "zncc_peaks"]
 
 # Columns of the per-subset statistics returned by `extract_subsets`.
 N_USED, STD_A, STD_B, N_SATURATED = range(4)
+
+#: Bytes of one chunk's real subsets of one volume. A chunk's subsets, spectra and
+#: correlations then stay in a core's cache through its FFTs, which run 1.5-2x faster than
+#: on one large batch (`benchmarks/dvc_accuracy.py`, "Chunked FFTs" in docs/dvc.md).
+CHUNK_BYTES = 2 ** 20
 
 
 def fft_shape(window: Sequence[int]) -> tuple[int, int, int]:
@@ -35,7 +43,7 @@ def fft_shape(window: Sequence[int]) -> tuple[int, int, int]:
     return tuple(scipy.fft.next_fast_len(int(w), real=True) for w in window)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _extract(a, b, starts, window, fshape, saturation):  # pragma: no cover - compiled
     nb = starts.shape[0]
     nz, ny, nx = a.shape
@@ -43,61 +51,62 @@ def _extract(a, b, starts, window, fshape, saturation):  # pragma: no cover - co
     sa = np.zeros((nb, fshape[0], fshape[1], fshape[2]), dtype=np.float32)
     sb = np.zeros((nb, fshape[0], fshape[1], fshape[2]), dtype=np.float32)
     stats = np.zeros((nb, 4))
-    for k in prange(nb):
+    for k in range(nb):
         z0, y0, x0 = starts[k, 0], starts[k, 1], starts[k, 2]
         n = 0
         sum_a = 0.0
         sum_b = 0.0
         n_sat = 0
+        # One pass over the volumes copies the subset (NaN where left out); the centring
+        # then reads the copy, which is contiguous and in cache.
         for i in range(wz):
             z = z0 + i
-            if z < 0 or z >= nz:
-                continue
             for j in range(wy):
                 y = y0 + j
-                if y < 0 or y >= ny:
-                    continue
                 for m in range(wx):
                     x = x0 + m
-                    if x < 0 or x >= nx:
+                    if z < 0 or z >= nz or y < 0 or y >= ny or x < 0 or x >= nx:
+                        sa[k, i, j, m] = np.nan
                         continue
                     va = a[z, y, x]
                     vb = b[z, y, x]
                     if np.isfinite(va) and np.isfinite(vb):
+                        sa[k, i, j, m] = va
+                        sb[k, i, j, m] = vb
                         n += 1
                         sum_a += va
                         sum_b += vb
                         if va >= saturation or vb >= saturation:
                             n_sat += 1
+                    else:
+                        sa[k, i, j, m] = np.nan
         stats[k, 0] = n
         stats[k, 3] = n_sat
         if n == 0:
+            for i in range(wz):
+                for j in range(wy):
+                    for m in range(wx):
+                        sa[k, i, j, m] = 0.0
+                        sb[k, i, j, m] = 0.0
             continue
         mean_a = sum_a / n
         mean_b = sum_b / n
         ss_a = 0.0
         ss_b = 0.0
         for i in range(wz):
-            z = z0 + i
-            if z < 0 or z >= nz:
-                continue
             for j in range(wy):
-                y = y0 + j
-                if y < 0 or y >= ny:
-                    continue
                 for m in range(wx):
-                    x = x0 + m
-                    if x < 0 or x >= nx:
-                        continue
-                    va = a[z, y, x]
-                    vb = b[z, y, x]
-                    if np.isfinite(va) and np.isfinite(vb):
+                    va = sa[k, i, j, m]
+                    if np.isfinite(va):
                         da = va - mean_a
-                        db = vb - mean_b
+                        db = sb[k, i, j, m] - mean_b
                         sa[k, i, j, m] = da
                         sb[k, i, j, m] = db
                         ss_a += da * da
                         ss_b += db * db
+                    else:
+                        sa[k, i, j, m] = 0.0
+                        sb[k, i, j, m] = 0.0
         stats[k, 1] = np.sqrt(ss_a / n)
         stats[k, 2] = np.sqrt(ss_b / n)
         # Unit norm: the circular correlation of the pair is then the ZNCC at each lag.
@@ -172,13 +181,13 @@ def extract_subsets_reference(a, b, starts, window, fshape, saturation=np.inf):
     return sa, sb, stats
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, nogil=True)
 def _peaks(corr, max_lag):  # pragma: no cover - compiled
     nb, fz, fy, fx = corr.shape
     lag = np.zeros((nb, 3), dtype=np.int64)
     nbhd = np.zeros((nb, 27))
     peak = np.full(nb, -np.inf)
-    for k in prange(nb):
+    for k in range(nb):
         best = -np.inf
         bz = 0
         by = 0
@@ -291,50 +300,67 @@ def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
     saturation : float
         See `extract_subsets`.
     memory_mb : float
-        Budget for one batch (subsets, spectra and correlations together), MiB.
+        Budget for the chunks in flight (subsets, spectra and correlations of all threads
+        together), MiB; chunks are smaller still when `CHUNK_BYTES` is.
     workers : int
-        Threads for scipy.fft (-1: all).
+        Threads (-1: numba's current thread count). Each runs whole chunks, its FFTs on one
+        thread; the result does not depend on the count.
 
     Returns
     -------
     SubsetPeaks
-        A positive lag means b's content sits at larger coordinates than a's.
+        A positive lag means b's content sits at larger coordinates than a's. Its timings
+        split the wall time over the three stages in proportion to the threads' time in
+        each.
     """
     window = tuple(int(w) for w in window)
     fshape = fft_shape(window)
     if max_lag is None:
         max_lag = [max(1, min(w // 2, (f - 1) // 2)) for w, f in zip(window, fshape,
                                                                       strict=True)]
+    threads = numba.get_num_threads() if workers == -1 else max(1, int(workers))
     n_real = int(np.prod(fshape))
     n_cplx = fshape[0] * fshape[1] * (fshape[2] // 2 + 1)
     # Two real subsets, two spectra (complex64), one correlation: bytes per subset.
     per_subset = 4 * (3 * n_real) + 8 * (2 * n_cplx)
-    batch = max(1, int(memory_mb * 2 ** 20 // per_subset))
+    chunk = max(1, min(CHUNK_BYTES // (4 * n_real),
+                       int(memory_mb * 2 ** 20 // (per_subset * threads))))
     nb = len(starts)
     lag = np.zeros((nb, 3), dtype=np.int64)
     nbhd = np.zeros((nb, 27))
     peak = np.zeros(nb)
     stats = np.zeros((nb, 4))
-    t = {"extract_s": 0.0, "fft_s": 0.0, "peak_s": 0.0}
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    b = np.ascontiguousarray(b, dtype=np.float32)
+    starts = np.ascontiguousarray(starts, dtype=np.int64)
+    win, fsh, lags = (np.asarray(v, dtype=np.int64) for v in (window, fshape, max_lag))
     axes = (1, 2, 3)
-    for lo in range(0, nb, batch):
-        hi = min(nb, lo + batch)
+
+    def run(lo: int) -> tuple[float, float, float]:
+        hi = min(nb, lo + chunk)
         t0 = time.perf_counter()
-        sa, sb, stats[lo:hi] = extract_subsets(a, b, starts[lo:hi], window, fshape, saturation)
+        sa, sb, stats[lo:hi] = _extract(a, b, starts[lo:hi], win, fsh, float(saturation))
         t1 = time.perf_counter()
-        fa = scipy.fft.rfftn(sa, s=fshape, axes=axes, workers=workers)
-        del sa
-        fb = scipy.fft.rfftn(sb, s=fshape, axes=axes, workers=workers)
-        del sb
+        fa = scipy.fft.rfftn(sa, s=fshape, axes=axes, workers=1)
+        fb = scipy.fft.rfftn(sb, s=fshape, axes=axes, workers=1)
         np.conjugate(fa, out=fa)
         fa *= fb
-        del fb
-        corr = scipy.fft.irfftn(fa, s=fshape, axes=axes, workers=workers)
-        del fa
+        corr = scipy.fft.irfftn(fa, s=fshape, axes=axes, workers=1)
         t2 = time.perf_counter()
-        lag[lo:hi], nbhd[lo:hi], peak[lo:hi] = find_peaks(corr, max_lag)
-        t3 = time.perf_counter()
-        t["extract_s"] += t1 - t0
-        t["fft_s"] += t2 - t1
-        t["peak_s"] += t3 - t2
+        lag[lo:hi], nbhd[lo:hi], peak[lo:hi] = _peaks(corr, lags)
+        return t1 - t0, t2 - t1, time.perf_counter() - t2
+
+    t_start = time.perf_counter()
+    chunks = range(0, nb, chunk)
+    if threads == 1 or len(chunks) == 1:
+        spent = [run(lo) for lo in chunks]
+    else:
+        # The kernels release the GIL, and so does scipy.fft: chunks run side by side.
+        with ThreadPoolExecutor(min(threads, len(chunks))) as pool:
+            spent = list(pool.map(run, chunks))
+    wall = time.perf_counter() - t_start
+    per_stage = np.sum(spent, axis=0) if spent else np.zeros(3)
+    scale = wall / per_stage.sum() if per_stage.sum() > 0 else 0.0
+    t = dict(zip(("extract_s", "fft_s", "peak_s"), (float(v * scale) for v in per_stage),
+                 strict=True))
     return SubsetPeaks(lag=lag, neighbourhood=nbhd, peak=peak, stats=stats, timings=t)
