@@ -9,8 +9,10 @@ on the same inputs with the same thread count:
 - ``measure``: the increment stage alone (extraction, FFTs, peaks) for the presets' windows
   on a 64 x 256 x 256 volume, at spacing half the window (a quarter for the 32-voxel
   window, as in the peer benchmark);
-- ``correlate``: `dvcpipe.dvc.correlate` with its defaults on the demo's first and last
-  stacks, the baseline swapped in for the measurement (the fields must agree exactly).
+- ``correlate``: `dvcpipe.dvc.correlate`, the baseline swapped in for the measurement (the
+  fields must agree exactly), with its defaults on the demo's first and last stacks, and
+  with the peer benchmark's window 32 on a spacing-8 grid on its 64 x 128 x 128 volumes
+  (`dvc_vs_peers.py`, where spam's ``ldic`` runs the same grid).
 
 The answers are checked to be identical (lags, neighbourhoods and peaks to the last bit).
 
@@ -122,17 +124,35 @@ def measure_rows(threads: int, repeats: int) -> list[dict]:
     return rows
 
 
-def correlate_row(threads: int, repeats: int) -> dict:
+def _demo_pair():
     import tifffile
 
-    from dvcpipe.dvc import correlate, fft
     from dvcpipe.synthetic import write_series
 
     with tempfile.TemporaryDirectory() as tmp:
         truth = write_series(Path(tmp), seed=0)
         ref = tifffile.imread(Path(tmp) / truth["stacks"][0])[:, 0].astype(np.float32)
         dfm = tifffile.imread(Path(tmp) / truth["stacks"][-1])[:, 0].astype(np.float32)
-    vs = truth["voxel_size_um"]
+    return ref, dfm, truth["voxel_size_um"]
+
+
+def _peer_pair():
+    """The peer benchmark's volumes (`dvc_vs_peers.py`): 64 x 128 x 128, a translation."""
+    from dvcpipe import synthetic as sy
+
+    shape, vs = (64, 128, 128), (1.0, 0.5, 0.5)
+    fib = sy.fibre_network(shape, vs, density=0.05, seed=0)
+    kw = {"psf_sigma_um": (1.5, 0.5, 0.5), "photons": 200.0, "read_noise": 2.0}
+    ref = sy.render(fib, shape, vs, seed=1, **kw)
+    dfm = sy.render(fib, shape, vs, seed=2, displacement=sy.translation((0.3, 0.2, -0.4)),
+                    **kw)
+    return ref, dfm, vs
+
+
+def correlate_row(case: str, pair, options: dict, threads: int, repeats: int) -> dict:
+    from dvcpipe.dvc import correlate, fft
+
+    ref, dfm, vs = pair
     chunked = fft.zncc_peaks
     times = {"one batch": [], "chunked": []}
     fields = {}
@@ -141,7 +161,7 @@ def correlate_row(threads: int, repeats: int) -> dict:
             for name, fn in (("one batch", one_batch), ("chunked", chunked)):
                 fft.zncc_peaks = fn
                 t0 = time.perf_counter()
-                res = correlate(ref, dfm, voxel_size=vs, workers=threads)
+                res = correlate(ref, dfm, voxel_size=vs, workers=threads, **options)
                 if k >= 0:
                     times[name].append(time.perf_counter() - t0)
                 fields[name] = res
@@ -149,11 +169,11 @@ def correlate_row(threads: int, repeats: int) -> dict:
         fft.zncc_peaks = chunked
     med = {k: float(np.median(v)) for k, v in times.items()}
     res = fields["chunked"]
-    return {"case": "correlate (demo pair, defaults)",
-            "window": "x".join(map(str, res.info["settings"]["window"])),
-            "subsets": int(np.prod(res.u.shape[1:])),
-            "one_batch_ms_per_subset": 1e3 * med["one batch"] / np.prod(res.u.shape[1:]),
-            "chunked_ms_per_subset": 1e3 * med["chunked"] / np.prod(res.u.shape[1:]),
+    points = int(np.prod(res.u.shape[1:]))
+    return {"case": case, "window": "x".join(map(str, res.info["settings"]["window"])),
+            "subsets": points,
+            "one_batch_ms_per_subset": 1e3 * med["one batch"] / points,
+            "chunked_ms_per_subset": 1e3 * med["chunked"] / points,
             "speedup": med["one batch"] / med["chunked"],
             "identical": bool(np.array_equal(res.u, fields["one batch"].u, equal_nan=True))}
 
@@ -167,7 +187,10 @@ def main() -> None:
     args = ap.parse_args()
     numba.set_num_threads(args.threads)
     rows = measure_rows(args.threads, args.repeats)
-    rows.append(correlate_row(args.threads, args.repeats))
+    rows.append(correlate_row("correlate: demo pair, defaults", _demo_pair(), {},
+                              args.threads, args.repeats))
+    rows.append(correlate_row("correlate: peer volumes, window 32, spacing 8", _peer_pair(),
+                              {"window": 32, "spacing": 8}, args.threads, args.repeats))
     df = pd.DataFrame(rows)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     tmp = OUT.with_suffix(".csv.tmp")

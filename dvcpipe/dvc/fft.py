@@ -33,8 +33,8 @@ __all__ = ["SubsetPeaks", "extract_subsets", "fft_shape", "find_peaks", "zncc_pe
 N_USED, STD_A, STD_B, N_SATURATED = range(4)
 
 #: Bytes of one chunk's real subsets of one volume. A chunk's subsets, spectra and
-#: correlations then stay in a core's cache through its FFTs, which run 1.5-2x faster than
-#: on one large batch (`benchmarks/dvc_accuracy.py`, "Chunked FFTs" in docs/dvc.md).
+#: correlations then stay in a core's cache through its FFTs, which run 1.5-3x faster than
+#: on one large batch (`benchmarks/dvc_fft_chunks.py`; docs/dvc.md, "Speed").
 CHUNK_BYTES = 2 ** 20
 
 
