@@ -10,6 +10,7 @@ from scipy import optimize
 
 from dvcpipe import synthetic
 from dvcpipe.dvc import Settings, correlate
+from dvcpipe.dvc.warp import prefilter
 from dvcpipe.errors import InputError
 from dvcpipe.paths import CellBody, PathSpec
 from dvcpipe.pipelines.experiment import TransferConfig
@@ -60,6 +61,10 @@ def test_move_volume_places_content_at_the_displaced_position():
         X = optimize.fsolve(lambda X, xv=xv: X + model_displacement([m], X[:, None])[:, 0]
                             - xv, xv)
         assert moved[tuple(xv.astype(int))] == pytest.approx(_smooth(*X), abs=2e-3)
+    # Coefficients computed once and passed in give the same image.
+    vol = _smooth(*np.indices(SHAPE)).astype(np.float32)
+    again, _ = move_volume(vol, [m], VS, coefficients=prefilter(vol, 5))
+    np.testing.assert_array_equal(again, moved)
 
 
 def test_calibration_pair_is_displaced_by_the_model_field():

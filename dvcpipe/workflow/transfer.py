@@ -168,7 +168,8 @@ def _inverse_offsets(shape, vs, centres, radius, amp, power, sign, tol_vox, max_
 
 def move_volume(volume: np.ndarray, models: Sequence[CellModel],
                 voxel_size: Sequence[float], *, tolerance_vox: float = 1e-3,
-                max_iterations: int = 50) -> tuple[np.ndarray, int]:
+                max_iterations: int = 50,
+                coefficients: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """The volume as imaged after its content moved by the model field.
 
     Content at reference position X appears at ``X + u(X)``: every output voxel x samples
@@ -184,6 +185,9 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
         µm.
     tolerance_vox, max_iterations
         Convergence of the inversion: the largest change of X below `tolerance_vox` voxels.
+    coefficients : ndarray, float32, shape (nz, ny, nx), optional
+        The volume's quintic B-spline coefficients (``dvcpipe.dvc.warp.prefilter(volume,
+        5)``) when already computed; by default computed here.
 
     Returns
     -------
@@ -208,12 +212,15 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
     if it > max_iterations:
         raise InputError("the fitted cell field folds the volume (its gradient reaches "
                          "1): no calibration of the correlation is possible")
-    moved = _warp.warp(_warp.prefilter(vol, 5), offset, 1.0, interpolation="quintic")
+    if coefficients is None:
+        coefficients = _warp.prefilter(vol, 5)
+    moved = _warp.warp(coefficients, offset, 1.0, interpolation="quintic")
     return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
 
 
 def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
-                     voxel_size: Sequence[float]) -> tuple[np.ndarray, np.ndarray]:
+                     voxel_size: Sequence[float], *,
+                     coefficients: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Two images of the reference's content, moved by -u/2 and by +u/2 of the model field.
 
     Their displacement is the model field, as between the reference and a stack of the
@@ -229,6 +236,9 @@ def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
     models : sequence of CellModel
     voxel_size : (dz, dy, dx)
         µm.
+    coefficients : ndarray, optional
+        The reference's quintic B-spline coefficients, when already computed
+        (`move_volume`).
 
     Returns
     -------
@@ -237,8 +247,12 @@ def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
     def half(sign: float) -> list[CellModel]:
         return [dataclasses.replace(m, A=0.5 * m.A, sign=sign * m.sign) for m in models]
 
-    first, _ = move_volume(reference, half(-1.0), voxel_size)
-    second, _ = move_volume(reference, half(1.0), voxel_size)
+    if coefficients is None:
+        from dvcpipe.dvc import warp as _warp
+
+        coefficients = _warp.prefilter(np.asarray(reference, dtype=np.float32), 5)
+    first, _ = move_volume(reference, half(-1.0), voxel_size, coefficients=coefficients)
+    second, _ = move_volume(reference, half(1.0), voxel_size, coefficients=coefficients)
     return first, second
 
 
@@ -377,16 +391,21 @@ def calibrate(
     transfer : Transfer
     """
     from dvcpipe.dvc import correlate
+    from dvcpipe.dvc import warp as _warp
 
     t0 = time.perf_counter()
     out = Transfer(tolerance=tolerance)
+    coefficients = None
     corrected = list(profiles)
     models = models_of(corrected)
     out.powers.append({k: float(m.n) for k, m in models.items()})
     for _ in range(max_rounds):
         if not models:
             break
-        first, second = calibration_pair(reference, list(models.values()), voxel_size)
+        if coefficients is None:
+            coefficients = _warp.prefilter(np.asarray(reference, dtype=np.float32), 5)
+        first, second = calibration_pair(reference, list(models.values()), voxel_size,
+                                         coefficients=coefficients)
         cal = correlate(first, second, voxel_size=voxel_size, settings=settings,
                         mask=mask, workers=workers)
         corrected = []
