@@ -366,3 +366,36 @@ def test_automatic_window_leaves_the_paths_room(tmp_path, capsys):
     assert len(paths["directions_zyx"]) == 8
     assert all(length >= start for length, start in zip(paths["lengths_um"],
                                                         paths["start_um"], strict=True))
+
+
+def test_every_cell_of_the_cell_channel_is_left_out(tmp_path, series, monkeypatch):
+    # Two balls in the cell channel: both are masked out of the subsets, the larger is the
+    # recorded cell.
+    import dvcpipe.workflow
+
+    z, y, x = np.indices(SHAPE, dtype=float)
+    channel = np.zeros(SHAPE, np.float32)
+    big = (z - 16) ** 2 + (y - 14) ** 2 + (x - 14) ** 2 <= 5.0 ** 2
+    small = (z - 16) ** 2 + (y - 34) ** 2 + (x - 34) ** 2 <= 4.0 ** 2
+    channel[big | small] = 100.0
+    stacks = []
+    for k, vol in enumerate(series[:2]):
+        path = tmp_path / f"t{k}.tif"
+        tifffile.imwrite(path, np.stack([vol, channel], axis=1), imagej=True,
+                         resolution=(1.0, 1.0),
+                         metadata={"axes": "ZCYX", "spacing": 1.0, "unit": "um"})
+        stacks.append(str(path))
+    seen = {}
+
+    def fake(source, out, **kwargs):
+        seen.update(kwargs)
+        return []
+
+    monkeypatch.setattr(dvcpipe.workflow, "correlate_to_store", fake)
+    assert run_cli(*stacks, "--channel", "0", "--cell-channel", "1",
+                   "--out", str(tmp_path / "run.zarr")) == 0
+    # (The smoothed, thresholded segmentation trims a ball's outermost voxels.)
+    assert seen["mask"][big].mean() > 0.9 and seen["mask"][small].mean() > 0.9
+    assert seen["mask"].sum() < 1.5 * (big.sum() + small.sum())
+    np.testing.assert_allclose(seen["cells"][0].centre_um, (16.0, 14.0, 14.0), atol=0.2)
+    assert len(seen["cells"]) == 1

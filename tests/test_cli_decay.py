@@ -58,11 +58,23 @@ BAD_TABLES = {
     "r not positive": ("cell,r_um,u_um\n1,0,1\n1,20,0.5\n1,30,0.3\n", "r_um must be > 0"),
     "u not positive": ("cell,r_um,u_um\n1,10,1\n1,20,0\n1,30,0.3\n1,40,0.2\n",
                        "u <= 0 at row(s) 3"),
-    "too few points": ("cell,r_um,u_um\n1,10,1\n1,20,0.5\n2,10,1\n2,20,0.5\n2,30,.3\n",
-                       "cell 1: 2 point(s)"),
+    "too few points": ("cell,r_um,u_um\n1,10,1\n1,20,0.5\n", "cell 1: 2 point(s)"),
     "empty": ("cell,r_um,u_um\n", "no rows"),
     "not csv": ("\x00\x01\x02garbage", "missing column"),
 }
+
+
+def test_a_cell_too_short_to_fit_is_refused_beside_the_others(tmp_path, capsys):
+    path = tmp_path / "in.csv"
+    path.write_text("cell,r_um,u_um\n1,10,1\n1,20,0.5\n"
+                    + "".join(f"2,{r},{r ** -0.5:.6f}\n" for r in (10, 14, 20, 28, 40, 56)))
+    out = tmp_path / "out"
+    assert main(["decay", str(path), "--out", str(out), *FAST]) == 0
+    fits = pd.read_csv(out / "fits.csv").set_index("cell")
+    assert not fits.loc[1, "ok"] and np.isnan(fits.loc[1, "n"])
+    assert "2 point(s); a fit needs at least 3" in fits.loc[1, "reason"]
+    assert fits.loc[2, "n"] == pytest.approx(0.5, abs=1e-4)
+    assert "a fit needs at least 3" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("case", sorted(BAD_TABLES))
@@ -81,7 +93,7 @@ def test_bad_table_exit_2_nothing_written(case, tmp_path, capsys):
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--r-min", "70"], "in the r range"),
+        (["--r-min", "1000"], "in the r range"),
         (["--r-min", "60", "--r-max", "20"], "must be below"),
         (["--r-min", "-1"], "must be > 0"),
         (["--noise-sd", "0"], "noise SD"),

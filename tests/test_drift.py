@@ -64,3 +64,32 @@ def test_too_few_points_leave_the_field_as_measured():
     [g], [d] = remove_drift([f], [_body((23.0, 39.0, 39.0), 5.0)])
     assert d.shift_um == (0.0, 0.0, 0.0) and np.isnan(d.se_um).all() and d.points == 0
     np.testing.assert_array_equal(np.isnan(g.u), np.isnan(f.u))
+
+
+def test_without_neighbours_leaves_one_cells_field():
+    # Two cells of different powers: each cell's field alone comes back, the other cell's
+    # near field is left out, and scaling the removed field by s leaves (1 - s) of it.
+    from dvcpipe.workflow.drift import without_neighbours
+
+    cells = [((20.0, 25.0, 30.0), 4.0, 0.5, 0.5), ((28.0, 55.0, 50.0), 5.0, 1.0, 1.0)]
+    bodies = [_body(*c[:2]) for c in cells]
+    f = _field((0.0, 0.0, 0.0), cells)
+    d = estimate_drift(f, bodies)
+    assert len(d.amplitudes) == 2
+    z, y, x = np.meshgrid(*GRID, indexing="ij")
+    for keep in (0, 1):
+        other = cells[1 - keep]
+        alone = _field((0.0, 0.0, 0.0), [cells[keep]])
+        g = without_neighbours(f, bodies, d, keep)
+        r_other = np.sqrt((z - other[0][0]) ** 2 + (y - other[0][1]) ** 2
+                          + (x - other[0][2]) ** 2)
+        assert not g.valid[r_other < 2 * other[1]].any()
+        ok = g.valid
+        assert ok.sum() > 0.7 * ok.size
+        # Noise-free fields of the model's form: the fit is exact to its solver.
+        assert np.max(np.abs(g.u[:, ok] - alone.u[:, ok])) < 1e-4
+        half = without_neighbours(f, bodies, d, keep, scale=0.5)
+        np.testing.assert_allclose(half.u[:, ok] - g.u[:, ok],
+                                   0.5 * (f.u[:, ok] - alone.u[:, ok]), atol=1e-4)
+    with pytest.raises(ValueError, match="cell fields"):
+        without_neighbours(f, bodies[:1], d, 0)

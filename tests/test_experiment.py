@@ -421,6 +421,65 @@ def test_a_second_cell_in_the_cell_channel_is_a_reason(tmp_path, capsys, second)
     assert fit["n"] == pytest.approx(0.5, abs=1e-3)   # the fit itself is the same
 
 
+def _two_cell_store(path, separation, extent_x):
+    """Analytic fields of two equal cells (radius 6 µm, n = 0.5) on a 4 µm grid, noise 5 nm."""
+    from dvcpipe.io.results import write_displacements
+
+    grid = [np.arange(0, 40.01, 4.0), np.arange(0, 100.01, 4.0),
+            np.arange(0, extent_x + 0.01, 4.0)]
+    z, y, x = np.meshgrid(*grid, indexing="ij")
+    centres = [(20.0, 50.0, extent_x / 2 + s * separation / 2) for s in (-1, 1)]
+    rng = np.random.default_rng(0)
+    fields = []
+    for t in (1, 2, 3):
+        u = rng.normal(0.0, 0.005, (3, *z.shape))
+        valid = np.ones(z.shape, bool)
+        for c in centres:
+            d = np.stack([z - c[0], y - c[1], x - c[2]])
+            r = np.maximum(np.sqrt((d ** 2).sum(0)), 1e-9)
+            u -= 0.5 * t * (6.0 / np.maximum(r, 6.0)) ** 0.5 * d / r
+            valid &= r >= 6.0
+        fields.append(DisplacementField(grid=grid, u=np.where(valid, u, np.nan),
+                                        quality=np.full(z.shape, 0.9), valid=valid))
+    store = write_displacements(path / "two.zarr", fields, attrs={
+        "voxel_size": [1.0, 1.0, 1.0], "stack_shape": [4, 41, 101, int(extent_x) + 1]})
+    pd.DataFrame({"label": [1, 2], "z": [c[0] for c in centres], "y": [c[1] for c in centres],
+                  "x": [c[2] for c in centres], "radius": [6.0, 6.0]}).to_csv(
+        path / "cells.csv", index=False)
+    return store
+
+
+@pytest.mark.parametrize("separation, extent, ok", [(40.0, 100.0, False), (120.0, 200.0, True)])
+def test_listed_neighbours_are_subtracted(tmp_path, capsys, separation, extent, ok):
+    # Each cell's paths also hold the other's field; the field minus the other's fitted
+    # field gives each n = 0.5. At 40 µm a 10 % error in the other's field would move n by
+    # about 0.1, so the fits are refused with that reason; at 120 µm they are ok.
+    from dvcpipe.cli import main
+
+    store = _two_cell_store(tmp_path, separation, extent)
+    base = ["decay", str(store), "--cells", str(tmp_path / "cells.csv"), "--noise-from",
+            "given", "--noise-sd", "0.005", "--path-start", "14", "--bootstrap", "50"]
+    assert main([*base, "--out", str(tmp_path / "fit")]) == 0
+    printed = capsys.readouterr().out
+    fits = pd.read_csv(tmp_path / "fit" / "fits.csv")
+    # (Trilinear sampling of r^-0.5 on the 4 µm grid reads n about 0.006 low.)
+    np.testing.assert_allclose(fits["n"], 0.5, atol=0.01)
+    assert (fits["ok"] == ok).all()
+    summary = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    shifts = summary["neighbours"]["n_shift"]
+    assert summary["neighbours"]["method"] == "subtract"
+    if ok:
+        assert max(shifts.values()) <= 0.02
+    else:
+        assert min(shifts.values()) > 0.05
+        assert fits["reason"].str.contains("this n rests on them").all()
+        assert "WARNING: cell 1: n moves by" in printed
+    # As measured, each u(r) holds the other's field too: n is far off.
+    assert main([*base, "--out", str(tmp_path / "raw"), "--neighbours", "none"]) == 0
+    raw = pd.read_csv(tmp_path / "raw" / "fits.csv")
+    assert (np.abs(raw["n"] - 0.5) > 0.05).all()
+
+
 def test_decay_cli_estimates_the_noise(tmp_path, capsys):
     from dvcpipe.cli import main
 

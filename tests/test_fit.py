@@ -191,8 +191,15 @@ def test_weighted_method_accepts_non_positive_u_and_log_names_rows(tmp_path):
 def test_r_range_filters_and_too_few_points(table):
     res = fit_cells(table, FitOptions(r_min=20, r_max=60, n_boot=20))
     assert (res.fits["r_min_um"] >= 20).all() and (res.fits["r_max_um"] <= 60).all()
+    # Cells with fewer than 3 points beyond 70 µm are refused rows beside the others...
+    far = fit_cells(table, FitOptions(r_min=70, n_boot=20)).fits.set_index("cell")
+    short = far["reason"].str.contains("in the r range; a fit needs at least 3")
+    assert short.any() and not short.all()
+    assert not far.loc[short, "ok"].any() and far.loc[short, "n"].isna().all()
+    assert far.loc[~short, "n"].notna().all()
+    # ...and with no cell to fit, the range is an error.
     with pytest.raises(InputError, match="in the r range"):
-        fit_cells(table, FitOptions(r_min=70, n_boot=20))
+        fit_cells(table, FitOptions(r_min=1000, n_boot=20))
 
 
 # --- one options object -------------------------------------------------------------------

@@ -3,7 +3,9 @@
 The store holds an analytic field, three contracting cells superposed (each cell's u also
 carries its neighbours' fields), on a 1 µm grid. The paths run along grid lines with the
 grid's step, so every sample is a grid point and the expected u(r) of each cell is the mean
-of |u · d| (d the path direction) over its paths and time points, from the formula.
+of |u · d| (d the path direction) over its paths and time points, from the formula: of the
+superposed field with ``--neighbours none``, of the cell's own field by default (the
+others' fitted fields subtracted).
 """
 
 import json
@@ -68,8 +70,7 @@ def _expected_profile(label: str) -> np.ndarray:
     return np.mean(TIMES) * 0.1 * np.mean(mags, axis=0)
 
 
-@pytest.fixture
-def fitted(tmp_path):
+def _run(tmp_path, *extra):
     store = _store(tmp_path)
     table = tmp_path / "cells.csv"
     pd.DataFrame({"label": list(CELLS),
@@ -82,8 +83,33 @@ def fitted(tmp_path):
             "--path-start", "2", "--path-length", "8", "--path-step", "1"]
     for d in DIRECTIONS:
         args += ["--direction", *map(str, d)]
-    assert main(args) == 0
+    assert main([*args, *extra]) == 0
     return out
+
+
+@pytest.fixture
+def fitted(tmp_path):
+    return _run(tmp_path, "--neighbours", "none")
+
+
+def test_neighbours_subtracted_leave_each_cells_own_field(tmp_path):
+    # The fields are of the model's form, so the fitted neighbours' fields are theirs and
+    # each profile is the cell's own field, amplitude (2/r)^n, and its n is its own power.
+    out = _run(tmp_path)
+    fits = pd.read_csv(out / "fits.csv", dtype={"cell": str}).set_index("cell")
+    every = pd.read_csv(out / "profiles.csv", dtype={"cell": str, "path": str})
+    for label, (_, amp, n) in CELLS.items():
+        mean = every[(every["cell"] == label) & (every["path"] == "mean")]
+        np.testing.assert_allclose(mean["r_um"], R_UM)
+        np.testing.assert_allclose(mean["u_um"], np.mean(TIMES) * 0.1 * amp
+                                   * (2.0 / R_UM) ** n, rtol=1e-4)
+        assert fits.loc[label, "n"] == pytest.approx(n, abs=1e-4)
+    # Within 8 µm of each centre the cell's own field dominates: a 10 % error in the
+    # others' fields would move no n by more than 0.02, so every fit is ok.
+    summary = json.loads((out / "summary.json").read_text())
+    shifts = summary["neighbours"]["n_shift"]
+    assert set(shifts) == set(CELLS) and max(shifts.values()) <= 0.02
+    assert fits["ok"].all()
 
 
 def test_three_cells_in_one_call(fitted):

@@ -57,8 +57,9 @@ def _study(directory, broken=False, noise_b=""):
             "start_um = 2.0", "length_um = 8.0", "step_um = 1.0",
             "[noise]", 'method = "given"', "point_sd_um = 0.001",
             # The fields are the formula, without drift; each series lists only two of the
-            # three cells, whose third field a drift fit would partly take for a drift.
-            "[drift]", 'method = "none"',
+            # three cells, whose third field a drift fit would partly take for a drift, and
+            # the profiles checked are of the superposed field (neighbours not subtracted).
+            "[drift]", 'method = "none"', "[neighbours]", 'method = "none"',
             "[fit]", "n_boot = 20"]
     for name, (scale, cells) in SERIES.items():
         if not (directory / f"{name}.zarr").exists():

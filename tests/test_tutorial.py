@@ -53,14 +53,15 @@ def test_tutorial_runs_and_writes_what_it_promises(tmp_path, monkeypatch):
     for a, b in zip(cli, api, strict=True):
         np.testing.assert_array_equal(a.valid, b.valid)
         np.testing.assert_allclose(a.u, b.u, rtol=0, atol=1e-6)
-    # Several cells: the real one recovers n and is ok; around the made-up points in the
-    # gel the field does not point at them, so their fits are refused, as the text says.
+    # Several cells: the real one recovers n and is ok; the made-up points in the gel have
+    # no field of their own once the real cell's is subtracted, so their fits are refused,
+    # as the text says.
     several = namespace["several"].set_index("cell")
     assert list(several.index) == ["c1", "gel_a", "gel_b"]
     assert abs(float(several.loc["c1", "n"]) - 0.5) < 0.05 and several.loc["c1", "ok"]
     assert not several.loc[["gel_a", "gel_b"], "ok"].any()
     assert (several.loc[["gel_a", "gel_b"], "reason"] ==
-            "points where the model is not valid").all()
+            "1 point(s); a fit needs at least 3").all()
     # Bundled data: the published n = 0.52 (docs/decay.md).
     assert round(namespace["n_data"], 2) == 0.52
     # Microbuckling lowers the model's n, as the text says.

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import signal
 import threading
 from collections.abc import Iterator
@@ -87,6 +88,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe correlate`` with parsed `args`; return the exit status."""
+    import numpy as np
+
     from dvcpipe.io import write_vtk
     from dvcpipe.io.atomic import check_outputs_free
     from dvcpipe.io.vtk import vtk_outputs
@@ -110,9 +113,18 @@ def run(args: argparse.Namespace) -> int:
     mask, provenance, cells = None, {}, None
     if args.cell_channel is not None or args.cell_mask is not None:
         spec = CellSpec(label="1", mask=args.cell_mask)
-        [body] = locate_cells([spec], voxel_size=vs, shape=shape,
-                              cell_volume=lambda: source.open(args.cell_channel).data[0])
-        mask, cells = cells_mask([body], shape), [body]
+        channel = functools.cache(lambda: source.open(args.cell_channel).data[0])
+        [body] = locate_cells([spec], voxel_size=vs, shape=shape, cell_volume=channel)
+        bodies = [body]
+        if args.cell_channel is not None:
+            from dvcpipe.paths import channel_bodies
+
+            # Every cell of the channel is left out of the subsets; the largest is the one
+            # recorded (and whose paths the window must leave room for).
+            bodies += [b for b in channel_bodies(channel(), vs, sigma_um=spec.sigma_um)[1:]
+                       if np.linalg.norm(b.centre_um - body.centre_um)
+                       > 2.0 * (body.radius_um or 0.0)]
+        mask, cells = cells_mask(bodies, shape), [body]
         provenance["cell"] = {
             "stack": str(Path(args.stacks[0]).resolve()) if args.cell_channel is not None
             else None,

@@ -94,6 +94,10 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
     g.add_argument("--drift", choices=("fit", "none"), default=None,
                    help="remove each time point's stage drift, the uniform translation "
                    "fitted with the cells' fields (default), or keep the fields as measured")
+    g.add_argument("--neighbours", choices=("subtract", "none"), default=None,
+                   help="with several cells: sample each cell's u(r) from the field minus "
+                   "the other cells' fitted fields, and refuse a cell whose n rests on them "
+                   "(default), or sample every cell from the field as measured")
     g.add_argument("--transfer", choices=("calibrate", "none"), default=None,
                    help="correct u(r) for the correlation's transfer by correlating the "
                    "reference moved by the fitted field (default), or fit u(r) as measured "
@@ -102,7 +106,7 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
 
 _CORRELATE_ONLY = ("centre", "cell_channel", "cell_channel_index", "cell_mask", "cells",
                    "direction", "path_step", "path_start", "path_length", "times", "drift",
-                   "transfer")
+                   "neighbours", "transfer")
 
 
 def _cells(args: argparse.Namespace, attrs: dict):
@@ -151,6 +155,7 @@ def _experiment(args: argparse.Namespace):
                        r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
                        seed=args.seed),
         drift=ex.DriftConfig(method=args.drift or "fit"),
+        neighbours=ex.NeighboursConfig(method=args.neighbours or "subtract"),
         transfer=ex.TransferConfig(method=args.transfer or "calibrate"),
         dvc=ex.DVCConfig(mask_cells=False))
 

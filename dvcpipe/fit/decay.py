@@ -244,9 +244,10 @@ def fit_cells(
     Raises
     ------
     InputError
-        Missing columns, u <= 0 with the log method (naming the rows), a cell with fewer
-        than three points in the r range, a non-boolean ``model_valid``, samples that do not
-        match the table, shapes for unknown cells.
+        Missing columns, u <= 0 with the log method (naming the rows), no cell with three
+        points (or distinct radii) in the r range, a non-boolean ``model_valid``, samples
+        that do not match the table, shapes for unknown cells. A cell with fewer, beside
+        cells that have them, is a row with NaN values, ok = False and the reason.
     """
     if not isinstance(options, FitOptions):
         raise InputError(f"options must be a FitOptions, got {type(options).__name__}")
@@ -275,13 +276,22 @@ def fit_cells(
         samples = _check_samples(samples, labels)
     cells: dict[Any, CellDecay] = {}
     rows = []
+    first_short = None
     for i, cell in enumerate(labels):
         pts = sub[sub["cell"] == cell]
+        short = None
         if len(pts) < 3:
             where = "" if o.r_min is None and o.r_max is None else " in the r range"
-            raise InputError(f"cell {cell}: {len(pts)} point(s){where}; a fit needs at least 3")
-        if pts["r_um"].nunique() < 3:
-            raise InputError(f"cell {cell}: fewer than 3 distinct r values")
+            short = f"{len(pts)} point(s){where}; a fit needs at least 3"
+        elif pts["r_um"].nunique() < 3:
+            short = "fewer than 3 distinct r values"
+        if short is not None:
+            # With other cells to fit, this one is a refused row, not the end of the run.
+            first_short = first_short or f"cell {cell}: {short}"
+            rows.append(_unfitted_row(cell, pts, "; ".join([short,
+                                                            *_flags(table[table["cell"]
+                                                                          == cell])])))
+            continue
         r = pts["r_um"].to_numpy(float)
         u = pts["u_um"].to_numpy(float)
         units = None if samples is None else _unit_matrix(samples, cell, r, u, o)
@@ -295,6 +305,8 @@ def fit_cells(
                                       reason="; ".join([*filter(None, [fit.reason]), *flags]))
         cells[cell] = fit
         rows.append(_row(cell, fit))
+    if not cells:
+        raise InputError(first_short)
     fits = pd.DataFrame(rows, columns=FITS_COLUMNS)
     return DecayResult(cells=cells, fits=fits, summary=_summary(fits, o, samples is not None,
                                                                  sorted(shape_of)),
@@ -411,6 +423,16 @@ def _point_errors(pts: pd.DataFrame, noise_sd: float | None) -> np.ndarray | Non
     if noise_sd is not None:
         return np.full(len(pts), float(noise_sd))
     return None
+
+
+def _unfitted_row(cell: Any, pts: pd.DataFrame, reason: str) -> dict[str, Any]:
+    """The row of a cell with too few points to fit: NaN, ok = no, `reason`."""
+    row: dict[str, Any] = dict.fromkeys(FITS_COLUMNS, np.nan)
+    r = pts["r_um"].to_numpy(float)
+    row.update(cell=cell, n_points=len(pts), r_min_um=float(r.min()) if len(r) else np.nan,
+               r_max_um=float(r.max()) if len(r) else np.nan, boot_success=0,
+               fd_converged=False, converged=False, ok=False, reason=reason)
+    return row
 
 
 def _row(cell: Any, fit: CellDecay) -> dict[str, Any]:

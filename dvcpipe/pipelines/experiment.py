@@ -5,18 +5,19 @@ Pipeline kind ``"experiment"`` (``dvcpipe run FILE.toml``; ``dvcpipe demo`` writ
 correlates every time point against stack 0 with the one runner
 (`dvcpipe.workflow.correlate_to_store`, resumable, cell bodies left out of the subsets),
 removes each time point's stage drift (`dvcpipe.workflow.drift`), samples each cell's u(r)
-(`dvcpipe.workflow.sample_cells`) from where the windows clear the
-cell to where the signal meets the noise, finds the noise (repeat scan, roughness, or given),
-fits (`dvcpipe.pipelines.decay`, into ``decay/``) and writes ``profiles.csv``, ``paths.json``,
-``field.png``, ``summary.json`` and, with several cells, ``cells/<label>/`` (its profiles,
-slice and decay fit). Inputs are checked before anything is written; outputs are written at
-the end, atomically. `resolve` gives the configuration that reruns the analysis exactly
-(written as ``config.resolved.json``).
+(`dvcpipe.workflow.sample_cells`; with several cells, from the field minus the other cells'
+fitted fields) from where the windows clear the cell to where the signal meets the noise,
+finds the noise (repeat scan, roughness, or given), fits (`dvcpipe.pipelines.decay`, into
+``decay/``) and writes ``profiles.csv``, ``paths.json``, ``field.png``, ``summary.json``
+and, with several cells, ``cells/<label>/`` (its profiles, slice and decay fit). Inputs
+are checked before anything is written; outputs are written at the end, atomically.
+`resolve` gives the configuration that reruns the analysis exactly (written as
+``config.resolved.json``).
 
 Public surface
 --------------
 Config (InputConfig, DVCConfig, cells: `dvcpipe.workflow.CellSpec`, paths:
-`dvcpipe.paths.PathSpec`, NoiseConfig, DriftConfig, TransferConfig, fit:
+`dvcpipe.paths.PathSpec`, NoiseConfig, DriftConfig, NeighboursConfig, TransferConfig, fit:
 `dvcpipe.fit.FitOptions`),
 run(config, out_dir, ...) -> dict, resolve(config, summary) -> Config, OUTPUTS
 """
@@ -39,8 +40,8 @@ from dvcpipe.io.atomic import atomic_path, check_outputs_free, write_json
 from dvcpipe.paths import PathSpec
 from dvcpipe.workflow import CellSpec
 
-__all__ = ["OUTPUTS", "Config", "DVCConfig", "DriftConfig", "InputConfig", "NoiseConfig",
-           "TransferConfig", "resolve", "run"]
+__all__ = ["OUTPUTS", "Config", "DVCConfig", "DriftConfig", "InputConfig",
+           "NeighboursConfig", "NoiseConfig", "TransferConfig", "resolve", "run"]
 
 OUTPUTS = ("profiles.csv", "paths.json", "field.png", "summary.json", "decay")
 STORE, REPEAT = "displacements.zarr", "repeat.zarr"
@@ -158,6 +159,31 @@ class DriftConfig:
 
 
 @dataclass(frozen=True)
+class NeighboursConfig:
+    """The [neighbours] section: the other listed cells' fields in each cell's u(r).
+
+    Fields of slowly decaying powers reach across the volume, so with several cells each
+    path of one also holds the others' fields. ``"subtract"``: each cell's u(r) is sampled
+    from the field minus the other cells' fields as fitted with the drift (`dvcpipe.
+    workflow.drift.without_neighbours`; their near fields left out), and a cell whose n
+    moves by more than ``tolerance`` when those fields are taken ``uncertainty`` (a
+    fraction) weaker or stronger gets ok = no: its n would rest on them. ``"none"``: every
+    cell sampled from the field as measured. Only with two cells or more.
+    """
+
+    method: Literal["subtract", "none"] = "subtract"
+    uncertainty: float = 0.1
+    tolerance: float = 0.02
+
+    def __post_init__(self) -> None:
+        if not 0 < self.uncertainty < 1:
+            raise InputError(f"'neighbours.uncertainty' must be in (0, 1), got "
+                             f"{self.uncertainty}")
+        if not self.tolerance > 0:
+            raise InputError(f"'neighbours.tolerance' must be > 0, got {self.tolerance}")
+
+
+@dataclass(frozen=True)
 class CellPaths:
     """Paths placed for one cell (what `resolve` records; overrides [paths] for it)."""
 
@@ -177,6 +203,7 @@ class Config:
     placed: list[CellPaths] = field(default_factory=list)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
+    neighbours: NeighboursConfig = field(default_factory=NeighboursConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
     #: Where the fits go inside the output directory ("." for the directory itself).
@@ -262,6 +289,9 @@ def _prepare(config: Config) -> _Plan:
             if all(np.linalg.norm(other.centre_um - b.centre_um) > 2.0 * (b.radius_um or 0.0)
                    for b in bodies):
                 unlisted.append((other.centre_um, float(other.radius_um or 0.0)))
+                if mask is not None:
+                    # Not analysed, but still a cell: left out of the subsets too.
+                    mask = mask | cells_mask([other], shape)
     return _Plan(fields=None if source else fields, voxel_size=vs, shape=shape,
                  bodies=bodies, mask=mask, source=source, unlisted=unlisted)
 
@@ -335,7 +365,7 @@ def run(
     from dvcpipe.pipelines import decay
     from dvcpipe.plots.decay import save_figure
     from dvcpipe.plots.field import plot_field_slice
-    from dvcpipe.workflow import paths_record, point_noise, profiles_table, sample_cells
+    from dvcpipe.workflow import paths_record, point_noise, profiles_table
 
     out_dir = Path(out_dir)
     plan = _prepare(config)
@@ -348,29 +378,40 @@ def run(
     check_outputs_free(outputs, overwrite)
     fields, repeat = _correlate(config, plan, out_dir, overwrite=overwrite,
                                 scheduler=scheduler, workers=workers, progress=progress)
-    drift = None
+    drift = joint = None
+    subtract = config.neighbours.method == "subtract" and len(plan.bodies) > 1
     if config.drift.method == "fit":
         from dvcpipe.workflow.drift import remove_drift
 
         fields, drift = remove_drift(fields, plan.bodies)
+        joint = drift
         if echo:
             print("stage drift removed (µm, z y x): " + "; ".join(
                 f"t{t} ({', '.join(f'{v:.3f}' for v in d.shift_um)})"
                 for t, d in enumerate(drift, 1)) + " ± "
                 + f"{max((max(d.se_um) for d in drift), default=float('nan')):.2g}")
+    if subtract and joint is None:
+        from dvcpipe.workflow.drift import estimate_drift
+
+        joint = [estimate_drift(f, plan.bodies) for f in fields]
     labels = [c.label for c in config.cells]
     placed = {p.label: p.paths for p in config.placed}
     specs = [placed.get(label, config.paths) for label in labels]
     reference = (_reference(config, plan, fields) if config.transfer.method == "calibrate"
                  else None)
+    own, flags = _own_fields(plan, labels, fields, joint if subtract else None)
     # Noise first (it ends the profiles), from the fields outside the cells' near field.
-    first = sample_cells(fields, plan.bodies, labels, specs, voxel_size=plan.voxel_size)
+    first = _sample(own, plan, labels, specs)
     noise = point_noise(config.noise.method, [fields[t - 1] for t in first[0].profile.times],
                         plan.bodies, repeat=repeat, given=config.noise.point_sd_um,
                         near_um=min(float(p.profile.paths.r_um[0]) for p in first))
-    profiles = sample_cells(fields, plan.bodies, labels, [p.spec for p in first],
-                            voxel_size=plan.voxel_size, point_sd=noise["point_sd_um"],
-                            snr=config.noise.snr)
+    profiles = _sample(own, plan, labels, [p.spec for p in first],
+                       point_sd=noise["point_sd_um"], snr=config.noise.snr)
+    neighbours = {"method": config.neighbours.method if len(plan.bodies) > 1 else "none"}
+    if subtract:
+        shifts = _neighbour_sensitivity(config, plan, fields, joint, profiles,
+                                        noise["point_sd_um"], flags)
+        neighbours["n_shift"] = shifts
     transfer = {"method": "none"}
     if reference is not None:
         profiles, transfer = _calibrate(config, plan, fields, profiles, reference,
@@ -381,8 +422,8 @@ def run(
             print("WARNING: the reference stack is not readable, so u(r) is not corrected "
                   "for the correlation's transfer and reads low next to the cells "
                   "('transfer.method' = 'none' silences this)")
-    table = pd.concat([_flagged(p, plan.unlisted, echo) for p in profiles],
-                      ignore_index=True)
+    table = pd.concat([_flagged(p, plan.unlisted, flags.get(p.label), echo)
+                       for p in profiles], ignore_index=True)
     noise["sd_um"] = profile_noise(noise["point_sd_um"], table)
     units = pd.concat([p.units() for p in profiles], ignore_index=True)
     fit = dataclasses.replace(config.fit, noise_sd=noise["sd_um"])
@@ -419,6 +460,7 @@ def run(
         "valid_fraction": {t: float(fields[t - 1].valid.mean()) for t in times},
         "drift": ({"method": "fit", "times": {t: d.record() for t, d in enumerate(drift, 1)}}
                   if drift is not None else {"method": "none"}),
+        "neighbours": neighbours,
         "transfer": transfer,
         "placed": {p.label: dataclasses.asdict(p.spec) for p in profiles},
     }
@@ -430,23 +472,97 @@ def run(
     return summary
 
 
-def _flagged(cp, unlisted, echo: bool):
-    """A cell's table, with a ``flag`` when the cell channel holds cells left out.
+def _flagged(cp, unlisted, neighbour_flag: str | None, echo: bool):
+    """A cell's table, with a ``flag`` when other cells' fields make its n unsure.
 
     Another cell's field adds to this one's u(r) along every path (fields of slowly
-    decaying powers reach across the volume): its n is then not the cell's own, and the fit
-    is not ok (`dvcpipe.fit.fit_cells`, column ``flag``).
+    decaying powers reach across the volume): when the cell channel holds a cell left out
+    of the analysis, or this n rests on the listed neighbours' fitted fields
+    (`neighbour_flag`), it is not the cell's own, and the fit is not ok
+    (`dvcpipe.fit.fit_cells`, column ``flag``).
     """
-    if not unlisted:
-        return cp.table
-    near = min(unlisted, key=lambda o: np.linalg.norm(o[0] - cp.body.centre_um))
-    dist = float(np.linalg.norm(near[0] - cp.body.centre_um))
-    text = (f"another cell in the cell channel, {dist:.0f} µm away (radius "
-            f"{near[1]:.1f} µm), is not analysed: its field adds to this u(r)")
-    if echo:
-        print(f"WARNING: cell {cp.label}: {text}; give every cell (--cells) and check that "
-              "their fields are apart")
-    return cp.table.assign(flag=text)
+    texts = [neighbour_flag] if neighbour_flag else []
+    if unlisted:
+        near = min(unlisted, key=lambda o: np.linalg.norm(o[0] - cp.body.centre_um))
+        dist = float(np.linalg.norm(near[0] - cp.body.centre_um))
+        text = (f"another cell in the cell channel, {dist:.0f} µm away (radius "
+                f"{near[1]:.1f} µm), is not analysed: its field adds to this u(r)")
+        if echo:
+            print(f"WARNING: cell {cp.label}: {text}; give every cell (--cells) and check "
+                  "that their fields are apart")
+        texts.append(text)
+    elif neighbour_flag and echo:
+        print(f"WARNING: cell {cp.label}: {neighbour_flag}")
+    return cp.table.assign(flag="; ".join(texts)) if texts else cp.table
+
+
+def _own_fields(plan: _Plan, labels, fields, joint) -> tuple[list, dict[str, str]]:
+    """Per cell, the fields it is sampled from, and flags of cells left uncorrected.
+
+    Without `joint` (one cell, or neighbours not subtracted) every cell takes `fields`.
+    """
+    from dvcpipe.workflow.drift import without_neighbours
+
+    if joint is None:
+        return [fields] * len(labels), {}
+    if any(len(d.amplitudes) != len(plan.bodies) for d in joint):
+        text = ("the other cells' fields could not be fitted (too few grid points clear of "
+                "the cells), so their fields add to this u(r)")
+        return [fields] * len(labels), dict.fromkeys(labels, text)
+    return [[without_neighbours(f, plan.bodies, d, k) for f, d in zip(fields, joint,
+                                                                        strict=True)]
+            for k in range(len(labels))], {}
+
+
+def _sample(own, plan: _Plan, labels, specs, **kwargs) -> list:
+    """`sample_cells`, each cell on its own fields (`_own_fields`)."""
+    from dvcpipe.workflow import sample_cells
+
+    return [sample_cells(own[k], [plan.bodies[k]], [labels[k]], [specs[k]],
+                         voxel_size=plan.voxel_size, **kwargs)[0]
+            for k in range(len(labels))]
+
+
+def _neighbour_sensitivity(config: Config, plan: _Plan, fields, joint, profiles,
+                           point_sd: float, flags: dict[str, str]) -> dict[str, float]:
+    """How far each cell's n moves with its neighbours' fields taken weaker or stronger.
+
+    The fields removed are scaled by 1 -/+ ``neighbours.uncertainty``, the cell resampled
+    on its placed paths and fitted (log least squares, few resamples: only n is used);
+    half the difference of the two n is the shift. A shift above ``neighbours.tolerance``
+    (or a scaled fit that fails) adds a flag. Returns the shifts by cell.
+    """
+    from dvcpipe.fit import fit_cells
+    from dvcpipe.paths import profile_noise
+    from dvcpipe.workflow import sample_cells
+    from dvcpipe.workflow.drift import without_neighbours
+
+    cfg = config.neighbours
+    out = {}
+    for k, cp in enumerate(profiles):
+        if cp.label in flags or cp.table["r_um"].nunique() < 3:
+            continue
+        ns = []
+        for scale in (1.0 - cfg.uncertainty, 1.0 + cfg.uncertainty):
+            own = [without_neighbours(f, plan.bodies, d, k, scale=scale)
+                   for f, d in zip(fields, joint, strict=True)]
+            prof = sample_cells(own, [cp.body], [cp.label], [cp.spec],
+                                voxel_size=plan.voxel_size, point_sd=point_sd,
+                                snr=config.noise.snr)[0]
+            opts = dataclasses.replace(config.fit, n_boot=10,
+                                       noise_sd=profile_noise(point_sd, prof.table))
+            try:
+                ns.append(float(fit_cells(prof.table, opts).fits["n"].iloc[0]))
+            except InputError:
+                ns.append(np.nan)
+        shift = 0.5 * abs(ns[1] - ns[0]) if np.all(np.isfinite(ns)) else np.inf
+        out[cp.label] = shift
+        if not shift <= cfg.tolerance:
+            flags[cp.label] = (
+                f"n moves by {shift:.3f} when the other cells' fitted fields, subtracted "
+                f"from this u(r), are taken {cfg.uncertainty:.0%} weaker or stronger (> "
+                f"{cfg.tolerance:g}): this n rests on them")
+    return out
 
 
 def _run_settings(fld) -> Settings:

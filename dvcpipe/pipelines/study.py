@@ -34,11 +34,11 @@ its own cells). The file shares the analysis settings between the series and lis
     label = "c1"
     centre = [30.0, 40.0, 40.0]
 
-The sections ``[dvc]``, ``[paths]``, ``[noise]``, ``[drift]``, ``[transfer]`` and ``[fit]`` have the
-schemas of the experiment kind (`dvcpipe.pipelines.experiment`); a series may carry its own
-``noise`` table
-(a repeat scan of its own) and ``[[series.placed]]`` (each cell's paths as placed, what
-`resolve` records). Relative paths are relative to the file.
+The sections ``[dvc]``, ``[paths]``, ``[noise]``, ``[drift]``, ``[neighbours]``, ``[transfer]``
+and ``[fit]`` have the schemas of the experiment kind (`dvcpipe.pipelines.experiment`); a
+series may carry its own ``noise`` table (a repeat scan of its own) and
+``[[series.placed]]`` (each cell's paths as placed, what `resolve` records). Relative
+paths are relative to the file.
 
 Each series runs as an experiment (`series_config`) through `dvcpipe.pipelines.run_pipeline`
 into ``out_dir/<name>/``, with every output of that kind. A rerun resumes: a series whose
@@ -89,6 +89,7 @@ from dvcpipe.pipelines.experiment import (
     DriftConfig,
     DVCConfig,
     InputConfig,
+    NeighboursConfig,
     NoiseConfig,
     TransferConfig,
 )
@@ -132,6 +133,7 @@ class Config:
     paths: PathSpec = field(default_factory=PathSpec)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
+    neighbours: NeighboursConfig = field(default_factory=NeighboursConfig)
     transfer: TransferConfig = field(default_factory=TransferConfig)
     fit: FitOptions = field(default_factory=FitOptions)
 
@@ -150,7 +152,8 @@ def series_config(config: Config, series: Series) -> experiment.Config:
     return experiment.Config(input=series.input, dvc=config.dvc, cells=series.cells,
                              paths=config.paths, placed=series.placed,
                              noise=series.noise or config.noise, drift=config.drift,
-                             transfer=config.transfer, fit=config.fit)
+                             neighbours=config.neighbours, transfer=config.transfer,
+                             fit=config.fit)
 
 
 def run(

@@ -11,6 +11,11 @@ clear every cell, with one more pass without the points beyond 4 robust SDs; the
 D is then what the cells did. A uniform translation is measured without the correlation's
 transfer loss, so the calibration of the remaining field is unchanged.
 
+The same fit holds each cell's field, so with several cells one cell's u(r) can be sampled
+from the field minus the other cells' fitted fields (`without_neighbours`): fields of
+slowly decaying powers reach across the volume, and a neighbour's would otherwise add to
+every path.
+
 Public surface
 --------------
 Drift
@@ -18,6 +23,7 @@ Drift
     the model it was fitted with, the points used.
 estimate_drift(field, bodies) -> Drift
 remove_drift(fields, bodies) -> (fields, drifts)
+without_neighbours(field, bodies, drift, keep, *, scale) -> DisplacementField
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Drift", "estimate_drift", "remove_drift"]
+__all__ = ["Drift", "estimate_drift", "remove_drift", "without_neighbours"]
 
 #: Powers scanned for the model the drift is fitted with.
 _POWERS = np.arange(0.05, 3.0001, 0.05)
@@ -54,6 +60,9 @@ class Drift:
         neighbouring grid points.
     powers : tuple of float
         Each cell's power in the model it was fitted with (empty where not estimated).
+    amplitudes : tuple of float
+        Each cell's signed amplitude A_k in that model, µm^(1 + n_k) (the field
+        ``A_k r^-n_k r_hat``; negative: pointing at the cell); empty where not estimated.
     points : int
         Grid points used.
     converged : bool
@@ -64,6 +73,7 @@ class Drift:
     shift_um: tuple[float, float, float]
     se_um: tuple[float, float, float]
     powers: tuple[float, ...]
+    amplitudes: tuple[float, ...]
     points: int
     converged: bool
 
@@ -72,6 +82,7 @@ class Drift:
         return {"shift_um": [round(v, 5) for v in self.shift_um],
                 "se_um": [None if not np.isfinite(v) else round(v, 5) for v in self.se_um],
                 "powers": [round(p, 3) for p in self.powers],
+                "amplitudes": [float(f"{a:.4g}") for a in self.amplitudes],
                 "points": self.points, "converged": self.converged}
 
 
@@ -180,7 +191,7 @@ def estimate_drift(field, bodies: Sequence) -> Drift:
     """
     pts, u = _clear_points(field, bodies)
     if len(pts) < MIN_POINTS or not bodies:
-        return Drift((0.0, 0.0, 0.0), (np.nan,) * 3, (), len(pts), False)
+        return Drift((0.0, 0.0, 0.0), (np.nan,) * 3, (), (), len(pts), False)
     centres = np.array([np.asarray(b.centre_um, dtype=np.float64) for b in bodies])
     powers, coef, m, converged = _fit(pts, u, centres)
     res = _residual(pts, u, centres, powers, coef)
@@ -196,7 +207,8 @@ def estimate_drift(field, bodies: Sequence) -> Drift:
     cov = float(np.sum(res * res)) / dof * np.linalg.pinv(m)
     se = _OVERLAP * np.sqrt(np.clip(np.diag(cov)[:3], 0.0, None))
     return Drift(tuple(float(v) for v in coef[:3]), tuple(float(v) for v in se),
-                 tuple(float(p) for p in powers), len(pts), converged)
+                 tuple(float(p) for p in powers), tuple(float(a) for a in coef[3:]),
+                 len(pts), converged)
 
 
 def remove_drift(fields: Sequence, bodies: Sequence) -> tuple[list, list[Drift]]:
@@ -222,3 +234,58 @@ def remove_drift(fields: Sequence, bodies: Sequence) -> tuple[list, list[Drift]]
                                        info={**f.info, "drift_um": list(d.shift_um)}))
         drifts.append(d)
     return out, drifts
+
+
+def without_neighbours(field, bodies: Sequence, drift: Drift, keep: int, *,
+                       scale: float = 1.0):
+    """`field` minus the fitted fields of every cell but one, for sampling that one's u(r).
+
+    Parameters
+    ----------
+    field : dvcpipe.dvc.DisplacementField
+        µm; not modified.
+    bodies : sequence of dvcpipe.paths.CellBody
+        The cells `drift` was fitted with, in the same order.
+    drift : Drift
+        `estimate_drift` of this field with these bodies; its amplitudes and powers are
+        the cells' fields.
+    keep : int
+        Index of the cell whose field stays.
+    scale : float
+        Multiplies the fields removed (1: as fitted; other values test how much a result
+        rests on them).
+
+    Returns
+    -------
+    DisplacementField
+        A new field. Grid points where another cell's window reaches into it, or within
+        two of its radii, are invalid (NaN): its fitted field is not trusted there.
+
+    Raises
+    ------
+    ValueError
+        `drift` holds no fitted fields (too few points) or not one per body.
+    """
+    from dvcpipe.paths import clear_of_cell, clearance_box_um
+
+    if len(drift.amplitudes) != len(bodies) or len(drift.powers) != len(bodies):
+        raise ValueError(f"the drift fit holds {len(drift.amplitudes)} cell fields for "
+                         f"{len(bodies)} cells")
+    pts = np.stack(np.meshgrid(*field.grid, indexing="ij"), axis=-1)
+    u = np.moveaxis(np.asarray(field.u, dtype=np.float64), 0, -1).copy()
+    valid = np.asarray(field.valid, dtype=bool).copy()
+    half = clearance_box_um(field)
+    for j, body in enumerate(bodies):
+        if j == keep:
+            continue
+        c = np.asarray(body.centre_um, dtype=np.float64)
+        d = pts - c
+        r = np.maximum(np.sqrt(np.sum(d * d, axis=-1)), 1e-9)
+        u -= scale * drift.amplitudes[j] * d * (r ** (-drift.powers[j] - 1.0))[..., None]
+        near = r < 2.0 * (body.radius_um or 0.0)
+        if half is not None:
+            near |= ~clear_of_cell(pts, body, c, half, field.voxel_size)
+        valid &= ~near
+    u[~valid] = np.nan
+    return dataclasses.replace(field, u=np.moveaxis(u, -1, 0).astype(np.float32),
+                               valid=valid)
