@@ -421,6 +421,33 @@ def test_a_second_cell_in_the_cell_channel_is_a_reason(tmp_path, capsys, second)
     assert fit["n"] == pytest.approx(0.5, abs=1e-3)   # the fit itself is the same
 
 
+def test_a_cell_left_out_of_a_hand_placed_list_is_a_reason(tmp_path, capsys):
+    # The store records a cell channel with two bodies; the cell is placed with --centre
+    # on the first. The second's field would add to its u(r): refused, with the reason.
+    import tifffile
+
+    from dvcpipe.cli import main
+    from dvcpipe.io.results import read_displacements, write_displacements
+
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in SHAPE], indexing="ij")
+    channel = np.zeros(SHAPE, np.float32)
+    channel[(z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 <= 4.0] = 100
+    channel[(z - 6.0) ** 2 + (y - 3.0) ** 2 + (x - 16.0) ** 2 <= 2.25] = 100
+    tifffile.imwrite(tmp_path / "cell.tif", channel, imagej=True, metadata={"axes": "ZYX"})
+    fields = read_displacements(_store(tmp_path / "plain"))
+    store = write_displacements(tmp_path / "run.zarr", fields, attrs={
+        "voxel_size": [1.0, 1.0, 1.0], "stack_shape": [4, *SHAPE],
+        "cell": {"stack": str(tmp_path / "cell.tif"), "channel": 0}})
+    args = ["decay", str(store), "--centre", *map(str, CENTRE), "--noise-from", "given",
+            "--noise-sd", "0.01", "--transfer", "none", *DECAY_FAST]
+    assert main([*args, "--out", str(tmp_path / "fit")]) == 0
+    fit = pd.read_csv(tmp_path / "fit" / "fits.csv").iloc[0]
+    assert not fit["ok"] and "another cell in the cell channel, 9 µm away" in fit["reason"]
+    assert "WARNING: cell 1: another cell" in capsys.readouterr().out
+    # The listed cell's own body is not counted as another cell.
+    assert fit["reason"].count("another cell") == 1
+
+
 def _two_cell_store(path, separation, extent_x):
     """Analytic fields of two equal cells (radius 6 µm, n = 0.5) on a 4 µm grid, noise 5 nm."""
     from dvcpipe.io.results import write_displacements

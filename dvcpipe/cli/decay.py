@@ -116,17 +116,21 @@ def _cells(args: argparse.Namespace, attrs: dict):
     if sum(given) > 1 or (any(given) and args.cell_channel is not None):
         raise InputError("give one of --centre, --cell-mask, --cells, --cell-channel to "
                          "place the cell")
+    recorded = attrs.get("cell") or {}
+    channel = (Path(recorded["stack"]), recorded["channel"]) if (
+        recorded.get("stack") is not None and recorded.get("channel") is not None) else None
+    # Cells placed by hand: a recorded cell channel still shows the cells left out.
+    seen = channel if channel is not None and channel[0].exists() else (None, None)
     if args.cells is not None:
-        return read_cells_table(args.cells), None, None
+        return read_cells_table(args.cells), *seen
     if args.centre is not None:
-        return [CellSpec(centre=tuple(args.centre), centre_units=args.centre_units)], None, None
+        return [CellSpec(centre=tuple(args.centre), centre_units=args.centre_units)], *seen
     if args.cell_mask is not None:
-        return [CellSpec(mask=args.cell_mask)], None, None
+        return [CellSpec(mask=args.cell_mask)], *seen
     if args.cell_channel is not None:
         return [CellSpec()], args.cell_channel, args.cell_channel_index
-    recorded = attrs.get("cell") or {}
-    if recorded.get("stack") is not None and recorded.get("channel") is not None:
-        return [CellSpec()], Path(recorded["stack"]), recorded["channel"]
+    if channel is not None:
+        return [CellSpec()], *channel
     raise InputError("place the cell with one of --centre, --cell-mask, --cells or "
                      "--cell-channel (the store records no cell channel)")
 

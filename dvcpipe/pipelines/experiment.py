@@ -280,14 +280,15 @@ def _prepare(config: Config) -> _Plan:
     unlisted = []
     segmented = [(c, b) for c, b in zip(config.cells, bodies, strict=True)
                  if b.method == "channel"]
-    if segmented:
+    if segmented or inp.cell_channel is not None:
         from dvcpipe.paths import channel_bodies
 
-        sigma = segmented[0][0].sigma_um
-        for other in channel_bodies(cell_volume(), vs, sigma_um=sigma)[1:]:
-            # A fragment of a listed cell lies within two of its radii.
-            if all(np.linalg.norm(other.centre_um - b.centre_um) > 2.0 * (b.radius_um or 0.0)
-                   for b in bodies):
+        sigma = (segmented[0][0] if segmented else CellSpec()).sigma_um
+        found = channel_bodies(cell_volume(), vs, sigma_um=sigma)
+        for other in found[1:] if segmented else found:
+            # A body is a listed cell (or a fragment of one) within two radii of it.
+            if all(np.linalg.norm(other.centre_um - b.centre_um)
+                   > 2.0 * max(b.radius_um or 0.0, other.radius_um or 0.0) for b in bodies):
                 unlisted.append((other.centre_um, float(other.radius_um or 0.0)))
                 if mask is not None:
                     # Not analysed, but still a cell: left out of the subsets too.
