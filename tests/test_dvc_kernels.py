@@ -153,6 +153,49 @@ def test_zncc_peaks_chunks_and_threads_give_the_same_answer(volume):
     assert sum(one.timings.values()) > 0
 
 
+def test_zncc_local_matches_reference_and_the_fft(volume):
+    b = np.roll(volume, (0, 1, 0), axis=(0, 1, 2)).copy()
+    b[3, 4, 5] = np.nan  # a left-out voxel: that subset takes the masked path
+    starts = np.array([[0, 0, 0], [2, 3, 4], [4, 6, 7], [-1, 0, 0]], dtype=np.int64)
+    # 7 pads to 8 on every axis (`fft_shape`), so the FFT's lags -1..1 do not wrap around.
+    window = (7, 7, 7)
+    got = fft.zncc_local(volume, b, starts, window, saturation=1.5, workers=1)
+    inside = slice(0, 3)
+    want = fft.zncc_local_reference(volume, b, starts[inside], window)
+    face = list(fft.FACE)
+    # float32 row sums of 7 products against float64: round-off of order 1e-7.
+    np.testing.assert_allclose(got.neighbourhood[inside][:, face], want[:, face], atol=1e-6)
+    assert np.isnan(np.delete(got.neighbourhood[inside], face, axis=1)).all()
+    # The statistics are those of the FFT path's subsets.
+    _, _, stats = fft.extract_subsets(volume, b, starts[inside], window, (8, 8, 8),
+                                      saturation=1.5)
+    np.testing.assert_allclose(got.stats[inside], stats, rtol=1e-5)
+    # With padding the FFT's correlation at lags -1..1 is linear: the same seven numbers
+    # by a second method.
+    peaks = fft.zncc_peaks(volume, b, starts[inside], window, max_lag=(1, 1, 1), workers=1)
+    centred = np.all(peaks.lag == 0, axis=1)
+    assert centred.any()
+    np.testing.assert_allclose(got.neighbourhood[inside][centred][:, face],
+                               peaks.neighbourhood[centred][:, face], atol=1e-5)
+    # A subset reaching outside the volume is not served.
+    assert not got.settled[3] and np.isnan(got.neighbourhood[3]).all()
+    # A shift of two voxels (twice the smoothing) puts the peak off zero lag: none settles.
+    far = fft.zncc_local(volume, np.roll(volume, 2, axis=1), starts[inside], window)
+    assert not far.settled.any()
+
+
+def test_zncc_local_settles_at_zero_lag_and_threads_agree(volume):
+    rng = np.random.default_rng(4)
+    b = volume + rng.normal(scale=0.01, size=volume.shape).astype(np.float32)
+    starts = np.array([[z, y, 2] for z in (0, 2, 4) for y in (0, 3, 6)], dtype=np.int64)
+    one = fft.zncc_local(volume, b, starts, (8, 8, 8), workers=1)
+    assert one.settled.all()
+    np.testing.assert_array_equal(one.lag, 0)
+    assert np.all(one.peak > 0.99) and np.all(one.peak <= 1.0 + 1e-6)
+    many = fft.zncc_local(volume, b, starts, (8, 8, 8), workers=3)
+    np.testing.assert_array_equal(one.neighbourhood, many.neighbourhood)
+
+
 def _peak_samples(offset, fn):
     o = np.arange(-1.0, 2.0)
     z, y, x = (g.ravel() for g in np.meshgrid(o, o, o, indexing="ij"))

@@ -5,6 +5,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from dvcpipe.dvc import cramer_rao_bound, estimate_noise
+from dvcpipe.dvc.noise import subset_moments
 
 
 def test_noise_estimate_ignores_a_smooth_signal():
@@ -29,3 +30,22 @@ def test_bound_of_a_ramp_is_analytic():
     # A per-voxel noise map of the same level gives the same bound.
     same = cramer_rao_bound(ramp, np.full(ramp.shape, 0.5), starts, (8, 8, 8), noisy=False)
     np.testing.assert_allclose(same, bound)
+
+
+def test_subset_moments_match_numpy():
+    rng = np.random.default_rng(2)
+    v = gaussian_filter(rng.normal(size=(10, 12, 14)), 1.0).astype(np.float32)
+    mask = np.zeros(v.shape, dtype=bool)
+    mask[8, 10, 12] = True
+    starts = np.array([[0, 0, 0], [2, 3, 4], [4, 5, 6]])
+    window = (6, 7, 8)
+    var = rng.uniform(0.5, 1.5, size=v.shape)
+    got = subset_moments(v, starts, window, variance=var, mask=mask)
+    grads = np.gradient(v.astype(np.float64))
+    for k, s in enumerate(starts):
+        sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
+        want = [v[sl].mean(dtype=np.float64), v[sl].var(dtype=np.float64),
+                *(np.mean(g[sl] ** 2) for g in grads), var[sl].mean(),
+                float(mask[sl].any())]
+        np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-12)
+    assert got[:, 6].tolist() == [0.0, 0.0, 1.0]

@@ -16,9 +16,13 @@ The method (one pass per window size, coarse to fine; each iteration is `_predic
    cubic B-spline, cubic O-MOMS, or trilinear; trilinear in the coarse passes, which only
    seed the final one), so each pair of subsets is centred on the same material;
 3. batched FFT ZNCC of every subset pair; the integer peak plus a sub-voxel estimate is the
-   increment of u (with ``refine="gauss-newton"`` or ``"hybrid"``, once the last increment
-   was below half a voxel everywhere, a Gauss-Newton step of the zero-lag ZNCC per subset
-   instead, `dvcpipe.dvc.refine`: no FFT);
+   increment of u. A point whose last increment was kept and below half a voxel (or, at
+   the start of a pass, every point when the previous pass ended so) has its peak next to
+   zero lag: with the three-point estimator its ZNCC is computed directly at the seven
+   lags the estimator reads (`dvcpipe.dvc.fft.zncc_local`), and only where zero lag is not
+   the local maximum does the FFT search run (with ``refine="gauss-newton"`` or
+   ``"hybrid"``, once the last increment was below half a voxel everywhere, a Gauss-Newton
+   step of the zero-lag ZNCC per subset instead, `dvcpipe.dvc.refine`: no FFT);
 4. subsets without texture (standard deviation below `texture` times the image noise),
    saturated, mostly masked or outside the volume, or with a peak below `min_quality` are
    invalid; valid points pass a normalised median test, outliers are replaced by their
@@ -50,13 +54,13 @@ from tqdm.auto import tqdm
 
 from dvcpipe.batch import thread_limit
 from dvcpipe.dvc import fft as _fft
+from dvcpipe.dvc import noise as _noise
 from dvcpipe.dvc import outliers as _outliers
 from dvcpipe.dvc import refine as _refine
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.grid import Grid, make_grid
-from dvcpipe.dvc.noise import estimate_noise
 from dvcpipe.dvc.settings import (
     PRESETS,
     REFINEMENTS,
@@ -156,7 +160,7 @@ def _initial_on(initial: DisplacementField, grid: Grid, voxel_size: np.ndarray) 
 
 # --------------------------------------------------------------------- the numba kernels
 
-_KERNEL_MODULES = (_warp, _fft, _refine, _outliers)
+_KERNEL_MODULES = (_warp, _fft, _refine, _outliers, _noise)
 # Compile time of every kernel on an empty cache, rounded up (docs/dvc.md, section "Speed").
 _COMPILE_ESTIMATE_S = 120
 _compile_notice_given = False
@@ -197,6 +201,8 @@ def _warm_up() -> float:
     _warp.grid_to_points(np.zeros((3, 1, 1, 1)), [0, 0, 0], [1, 1, 1],
                          [np.zeros(2)] * 3)
     _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
+    _fft.zncc_local(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
+    _noise.subset_moments(z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
     _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
     _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
     return time.perf_counter() - t0
@@ -229,11 +235,11 @@ class _Measurement:
     at_edge: np.ndarray  # (nb,) integer peak on the edge of the search region
     stats: np.ndarray  # (nb, 4) see `dvcpipe.dvc.fft.extract_subsets`
     timings: dict[str, float] = field(default_factory=dict)
+    n_local: int = 0  # subsets served by the seven-lag direct ZNCC (`zncc_local`)
 
 
 def _prepare(ref: np.ndarray, dfm: np.ndarray, maskf: np.ndarray | None,
-             settings: ResolvedSettings) -> _Volumes:
-    noise = (estimate_noise(ref), estimate_noise(dfm))
+             settings: ResolvedSettings, noise: tuple[float, float]) -> _Volumes:
     lo, hi = float(min(ref.min(), dfm.min())), float(max(ref.max(), dfm.max()))
     # A clipped detector piles voxels up at its maximum; only then is "saturated" defined.
     at_max = np.count_nonzero(ref == ref.max()) + np.count_nonzero(dfm == dfm.max())
@@ -287,19 +293,53 @@ def _search_radius(grid: Grid, first: bool) -> list[int]:
 
 def _measure(a: np.ndarray, b: np.ndarray, grid: Grid, starts: np.ndarray, *,
              use_gn: bool, max_lag: Sequence[int], saturation: float,
-             settings: ResolvedSettings, workers: int) -> _Measurement:
-    """Increment of every subset pair: FFT ZNCC peak plus sub-voxel, or a Gauss-Newton step."""
+             settings: ResolvedSettings, workers: int,
+             near: np.ndarray | None = None) -> _Measurement:
+    """Increment of every subset pair: ZNCC peak plus sub-voxel, or a Gauss-Newton step.
+
+    `near` (nb,) marks the subsets whose peak is expected within half a voxel of zero lag
+    (`zncc_local` serves them); the others, and all of them when `near` is None, get the
+    FFT search over `max_lag`.
+    """
     if use_gn:
         res = _refine.gauss_newton(a, b, grid.starts, grid.window, saturation=saturation,
                                    max_step=1.0)
         return _Measurement("gauss-newton", res.du, res.ok, res.peak,
                             np.zeros(len(starts), dtype=bool), res.stats, res.timings)
-    res = _fft.zncc_peaks(a, b, starts, grid.window, max_lag=max_lag, saturation=saturation,
-                          memory_mb=settings.memory_mb, workers=workers)
-    offset, sub_ok = _subpixel.subvoxel(res.neighbourhood, settings.subpixel)
-    at_edge = np.any(np.abs(res.lag) >= np.asarray(max_lag), axis=1)
-    return _Measurement("fft", res.lag + offset, sub_ok, res.peak, at_edge, res.stats,
-                        res.timings)
+    nb = len(starts)
+    lag = np.zeros((nb, 3), dtype=np.int64)
+    nbhd = np.zeros((nb, 27))
+    peak = np.zeros(nb)
+    stats = np.zeros((nb, 4))
+    timings: dict[str, float] = {}
+    search = np.ones(nb, dtype=bool)
+    if near is not None and settings.subpixel == "gaussian" and near.any():
+        # Within the capture range the peak sits next to zero lag: the seven lags the
+        # three-point estimator reads are enough, and cost a fraction of the FFTs. Where
+        # zero lag is not a local maximum, the full search below decides.
+        idx = np.flatnonzero(near)
+        loc = _fft.zncc_local(a, b, starts[idx], grid.window, saturation=saturation,
+                              workers=workers)
+        kept = idx[loc.settled]
+        nbhd[kept] = loc.neighbourhood[loc.settled]
+        peak[kept] = loc.peak[loc.settled]
+        stats[kept] = loc.stats[loc.settled]
+        search[kept] = False
+        timings.update(loc.timings)
+    n_local = nb - int(search.sum())
+    if search.any():
+        idx = np.flatnonzero(search)
+        res = _fft.zncc_peaks(a, b, starts[idx], grid.window, max_lag=max_lag,
+                              saturation=saturation, memory_mb=settings.memory_mb,
+                              workers=workers)
+        lag[idx], nbhd[idx], peak[idx], stats[idx] = (res.lag, res.neighbourhood, res.peak,
+                                                      res.stats)
+        for key, value in res.timings.items():
+            timings[key] = timings.get(key, 0.0) + value
+    offset, sub_ok = _subpixel.subvoxel(nbhd, settings.subpixel)
+    at_edge = np.any(np.abs(lag) >= np.asarray(max_lag), axis=1)
+    return _Measurement("fft", lag + offset, sub_ok, peak, at_edge, stats, timings,
+                        n_local=n_local)
 
 
 def _rms_change(change: np.ndarray, valid: np.ndarray, prev_valid: np.ndarray | None) -> float:
@@ -518,15 +558,20 @@ def correlate(
                                   mode="nearest")
             dfm = gaussian_filter(dfm, requested.presmooth, output=np.float32,
                                   mode="nearest")
-        resolved, choice = resolve_for(requested, ref, vs, mask=mask_bool)
+        t_noise = time.perf_counter()
+        noise = (_noise.estimate_noise(ref), _noise.estimate_noise(dfm))
+        t_choose0 = time.perf_counter()
+        resolved, choice = resolve_for(requested, ref, vs, mask=mask_bool, noise=noise[0])
         if choice.source == "automatic" and not choice.met:
             warnings.warn(f"automatic DVC window: {choice}", UserWarning, stacklevel=2)
         t_choose = time.perf_counter()
-        vols = _prepare(ref, dfm, maskf, resolved)
+        vols = _prepare(ref, dfm, maskf, resolved, noise)
         timings = dict.fromkeys(("prefilter_s", "field_s", "warp_s", "extract_s", "fft_s",
-                                 "peak_s", "gn_s", "validate_s"), 0.0)
-        timings["prefilter_s"] = time.perf_counter() - t0 - (t_choose - t0)
-        timings["choose_s"] = t_choose - t0
+                                 "peak_s", "local_s", "gn_s", "validate_s"), 0.0)
+        timings["prefilter_s"] = time.perf_counter() - t_choose
+        timings["presmooth_s"] = t_noise - t0
+        timings["noise_s"] = t_choose0 - t_noise
+        timings["choose_s"] = t_choose - t_choose0
         result = _iterate(vols, resolved, initial, vs, progress, n_threads)
     grid, u, valid, quality, converged, history, grids, loop_timings = result
     for key, value in loop_timings.items():
@@ -571,8 +616,8 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
     else:
         u = np.zeros((3, *grids[0].shape))
     caps = [settings.coarse_iterations] * (len(grids) - 1) + [settings.max_iterations]
-    timings = dict.fromkeys(("field_s", "warp_s", "extract_s", "fft_s", "peak_s", "gn_s",
-                             "validate_s"), 0.0)
+    timings = dict.fromkeys(("field_s", "warp_s", "extract_s", "fft_s", "peak_s", "local_s",
+                             "gn_s", "validate_s"), 0.0)
     history: list[dict[str, Any]] = []
     converged = False
     bar = tqdm(total=sum(caps), desc="correlate", unit="it", disable=not progress)
@@ -581,11 +626,15 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
     # The Gauss-Newton step needs the warp within its capture range: an FFT iteration first,
     # and again after any iteration that moved a point by more than that.
     gn_possible = settings.refine != "fft"
-    use_gn = polish = False
+    use_gn = polish = captured = False
+    near = None
     try:
         for p, (grid, cap) in enumerate(zip(grids, caps, strict=True)):
             if grid is not prev_grid:
                 u = _resample(u, prev_grid, grid)
+                # The previous pass's increments lived on its own grid: whether it ended
+                # within the capture range is all that carries over.
+                near = np.full(grid.shape, captured) if captured else None
             prev_grid = grid
             final = p == len(grids) - 1
             starts = grid.all_starts()
@@ -603,7 +652,8 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                                                  settings.interpolation)
                 tc = time.perf_counter()
                 m = _measure(a, b, grid, starts, use_gn=use_gn, max_lag=max_lag,
-                             saturation=vols.saturation, settings=settings, workers=workers)
+                             saturation=vols.saturation, settings=settings, workers=workers,
+                             near=None if near is None else near.ravel())
                 tv = time.perf_counter()
                 del a, b, dense
                 ok, usable = _validate(m, grid, vols, settings, centre_masked)
@@ -615,8 +665,11 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                 # A subset the Gauss-Newton step could not serve (ill-posed, or a step beyond
                 # its range) while textured asks for the FFT again.
                 lost = use_gn and bool(np.any(~m.sub_ok.reshape(grid.shape) & usable))
-                use_gn = (gn_possible and not lost and bool(ok.any())
-                          and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE)
+                captured = bool(ok.any()) and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE
+                use_gn = gn_possible and not lost and captured
+                # A point measured and kept, whose increment was within the capture range,
+                # has its next peak next to zero lag (`_measure`).
+                near = valid & np.all(np.abs(du) < _GN_CAPTURE, axis=0)
                 n_valid = int(valid.sum())
                 rms = _rms_change(change, valid, prev_valid)
                 n_flipped = 0 if prev_valid is None else int(np.sum(valid != prev_valid))
@@ -634,7 +687,7 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                     "spacing": list(grid.spacing), "rms_change_vox": rms,
                     "residual": residual, "n_valid": n_valid, "n_flipped": n_flipped,
                     "n_outliers": int(outlier.sum()), "n_points": int(ok.size),
-                    "method": m.method, "warp_s": tc - tw,
+                    "method": m.method, "n_local": m.n_local, "warp_s": tc - tw,
                     "fft_s": m.timings.get("fft_s", 0.0),
                     "gn_s": m.timings.get("gn_s", 0.0),
                 })

@@ -4,8 +4,14 @@ Subsets are cut from two volumes, centred on their valid voxels, normalised to u
 zero-padded to an FFT-friendly size (`scipy.fft.next_fast_len`); their circular
 cross-correlation comes from batched `rfftn`/`irfftn` over the subset axis. The peak of
 the correlation is the ZNCC at that lag (1 = perfect match). Subsets go through in chunks
-small enough to stay in a core's cache, one chunk per thread at a time. The compiled
-kernels have pure-numpy references (``*_reference``) used by the tests.
+small enough to stay in a core's cache, one chunk per thread at a time.
+
+Once a warp has brought the subsets to within a fraction of a voxel, only the lags next to
+zero matter: `zncc_local` computes the ZNCC at zero lag and its six face neighbours
+directly from the volumes, which is what the three-point sub-voxel estimators read, at a
+fraction of the FFTs' cost, and says where zero lag is not the local maximum (those subsets
+need the search).
+The compiled kernels have pure-numpy references (``*_reference``) used by the tests.
 
 Public surface
 --------------
@@ -13,6 +19,8 @@ fft_shape(window) -> padded FFT shape
 extract_subsets(a, b, starts, window, fft_shape, saturation) -> (sa, sb, stats)
 find_peaks(corr, max_lag) -> (lag, neighbourhood, peak)
 zncc_peaks(a, b, starts, window, *, max_lag, saturation, memory_mb, workers) -> SubsetPeaks
+zncc_local(a, b, starts, window, *, saturation, workers) -> SubsetPeaks
+FACE : flat indices of zero lag and its face neighbours in a 27-neighbourhood
 """
 
 from __future__ import annotations
@@ -27,7 +35,8 @@ import numpy as np
 import scipy.fft
 from numba import njit
 
-__all__ = ["SubsetPeaks", "extract_subsets", "fft_shape", "find_peaks", "zncc_peaks"]
+__all__ = ["FACE", "SubsetPeaks", "extract_subsets", "fft_shape", "find_peaks", "zncc_local",
+           "zncc_peaks"]
 
 # Columns of the per-subset statistics returned by `extract_subsets`.
 N_USED, STD_A, STD_B, N_SATURATED = range(4)
@@ -36,6 +45,10 @@ N_USED, STD_A, STD_B, N_SATURATED = range(4)
 #: correlations then stay in a core's cache through its FFTs, which run 1.5-3x faster than
 #: on one large batch (`benchmarks/dvc_fft_chunks.py`; docs/dvc.md, "Speed").
 CHUNK_BYTES = 2 ** 20
+
+#: Flat indices, in a 27-neighbourhood (C order, z slowest), of zero lag (13) and of the
+#: lags -1 and +1 along z (4, 22), y (10, 16) and x (12, 14): what `zncc_local` computes.
+FACE = (13, 4, 22, 10, 16, 12, 14)
 
 
 def fft_shape(window: Sequence[int]) -> tuple[int, int, int]:
@@ -257,6 +270,230 @@ def find_peaks_reference(corr, max_lag):
     return lag, nbhd, peak
 
 
+_FAST = {"reassoc", "nsz", "contract"}  # no "nnan": a NaN must reach the sums
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_sum(a, b, n):  # pragma: no cover - compiled
+    sa = np.float32(0.0)
+    sb = np.float32(0.0)
+    for x in range(n):
+        sa += a[x]
+        sb += b[x]
+    return sa, sb
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_dot(a, b, ma, mb, n):  # pragma: no cover - compiled
+    s = np.float32(0.0)
+    for x in range(n):
+        s += (a[x] - ma) * (b[x] - mb)
+    return s
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_moments(a, b, ma, mb, n):  # pragma: no cover - compiled
+    sab = np.float32(0.0)
+    saa = np.float32(0.0)
+    sbb = np.float32(0.0)
+    for x in range(n):
+        da = a[x] - ma
+        db = b[x] - mb
+        sab += da * db
+        saa += da * da
+        sbb += db * db
+    return sab, saa, sbb
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_sum_masked(a, b, n):  # pragma: no cover - compiled
+    # Sums over the voxels where both volumes are finite, and their count.
+    sa = np.float32(0.0)
+    sb = np.float32(0.0)
+    c = 0
+    for x in range(n):
+        if np.isfinite(a[x]) and np.isfinite(b[x]):
+            sa += a[x]
+            sb += b[x]
+            c += 1
+    return sa, sb, c
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_dot_masked(pa, pb, qa, qb, ma, mb, n):  # pragma: no cover - compiled
+    # sum (pa - ma)(qb - mb) over pairs whose two voxels (pa with pb, qa with qb) are
+    # finite in both volumes, with the squares of each side over the same voxels.
+    s = np.float32(0.0)
+    for x in range(n):
+        if (np.isfinite(pa[x]) and np.isfinite(pb[x]) and np.isfinite(qa[x])
+                and np.isfinite(qb[x])):
+            s += (pa[x] - ma) * (qb[x] - mb)
+    return s
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_moments_masked(a, b, ma, mb, n):  # pragma: no cover - compiled
+    sab = np.float32(0.0)
+    saa = np.float32(0.0)
+    sbb = np.float32(0.0)
+    for x in range(n):
+        if np.isfinite(a[x]) and np.isfinite(b[x]):
+            da = a[x] - ma
+            db = b[x] - mb
+            sab += da * db
+            saa += da * da
+            sbb += db * db
+    return sab, saa, sbb
+
+
+@njit(cache=True, nogil=True)
+def _lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - compiled
+    # The seven lags of one subset into acc (FACE order), and the two sums of squares. A
+    # lag of +1 pairs a voxel of a with the next of b, -1 the next of a with b; a pair
+    # counts only when both voxels lie in the window (linear correlation).
+    ss_a = 0.0
+    ss_b = 0.0
+    for i in range(wz):
+        for j in range(wy):
+            a0 = a[z0 + i, y0 + j, x0:]
+            b0 = b[z0 + i, y0 + j, x0:]
+            sab, saa, sbb = _row_moments(a0, b0, ma, mb, wx)
+            acc[0] += sab
+            ss_a += saa
+            ss_b += sbb
+            acc[5] += _row_dot(a0[1:], b0, ma, mb, wx - 1)
+            acc[6] += _row_dot(a0, b0[1:], ma, mb, wx - 1)
+            if i + 1 < wz:
+                acc[1] += _row_dot(a[z0 + i + 1, y0 + j, x0:], b0, ma, mb, wx)
+                acc[2] += _row_dot(a0, b[z0 + i + 1, y0 + j, x0:], ma, mb, wx)
+            if j + 1 < wy:
+                acc[3] += _row_dot(a[z0 + i, y0 + j + 1, x0:], b0, ma, mb, wx)
+                acc[4] += _row_dot(a0, b[z0 + i, y0 + j + 1, x0:], ma, mb, wx)
+    return ss_a, ss_b
+
+
+@njit(cache=True, nogil=True)
+def _lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - compiled
+    # `_lags` leaving out every voxel that is NaN in either volume.
+    ss_a = 0.0
+    ss_b = 0.0
+    for i in range(wz):
+        for j in range(wy):
+            a0 = a[z0 + i, y0 + j, x0:]
+            b0 = b[z0 + i, y0 + j, x0:]
+            sab, saa, sbb = _row_moments_masked(a0, b0, ma, mb, wx)
+            acc[0] += sab
+            ss_a += saa
+            ss_b += sbb
+            acc[5] += _row_dot_masked(a0[1:], b0[1:], a0, b0, ma, mb, wx - 1)
+            acc[6] += _row_dot_masked(a0, b0, a0[1:], b0[1:], ma, mb, wx - 1)
+            if i + 1 < wz:
+                a1 = a[z0 + i + 1, y0 + j, x0:]
+                b1 = b[z0 + i + 1, y0 + j, x0:]
+                acc[1] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
+                acc[2] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
+            if j + 1 < wy:
+                a1 = a[z0 + i, y0 + j + 1, x0:]
+                b1 = b[z0 + i, y0 + j + 1, x0:]
+                acc[3] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
+                acc[4] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
+    return ss_a, ss_b
+
+
+@njit(cache=True, nogil=True)
+def _face(a, b, starts, window, saturation):  # pragma: no cover - compiled
+    # Straight from the volumes, row by row (float32 partial sums per row, float64 over
+    # rows): one pass for the means, one for the seven lags and the sums of squares
+    # (`_lags`). A subset reaching outside the volume is left (done = False).
+    nb = starts.shape[0]
+    nz, ny, nx = a.shape
+    wz, wy, wx = window[0], window[1], window[2]
+    nbhd = np.full((nb, 27), np.nan)
+    stats = np.zeros((nb, 4))
+    done = np.zeros(nb, dtype=np.bool_)
+    acc = np.zeros(7)
+    n_full = wz * wy * wx
+    for k in range(nb):
+        z0, y0, x0 = starts[k, 0], starts[k, 1], starts[k, 2]
+        if (z0 < 0 or y0 < 0 or x0 < 0 or z0 + wz > nz or y0 + wy > ny
+                or x0 + wx > nx):
+            continue
+        sum_a = 0.0
+        sum_b = 0.0
+        for i in range(wz):
+            for j in range(wy):
+                p, q = _row_sum(a[z0 + i, y0 + j, x0:], b[z0 + i, y0 + j, x0:], wx)
+                sum_a += p
+                sum_b += q
+        # A NaN voxel (masked, or warped from outside) makes the sums NaN: that subset
+        # takes the slower path that leaves such voxels out, as `extract_subsets` does.
+        complete = np.isfinite(sum_a) and np.isfinite(sum_b)
+        n = n_full
+        if not complete:
+            sum_a = 0.0
+            sum_b = 0.0
+            n = 0
+            for i in range(wz):
+                for j in range(wy):
+                    p, q, c = _row_sum_masked(a[z0 + i, y0 + j, x0:],
+                                              b[z0 + i, y0 + j, x0:], wx)
+                    sum_a += p
+                    sum_b += q
+                    n += c
+            if n == 0:
+                continue
+        n_sat = 0
+        if saturation < np.inf:
+            for i in range(wz):
+                for j in range(wy):
+                    for m in range(wx):
+                        va = a[z0 + i, y0 + j, x0 + m]
+                        vb = b[z0 + i, y0 + j, x0 + m]
+                        if (np.isfinite(va) and np.isfinite(vb)
+                                and (va >= saturation or vb >= saturation)):
+                            n_sat += 1
+        ma = np.float32(sum_a / n)
+        mb = np.float32(sum_b / n)
+        acc[:] = 0.0
+        if complete:
+            ss_a, ss_b = _lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
+        else:
+            ss_a, ss_b = _lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
+        stats[k, 0] = n
+        stats[k, 1] = np.sqrt(ss_a / n)
+        stats[k, 2] = np.sqrt(ss_b / n)
+        stats[k, 3] = n_sat
+        scale = 1.0 / np.sqrt(ss_a * ss_b) if ss_a > 0 and ss_b > 0 else 0.0
+        for q in range(7):
+            nbhd[k, FACE[q]] = acc[q] * scale
+        done[k] = True
+    return nbhd, stats, done
+
+
+def zncc_local_reference(a: np.ndarray, b: np.ndarray, starts: np.ndarray,
+                         window: Sequence[int]) -> np.ndarray:
+    """Pure-numpy reference of the ZNCC at the `FACE` lags: (nb, 27), NaN elsewhere.
+
+    Subsets must lie inside the volumes; NaN voxels are left out (as zeros after centring).
+    """
+    w = tuple(int(v) for v in window)
+    out = np.full((len(starts), 27), np.nan)
+    for k, s in enumerate(starts):
+        sl = tuple(slice(s[i], s[i] + w[i]) for i in range(3))
+        va, vb = a[sl].astype(np.float64), b[sl].astype(np.float64)
+        ok = np.isfinite(va) & np.isfinite(vb)
+        da = np.where(ok, va - va[ok].mean(), 0.0)
+        db = np.where(ok, vb - vb[ok].mean(), 0.0)
+        da /= np.sqrt(np.sum(da ** 2))
+        db /= np.sqrt(np.sum(db ** 2))
+        for q in FACE:
+            d = np.array(np.unravel_index(q, (3, 3, 3))) - 1
+            sa = tuple(slice(max(0, -d[i]), w[i] - max(0, d[i])) for i in range(3))
+            sb = tuple(slice(max(0, d[i]), w[i] - max(0, -d[i])) for i in range(3))
+            out[k, q] = np.sum(da[sa] * db[sb])
+    return out
+
+
 @dataclass
 class SubsetPeaks:
     """Correlation peaks of a set of subsets.
@@ -272,7 +509,10 @@ class SubsetPeaks:
     stats : (nb, 4) float64
         See `extract_subsets`.
     timings : dict
-        Seconds spent in extraction, FFTs and peak search.
+        Seconds spent in extraction, FFTs (or the direct sums) and peak search.
+    settled : (nb,) bool, optional
+        `zncc_local` only: the subset was served and zero lag is at least as high as its
+        face neighbours.
     """
 
     lag: np.ndarray
@@ -280,6 +520,32 @@ class SubsetPeaks:
     peak: np.ndarray
     stats: np.ndarray
     timings: dict = field(default_factory=dict)
+    settled: np.ndarray | None = None
+
+
+def _in_chunks(nb: int, chunk: int, threads: int, run) -> dict[str, float]:
+    """`run(lo, hi)` over consecutive chunks, side by side on `threads` threads.
+
+    `run` returns the seconds of its (extract, correlate, peaks) stages; the wall time is
+    split over the three in proportion.
+    """
+    t_start = time.perf_counter()
+    chunks = [(lo, min(nb, lo + chunk)) for lo in range(0, nb, chunk)]
+    if threads == 1 or len(chunks) <= 1:
+        spent = [run(*c) for c in chunks]
+    else:
+        # The kernels release the GIL, and so does scipy.fft: chunks run side by side.
+        with ThreadPoolExecutor(min(threads, len(chunks))) as pool:
+            spent = list(pool.map(lambda c: run(*c), chunks))
+    wall = time.perf_counter() - t_start
+    per_stage = np.sum(spent, axis=0) if spent else np.zeros(3)
+    scale = wall / per_stage.sum() if per_stage.sum() > 0 else 0.0
+    return dict(zip(("extract_s", "fft_s", "peak_s"), (float(v * scale) for v in per_stage),
+                    strict=True))
+
+
+def _threads(workers: int) -> int:
+    return numba.get_num_threads() if workers == -1 else max(1, int(workers))
 
 
 def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
@@ -318,7 +584,7 @@ def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
     if max_lag is None:
         max_lag = [max(1, min(w // 2, (f - 1) // 2)) for w, f in zip(window, fshape,
                                                                       strict=True)]
-    threads = numba.get_num_threads() if workers == -1 else max(1, int(workers))
+    threads = _threads(workers)
     n_real = int(np.prod(fshape))
     n_cplx = fshape[0] * fshape[1] * (fshape[2] // 2 + 1)
     # Two real subsets, two spectra (complex64), one correlation: bytes per subset.
@@ -336,8 +602,7 @@ def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
     win, fsh, lags = (np.asarray(v, dtype=np.int64) for v in (window, fshape, max_lag))
     axes = (1, 2, 3)
 
-    def run(lo: int) -> tuple[float, float, float]:
-        hi = min(nb, lo + chunk)
+    def run(lo: int, hi: int) -> tuple[float, float, float]:
         t0 = time.perf_counter()
         sa, sb, stats[lo:hi] = _extract(a, b, starts[lo:hi], win, fsh, float(saturation))
         t1 = time.perf_counter()
@@ -350,17 +615,54 @@ def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
         lag[lo:hi], nbhd[lo:hi], peak[lo:hi] = _peaks(corr, lags)
         return t1 - t0, t2 - t1, time.perf_counter() - t2
 
-    t_start = time.perf_counter()
-    chunks = range(0, nb, chunk)
-    if threads == 1 or len(chunks) == 1:
-        spent = [run(lo) for lo in chunks]
-    else:
-        # The kernels release the GIL, and so does scipy.fft: chunks run side by side.
-        with ThreadPoolExecutor(min(threads, len(chunks))) as pool:
-            spent = list(pool.map(run, chunks))
-    wall = time.perf_counter() - t_start
-    per_stage = np.sum(spent, axis=0) if spent else np.zeros(3)
-    scale = wall / per_stage.sum() if per_stage.sum() > 0 else 0.0
-    t = dict(zip(("extract_s", "fft_s", "peak_s"), (float(v * scale) for v in per_stage),
-                 strict=True))
+    t = _in_chunks(nb, chunk, threads, run)
     return SubsetPeaks(lag=lag, neighbourhood=nbhd, peak=peak, stats=stats, timings=t)
+
+
+def zncc_local(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
+               saturation: float = np.inf, workers: int = -1) -> SubsetPeaks:
+    """ZNCC of subsets of `a` and `b` at zero lag and its six face neighbours, directly.
+
+    The same subsets and normalisation as `zncc_peaks`, but the sums are computed only at
+    the seven lags the three-point sub-voxel estimators read (linear correlation: nothing
+    wraps around, unlike an FFT without padding), straight from the volumes: no copies, no
+    FFTs. NaN voxels are left out as `extract_subsets` leaves them out; subsets that reach
+    outside the volumes are not served.
+
+    Parameters
+    ----------
+    a, b, starts, window, saturation, workers
+        As for `zncc_peaks`.
+
+    Returns
+    -------
+    SubsetPeaks
+        `lag` is zero, `neighbourhood` holds the seven lags at `FACE` (NaN elsewhere),
+        `peak` the zero-lag ZNCC, and `settled` where the subset was served and zero lag is
+        at least as high as every face neighbour: elsewhere the peak needs `zncc_peaks`
+        (its rows here are NaN, with zero stats).
+    """
+    window = tuple(int(w) for w in window)
+    threads = _threads(workers)
+    nb = len(starts)
+    nbhd = np.zeros((nb, 27))
+    stats = np.zeros((nb, 4))
+    done = np.zeros(nb, dtype=bool)
+    a = np.ascontiguousarray(a, dtype=np.float32)
+    b = np.ascontiguousarray(b, dtype=np.float32)
+    starts = np.ascontiguousarray(starts, dtype=np.int64)
+    win = np.asarray(window, dtype=np.int64)
+    # Nothing is allocated per subset: chunks only spread the work over the threads.
+    chunk = max(1, -(-nb // (4 * threads)))
+
+    def run(lo: int, hi: int) -> tuple[float, float, float]:
+        t0 = time.perf_counter()
+        nbhd[lo:hi], stats[lo:hi], done[lo:hi] = _face(a, b, starts[lo:hi], win,
+                                                       float(saturation))
+        return 0.0, time.perf_counter() - t0, 0.0
+
+    t = _in_chunks(nb, chunk, threads, run)
+    peak = nbhd[:, FACE[0]].copy()
+    settled = done & np.all(nbhd[:, list(FACE[1:])] <= peak[:, None], axis=1)
+    return SubsetPeaks(lag=np.zeros((nb, 3), dtype=np.int64), neighbourhood=nbhd, peak=peak,
+                       stats=stats, timings={"local_s": t["fft_s"]}, settled=settled)

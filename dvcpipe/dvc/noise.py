@@ -3,8 +3,11 @@
 Public surface
 --------------
 estimate_noise(volume) -> robust noise standard deviation (same units as the volume)
-cramer_rao_bound(volume, noise_sd, starts, window, *, noisy, gradients) -> (nb, 3) lower
-    bound on the random error of each subset's displacement, in voxels
+cramer_rao_bound(volume, noise_sd, starts, window, *, noisy) -> (nb, 3) lower bound on
+    the random error of each subset's displacement, in voxels
+subset_moments(volume, starts, window, *, variance, mask) -> per-subset mean, variance,
+    mean squared gradient per axis, mean noise variance and whether the mask touches it
+bound_from_moments(moments, window, *, noisy) -> `cramer_rao_bound` from those moments
 """
 
 from __future__ import annotations
@@ -12,8 +15,9 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
+from numba import njit, prange
 
-__all__ = ["cramer_rao_bound", "estimate_noise"]
+__all__ = ["bound_from_moments", "cramer_rao_bound", "estimate_noise", "subset_moments"]
 
 
 def estimate_noise(volume: np.ndarray) -> float:
@@ -36,14 +40,118 @@ def estimate_noise(volume: np.ndarray) -> float:
     v = np.asarray(volume, dtype=np.float64)
     if v.shape[-1] < 3:
         return 0.0
-    d = v[..., :-2] - 2.0 * v[..., 1:-1] + v[..., 2:]
-    mad = np.median(np.abs(d - np.median(d)))
-    return float(1.4826 * mad / np.sqrt(6.0))
+    d = (v[..., :-2] - 2.0 * v[..., 1:-1] + v[..., 2:]).ravel()
+    d -= np.median(d)
+    np.abs(d, out=d)
+    return float(1.4826 * np.median(d) / np.sqrt(6.0))
+
+
+@njit(cache=True, inline="always")
+def _central(v, z, y, x, axis):
+    # np.gradient's differences (edge_order=1): central inside, one-sided at the edges.
+    n = v.shape[axis]
+    if n < 2:
+        return 0.0
+    i = (z, y, x)[axis]
+    lo = max(i - 1, 0)
+    hi = min(i + 1, n - 1)
+    if axis == 0:
+        d = float(v[hi, y, x]) - float(v[lo, y, x])
+    elif axis == 1:
+        d = float(v[z, hi, x]) - float(v[z, lo, x])
+    else:
+        d = float(v[z, y, hi]) - float(v[z, y, lo])
+    return d / (hi - lo)
+
+
+@njit(cache=True, parallel=True)
+def _moments(v, var, mask, starts, window):  # pragma: no cover - compiled
+    nb = starts.shape[0]
+    nz, ny, nx = v.shape
+    out = np.zeros((nb, 7))
+    per_voxel = var.size > 1
+    use_mask = mask.size > 1
+    for k in prange(nb):
+        z0, y0, x0 = max(starts[k, 0], 0), max(starts[k, 1], 0), max(starts[k, 2], 0)
+        z1 = min(starts[k, 0] + window[0], nz)
+        y1 = min(starts[k, 1] + window[1], ny)
+        x1 = min(starts[k, 2] + window[2], nx)
+        n = 0
+        s1 = 0.0
+        s2 = 0.0
+        gz = 0.0
+        gy = 0.0
+        gx = 0.0
+        sv = 0.0
+        masked = 0.0
+        for z in range(z0, z1):
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    val = float(v[z, y, x])
+                    n += 1
+                    s1 += val
+                    s2 += val * val
+                    d = _central(v, z, y, x, 0)
+                    gz += d * d
+                    d = _central(v, z, y, x, 1)
+                    gy += d * d
+                    d = _central(v, z, y, x, 2)
+                    gx += d * d
+                    if per_voxel:
+                        sv += var[z, y, x]
+                    if use_mask and mask[z, y, x]:
+                        masked = 1.0
+        if n == 0:
+            continue
+        mean = s1 / n
+        out[k, 0] = mean
+        out[k, 1] = max(s2 / n - mean * mean, 0.0)
+        out[k, 2] = gz / n
+        out[k, 3] = gy / n
+        out[k, 4] = gx / n
+        out[k, 5] = sv / n if per_voxel else var[0, 0, 0]
+        out[k, 6] = masked
+    return out
+
+
+def subset_moments(volume: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
+                   variance: float | np.ndarray = 0.0,
+                   mask: np.ndarray | None = None) -> np.ndarray:
+    """Per-subset statistics of a volume, in one pass over each subset.
+
+    Parameters
+    ----------
+    volume : ndarray, shape (nz, ny, nx)
+    starts : ndarray, int, shape (nb, 3)
+        First voxel (z, y, x) of each subset; the part outside the volume is left out.
+    window : (wz, wy, wx)
+        Subset shape, voxels.
+    variance : float or ndarray, shape (nz, ny, nx)
+        Noise variance, one value or per voxel.
+    mask : ndarray of bool, shape (nz, ny, nx), optional
+        Excluded voxels.
+
+    Returns
+    -------
+    ndarray, float64, shape (nb, 7)
+        Columns: mean, variance (population), mean squared gradient along z, y and x
+        (`numpy.gradient`'s differences over the whole volume), mean noise variance, and 1
+        where the mask touches the subset (else 0). Zero for a subset wholly outside.
+    """
+    v = np.ascontiguousarray(volume)
+    if v.dtype not in (np.float32, np.float64):
+        v = v.astype(np.float64)
+    var = np.asarray(variance, dtype=np.float64)
+    var = (np.ascontiguousarray(np.broadcast_to(var, v.shape)) if var.ndim else
+           var.reshape(1, 1, 1))
+    m = (np.zeros((1, 1, 1), dtype=bool) if mask is None
+         else np.ascontiguousarray(mask, dtype=bool))
+    return _moments(v, var, m, np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
+                    np.asarray(window, dtype=np.int64))
 
 
 def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: np.ndarray,
-                     window: Sequence[int], *, noisy: bool = True,
-                     gradients: Sequence[np.ndarray] | None = None) -> np.ndarray:
+                     window: Sequence[int], *, noisy: bool = True) -> np.ndarray:
     """Lower bound on the random displacement error of subset correlation, per axis.
 
     ``sigma_u = sqrt(2) * sigma / (sqrt(N) * g)`` (Pan et al. 2008, for noise sigma in both
@@ -63,26 +171,24 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: n
     noisy : bool
         True when `volume` carries the noise: its own contribution sigma^2 / 2 to the mean
         squared central difference is then subtracted. False for a noise-free rendering.
-    gradients : three ndarrays, shape (nz, ny, nx), optional
-        ``np.gradient(volume)`` when the caller already has it (several windows of one
-        volume); computed here otherwise.
 
     Returns
     -------
     ndarray, float64, shape (nb, 3)
         Bound per subset and axis (z, y, x), in voxels; inf where there is no gradient.
     """
-    v = np.asarray(volume, dtype=np.float64 if gradients is None else None)
-    grads = np.gradient(v) if gradients is None else gradients
     window = tuple(int(w) for w in window)
+    moments = subset_moments(volume, starts, window,
+                             variance=np.asarray(noise_sd, dtype=np.float64) ** 2)
+    return bound_from_moments(moments, window, noisy=noisy)
+
+
+def bound_from_moments(moments: np.ndarray, window: Sequence[int], *,
+                       noisy: bool = True) -> np.ndarray:
+    """`cramer_rao_bound` from `subset_moments` output: (nb, 3) voxels."""
     n = float(np.prod(window))
-    var = np.broadcast_to(np.asarray(noise_sd, dtype=np.float64) ** 2, v.shape)
-    out = np.empty((len(starts), 3))
-    for k, s in enumerate(np.asarray(starts, dtype=np.int64)):
-        sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
-        sigma2 = float(np.mean(var[sl]))
-        for a in range(3):
-            g2 = (np.mean(np.square(grads[a][sl], dtype=np.float64))
-                  - (0.5 * sigma2 if noisy else 0.0))
-            out[k, a] = np.sqrt(2.0 * sigma2 / (n * g2)) if g2 > 0 else np.inf
-    return out
+    sigma2 = moments[:, 5:6]
+    g2 = moments[:, 2:5] - (0.5 * sigma2 if noisy else 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(g2 > 0, np.sqrt(2.0 * sigma2 / (n * np.where(g2 > 0, g2, 1.0))),
+                        np.inf)

@@ -41,7 +41,7 @@ import numpy as np
 from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.grid import make_grid
-from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
+from dvcpipe.dvc.noise import bound_from_moments, estimate_noise, subset_moments
 from dvcpipe.errors import InputError
 
 __all__ = [
@@ -462,7 +462,7 @@ class WindowChoice:
 
 def predicted_error(volume: np.ndarray, noise_sd: float, window: Sequence[int],
                     spacing: Sequence[int], *, mask: np.ndarray | None = None,
-                    texture: float = 1.5, gradients: Sequence[np.ndarray] | None = None,
+                    texture: float = 1.5,
                     max_subsets: int = _MAX_SUBSETS) -> tuple[float, int]:
     """Predicted random error of correlation with these subsets, worst axis, voxels.
 
@@ -481,8 +481,6 @@ def predicted_error(volume: np.ndarray, noise_sd: float, window: Sequence[int],
         Excluded voxels.
     texture : float
         The engine's texture threshold.
-    gradients : three arrays, optional
-        ``np.gradient(volume)``, when already computed.
     max_subsets : int
         At most this many subsets, spread evenly over the grid.
 
@@ -498,18 +496,12 @@ def predicted_error(volume: np.ndarray, noise_sd: float, window: Sequence[int],
     if len(starts) > max_subsets:
         starts = starts[np.linspace(0, len(starts) - 1, max_subsets).round().astype(int)]
     w = tuple(int(x) for x in window)
-    keep = np.ones(len(starts), dtype=bool)
-    for k, s in enumerate(starts):
-        sl = tuple(slice(s[a], s[a] + w[a]) for a in range(3))
-        if mask is not None and np.any(mask[sl]):
-            keep[k] = False
-        elif not float(np.std(v[sl], dtype=np.float64)) > texture * noise_sd:
-            keep[k] = False
-    starts = starts[keep]
-    if not len(starts) or not noise_sd > 0:
-        return (float("nan") if not len(starts) else 0.0), len(starts)
-    bound = cramer_rao_bound(v, noise_sd, starts, w, gradients=gradients)
-    return EFFICIENCY * float(np.median(np.max(bound, axis=1))), len(starts)
+    moments = subset_moments(v, starts, w, variance=float(noise_sd) ** 2, mask=mask)
+    keep = (moments[:, 6] == 0) & (np.sqrt(moments[:, 1]) > texture * noise_sd)
+    if not keep.any() or not noise_sd > 0:
+        return (float("nan") if not keep.any() else 0.0), int(keep.sum())
+    bound = bound_from_moments(moments[keep], w)
+    return EFFICIENCY * float(np.median(np.max(bound, axis=1))), int(keep.sum())
 
 
 def grid_points(n: int, window: int, spacing: int) -> int:
@@ -562,15 +554,18 @@ def _too_small(axis: int, shape, window, spacing, vs, settings: Settings) -> Inp
 
 
 def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
-                mask: np.ndarray | None = None) -> tuple[ResolvedSettings, WindowChoice]:
-    """`Settings.resolve` on a prepared (float32, presmoothed) reference; for the engine."""
+                mask: np.ndarray | None = None,
+                noise: float | None = None) -> tuple[ResolvedSettings, WindowChoice]:
+    """`Settings.resolve` on a prepared (float32, presmoothed) reference; for the engine.
+
+    `noise` is ``estimate_noise(ref)`` when the caller already has it.
+    """
     shape = tuple(int(n) for n in ref.shape)
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
         if mask.shape != shape:
             raise InputError(f"mask shape {mask.shape} differs from the volumes' {shape}")
-    noise = estimate_noise(ref)
-    grads = np.gradient(ref)
+    noise = estimate_noise(ref) if noise is None else noise
     fixed_spacing = None
     if settings.spacing is not None:
         fixed_spacing = settings.spacing
@@ -582,7 +577,7 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
 
     def error_of(window):
         return predicted_error(ref, noise, window, spacing_for(window), mask=mask,
-                               texture=settings.texture, gradients=grads)
+                               texture=settings.texture)
 
     target = settings.target_error
     if settings.window is not None or settings.window_um is not None:
