@@ -23,6 +23,7 @@ benchmarks/results/dvc_vs_peers/).
 
     python benchmarks/dvc_vs_peers.py                      # ~3-5 minutes on 2 cores
     python benchmarks/dvc_vs_peers.py --spacing 16 24 24   # sparser grid
+    python benchmarks/dvc_vs_peers.py --hws 16 16 16 --repeats 3   # spam's 33^3 grid
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ def main(argv=None) -> int:
                    help="fractional part of the translation, voxels (same on every axis)")
     p.add_argument("--spam-python", type=Path, default=Path("/work/spam-venv/bin/python"))
     p.add_argument("--processes", type=int, default=2, help="spam worker processes")
+    p.add_argument("--repeats", type=int, default=1,
+                   help="alternating runs of dvcpipe and spam; times are their medians")
     args = p.parse_args(argv)
     shape, vs = tuple(args.shape), np.array(VOXEL)
     window = tuple(2 * h + 1 for h in args.hws)
@@ -159,16 +162,24 @@ def main(argv=None) -> int:
             dfm = sy.render(fib, shape, VOXEL, psf_sigma_um=PSF, photons=PHOTONS,
                             read_noise=READ_NOISE, seed=2,
                             displacement=sy.translation(true_vox * vs))
-            results = {}
-            for preset, refine in DVCPIPE_RUNS:
-                res = correlate(ref, dfm, voxel_size=VOXEL, preset=preset, window=window,
-                                spacing=args.spacing, refine=refine)
-                u = (res.u / vs[:, None, None, None]).reshape(3, -1).T
-                name = f"dvcpipe {preset}" + ("" if refine == "fft" else f" + {refine}")
-                results[name] = (u, res.valid.ravel(), res.info["timings"]["total_s"])
-            if spam_missing is None:
-                results["spam ldic"] = run_spam(args.spam_python, ref, dfm, nodes, args.hws,
-                                                args.processes, Path(tmp))
+            results, seconds = {}, {}
+            # dvcpipe and spam alternate; each time is the median over the repeats (the
+            # answers do not change between repeats).
+            for _ in range(args.repeats):
+                for preset, refine in DVCPIPE_RUNS:
+                    res = correlate(ref, dfm, voxel_size=VOXEL, preset=preset,
+                                    window=window, spacing=args.spacing, refine=refine)
+                    u = (res.u / vs[:, None, None, None]).reshape(3, -1).T
+                    name = f"dvcpipe {preset}" + ("" if refine == "fft" else f" + {refine}")
+                    results[name] = (u, res.valid.ravel())
+                    seconds.setdefault(name, []).append(res.info["timings"]["total_s"])
+                if spam_missing is None:
+                    *spam, sec = run_spam(args.spam_python, ref, dfm, nodes, args.hws,
+                                          args.processes, Path(tmp))
+                    results["spam ldic"] = tuple(spam)
+                    seconds.setdefault("spam ldic", []).append(sec)
+            results = {name: (*r, float(np.median(seconds[name])))
+                       for name, r in results.items()}
             pick = np.sort(np.random.default_rng(0).permutation(len(nodes))[:args.pcc_nodes])
             u_p, ok_p, sec_p = run_pcc(ref, dfm, nodes[pick], window)
             # Errors over the sampled nodes; time scaled to all (its cost is per node).
@@ -176,11 +187,14 @@ def main(argv=None) -> int:
                                                           sec_p * len(nodes) / len(pick))
             results["skimage optical_flow_ilk"] = run_ilk(ref, dfm, nodes, max(args.hws))
             base = stats("base", *results["dvcpipe accurate"], true_vox, len(nodes))
+            spam_s = results["spam ldic"][2] if "spam ldic" in results else np.nan
             for name, (u, ok, sec) in results.items():
                 row = stats(name, u, ok, sec, true_vox, len(nodes))
                 row["shift"] = json.dumps([round(v, 3) for v in true_vox.tolist()])
+                row["repeats"] = args.repeats
                 row["time_ratio_to_dvcpipe"] = row["time_s"] / base["time_s"]
                 row["rms_ratio_to_dvcpipe"] = row["rms_3d"] / base["rms_3d"]
+                row["time_ratio_to_spam"] = row["time_s"] / spam_s
                 rows.append(row)
                 print(f"shift {row['shift']:18s} {name:34s} rms={row['rms_3d']:.4f} vox "
                       f"bias=({row['bias_z']:+.4f},{row['bias_y']:+.4f},{row['bias_x']:+.4f}) "
@@ -194,7 +208,7 @@ def main(argv=None) -> int:
         table.to_csv(tmp_csv, index=False, float_format="%.6g")
     summary = table.groupby("method", sort=False)[
         ["rms_3d", "ms_per_node", "time_ratio_to_dvcpipe", "rms_ratio_to_dvcpipe",
-         "valid_fraction"]].mean()
+         "time_ratio_to_spam", "valid_fraction"]].mean()
     pd.set_option("display.width", 200)
     print("\nMean over shifts (ratios: peer / dvcpipe accurate, same run, same machine):")
     print(summary.round(4).to_string())

@@ -16,11 +16,11 @@ The method (one pass per window size, coarse to fine; each iteration is `_predic
    cubic B-spline, cubic O-MOMS, or trilinear; trilinear in the coarse passes, which only
    seed the final one), so each pair of subsets is centred on the same material;
 3. batched FFT ZNCC of every subset pair; the integer peak plus a sub-voxel estimate is the
-   increment of u. A point whose last increment was kept and below half a voxel (or, at
-   the start of a pass, every point when the previous pass ended so) has its peak next to
-   zero lag: with the three-point estimator its ZNCC is computed directly at the seven
-   lags the estimator reads (`dvcpipe.dvc.fft.zncc_local`), and only where zero lag is not
-   the local maximum does the FFT search run (with ``refine="gauss-newton"`` or
+   increment of u. A point whose last measurement was kept (at the start of a pass: every
+   point, when the previous pass ended with increments below half a voxel) has its peak
+   next to zero lag: with the three-point estimator its ZNCC is computed directly at the
+   seven lags the estimator reads (`dvcpipe.dvc.fft.zncc_local`), and only where zero lag
+   is not the local maximum does the FFT search run (with ``refine="gauss-newton"`` or
    ``"hybrid"``, once the last increment was below half a voxel everywhere, a Gauss-Newton
    step of the zero-lag ZNCC per subset instead, `dvcpipe.dvc.refine`: no FFT);
 4. subsets without texture (standard deviation below `texture` times the image noise),
@@ -297,9 +297,9 @@ def _measure(a: np.ndarray, b: np.ndarray, grid: Grid, starts: np.ndarray, *,
              near: np.ndarray | None = None) -> _Measurement:
     """Increment of every subset pair: ZNCC peak plus sub-voxel, or a Gauss-Newton step.
 
-    `near` (nb,) marks the subsets whose peak is expected within half a voxel of zero lag
-    (`zncc_local` serves them); the others, and all of them when `near` is None, get the
-    FFT search over `max_lag`.
+    `near` (nb,) marks the subsets whose peak is expected next to zero lag (`zncc_local`
+    serves those where zero lag is the local maximum); the others, and all of them when
+    `near` is None, get the FFT search over `max_lag`.
     """
     if use_gn:
         res = _refine.gauss_newton(a, b, grid.starts, grid.window, saturation=saturation,
@@ -314,9 +314,9 @@ def _measure(a: np.ndarray, b: np.ndarray, grid: Grid, starts: np.ndarray, *,
     timings: dict[str, float] = {}
     search = np.ones(nb, dtype=bool)
     if near is not None and settings.subpixel == "gaussian" and near.any():
-        # Within the capture range the peak sits next to zero lag: the seven lags the
-        # three-point estimator reads are enough, and cost a fraction of the FFTs. Where
-        # zero lag is not a local maximum, the full search below decides.
+        # Next to zero lag the seven lags the three-point estimator reads are enough, and
+        # cost a fraction of the FFTs. Where zero lag is not a local maximum, the search
+        # below decides.
         idx = np.flatnonzero(near)
         loc = _fft.zncc_local(a, b, starts[idx], grid.window, saturation=saturation,
                               workers=workers)
@@ -667,9 +667,9 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                 lost = use_gn and bool(np.any(~m.sub_ok.reshape(grid.shape) & usable))
                 captured = bool(ok.any()) and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE
                 use_gn = gn_possible and not lost and captured
-                # A point measured and kept, whose increment was within the capture range,
-                # has its next peak next to zero lag (`_measure`).
-                near = valid & np.all(np.abs(du) < _GN_CAPTURE, axis=0)
+                # The warp has just moved a point measured and kept by its increment: its
+                # next peak is next to zero lag (`_measure` checks it).
+                near = valid.copy()
                 n_valid = int(valid.sum())
                 rms = _rms_change(change, valid, prev_valid)
                 n_flipped = 0 if prev_valid is None else int(np.sum(valid != prev_valid))
