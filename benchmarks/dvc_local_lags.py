@@ -1,19 +1,20 @@
-"""The seven-lag direct ZNCC against the FFT search, in one run.
+"""The direct ZNCC next to zero lag against the FFT search, in one run.
 
 Once a grid point's last measurement was kept, `dvcpipe.dvc.correlate` computes its ZNCC
-at zero lag and the six face neighbours straight from the warped volumes
-(`dvcpipe.dvc.fft.zncc_local`) and runs the FFT search (`zncc_peaks`) only where zero lag
-is not the local maximum. The baseline is the FFT search for every subset, as before: the
-engine with `zncc_local` replaced by a stand-in that serves no subset. Both run here,
-alternating, on the same inputs with the same thread count:
+at zero lag and the six face neighbours (all 26 for the quadric sub-voxel estimator)
+straight from the warped volumes (`dvcpipe.dvc.fft.zncc_local`) and runs the FFT search
+(`zncc_peaks`) only where zero lag is not the local maximum. The baseline is the FFT
+search for every subset, as before: the engine with `zncc_local` replaced by a stand-in
+that serves no subset. Both run here, alternating, on the same inputs with the same thread
+count:
 
 - ``measure``: the increment stage alone, `zncc_local` against `zncc_peaks` with the search
   radius of the iterations after the first (a quarter window), on the peer volumes
   (64 x 128 x 128) warped onto each other, so that the peak is at zero lag;
 - ``correlate``: `dvcpipe.dvc.correlate` with its defaults on the demo's first and last
   stacks, and on the peer volumes (`dvc_vs_peers.py`) with the window spam is timed on
-  (33, which the FFT pads to 36) and with 32 (which it does not pad: its lags -1 and +1
-  wrap around, the direct sums do not), spacing 8.
+  (33, which the FFT pads to 36; `balanced` and `accurate`) and with 32 (which it does not
+  pad: its lags -1 and +1 wrap around, the direct sums do not), spacing 8.
 
 For ``correlate`` the table gives the largest difference between the two fields over the
 points valid in both (voxels) and whether the valid points are the same.
@@ -36,7 +37,7 @@ from dvc_fft_chunks import _demo_pair, _peer_pair
 OUT = Path(__file__).resolve().parent / "results" / "dvc_local_lags.csv"
 
 
-def _serve_none(a, b, starts, window, *, saturation=np.inf, workers=-1):
+def _serve_none(a, b, starts, window, *, full=False, saturation=np.inf, workers=-1):
     """Stand-in for `zncc_local` that leaves every subset to the FFT search."""
     from dvcpipe.dvc.fft import SubsetPeaks
 
@@ -125,9 +126,11 @@ def main() -> None:
     rows.append(correlate_row("correlate: demo pair, defaults", _demo_pair(), {},
                               args.threads, args.repeats))
     peer = _peer_pair()
-    for w in (33, 32):
-        rows.append(correlate_row(f"correlate: peer volumes, window {w}, spacing 8", peer,
-                                  {"window": w, "spacing": 8}, args.threads, args.repeats))
+    for w, preset in ((33, "balanced"), (33, "accurate"), (32, "balanced")):
+        rows.append(correlate_row(f"correlate: peer volumes, {preset}, window {w}, "
+                                  "spacing 8", peer,
+                                  {"window": w, "spacing": 8, "preset": preset},
+                                  args.threads, args.repeats))
     df = pd.DataFrame(rows)
     OUT.parent.mkdir(parents=True, exist_ok=True)
     tmp = OUT.with_suffix(".csv.tmp")

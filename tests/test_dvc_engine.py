@@ -177,18 +177,21 @@ def test_mask_is_honoured(fibres, reference):
     assert masked.info["settings"]["masked"]
 
 
-def test_direct_lags_give_the_fft_answer(fibres, reference, monkeypatch):
-    # Once captured, subsets are served by the seven-lag direct ZNCC (`zncc_local`). A
-    # window of 14 pads to 15, so the FFT's lags -1..1 are the same linear sums: forcing the
-    # FFT everywhere must give the same field up to float32 round-off (measured 3e-7
-    # voxel), masked subsets (the masked path) included.
+@pytest.mark.parametrize("subpixel", ["gaussian", "quadratic"])
+def test_direct_lags_give_the_fft_answer(fibres, reference, monkeypatch, subpixel):
+    # Once captured, subsets are served by the direct ZNCC next to zero lag (`zncc_local`:
+    # 7 lags for the three-point estimator, 27 for the quadric). A window of 14 pads to 15,
+    # so the FFT's lags -1..1 are the same linear sums: forcing the FFT everywhere must give
+    # the same field up to float32 round-off (measured 3e-7 voxel), masked subsets (the
+    # masked path) included.
     from dvcpipe.dvc import engine
     from dvcpipe.dvc import fft as _fft
 
     dfm = _deformed(fibres, sy.translation((0.4, -0.7, 0.25)))
     z, y, x = np.indices(SHAPE)
     mask = (z - 16) ** 2 + (y - 24) ** 2 + (x - 24) ** 2 <= 5 ** 2
-    kw = {"window": 14, "spacing": 8, "max_iterations": 4, "tolerance": 1e-9, "mask": mask}
+    kw = {"window": 14, "spacing": 8, "max_iterations": 4, "tolerance": 1e-9, "mask": mask,
+          "subpixel": subpixel}
     direct = correlate(reference, dfm, voxel_size=VS, **kw)
     assert sum(h["n_local"] for h in direct.info["history"]) > 0
 

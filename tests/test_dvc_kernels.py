@@ -153,34 +153,36 @@ def test_zncc_peaks_chunks_and_threads_give_the_same_answer(volume):
     assert sum(one.timings.values()) > 0
 
 
-def test_zncc_local_matches_reference_and_the_fft(volume):
+@pytest.mark.parametrize("full", [False, True], ids=["face", "cube"])
+def test_zncc_local_matches_reference_and_the_fft(volume, full):
     b = np.roll(volume, (0, 1, 0), axis=(0, 1, 2)).copy()
     b[3, 4, 5] = np.nan  # a left-out voxel: that subset takes the masked path
     starts = np.array([[0, 0, 0], [2, 3, 4], [4, 6, 7], [-1, 0, 0]], dtype=np.int64)
     # 7 pads to 8 on every axis (`fft_shape`), so the FFT's lags -1..1 do not wrap around.
     window = (7, 7, 7)
-    got = fft.zncc_local(volume, b, starts, window, saturation=1.5, workers=1)
+    got = fft.zncc_local(volume, b, starts, window, full=full, saturation=1.5, workers=1)
     inside = slice(0, 3)
-    want = fft.zncc_local_reference(volume, b, starts[inside], window)
-    face = list(fft.FACE)
+    want = fft.zncc_local_reference(volume, b, starts[inside], window, full=full)
+    lags = list(range(27)) if full else list(fft.FACE)
     # float32 row sums of 7 products against float64: round-off of order 1e-7.
-    np.testing.assert_allclose(got.neighbourhood[inside][:, face], want[:, face], atol=1e-6)
-    assert np.isnan(np.delete(got.neighbourhood[inside], face, axis=1)).all()
+    np.testing.assert_allclose(got.neighbourhood[inside][:, lags], want[:, lags], atol=1e-6)
+    assert np.isnan(np.delete(got.neighbourhood[inside], lags, axis=1)).all()
     # The statistics are those of the FFT path's subsets.
     _, _, stats = fft.extract_subsets(volume, b, starts[inside], window, (8, 8, 8),
                                       saturation=1.5)
     np.testing.assert_allclose(got.stats[inside], stats, rtol=1e-5)
-    # With padding the FFT's correlation at lags -1..1 is linear: the same seven numbers
-    # by a second method.
+    # With padding the FFT's correlation at lags -1..1 is linear: the same numbers by a
+    # second method.
     peaks = fft.zncc_peaks(volume, b, starts[inside], window, max_lag=(1, 1, 1), workers=1)
     centred = np.all(peaks.lag == 0, axis=1)
     assert centred.any()
-    np.testing.assert_allclose(got.neighbourhood[inside][centred][:, face],
-                               peaks.neighbourhood[centred][:, face], atol=1e-5)
+    np.testing.assert_allclose(got.neighbourhood[inside][centred][:, lags],
+                               peaks.neighbourhood[centred][:, lags], atol=1e-5)
     # A subset reaching outside the volume is not served.
     assert not got.settled[3] and np.isnan(got.neighbourhood[3]).all()
     # A shift of two voxels (twice the smoothing) puts the peak off zero lag: none settles.
-    far = fft.zncc_local(volume, np.roll(volume, 2, axis=1), starts[inside], window)
+    far = fft.zncc_local(volume, np.roll(volume, 2, axis=1), starts[inside], window,
+                         full=full)
     assert not far.settled.any()
 
 

@@ -235,7 +235,7 @@ class _Measurement:
     at_edge: np.ndarray  # (nb,) integer peak on the edge of the search region
     stats: np.ndarray  # (nb, 4) see `dvcpipe.dvc.fft.extract_subsets`
     timings: dict[str, float] = field(default_factory=dict)
-    n_local: int = 0  # subsets served by the seven-lag direct ZNCC (`zncc_local`)
+    n_local: int = 0  # subsets served by the direct ZNCC next to zero lag (`zncc_local`)
 
 
 def _prepare(ref: np.ndarray, dfm: np.ndarray, maskf: np.ndarray | None,
@@ -313,12 +313,13 @@ def _measure(a: np.ndarray, b: np.ndarray, grid: Grid, starts: np.ndarray, *,
     stats = np.zeros((nb, 4))
     timings: dict[str, float] = {}
     search = np.ones(nb, dtype=bool)
-    if near is not None and settings.subpixel == "gaussian" and near.any():
-        # Next to zero lag the seven lags the three-point estimator reads are enough, and
-        # cost a fraction of the FFTs. Where zero lag is not a local maximum, the search
-        # below decides.
+    if near is not None and near.any():
+        # Next to zero lag the lags the sub-voxel estimator reads are enough (7 for the
+        # three-point one, 27 for the quadric), and cost a fraction of the FFTs. Where zero
+        # lag is not a local maximum, the search below decides.
         idx = np.flatnonzero(near)
-        loc = _fft.zncc_local(a, b, starts[idx], grid.window, saturation=saturation,
+        loc = _fft.zncc_local(a, b, starts[idx], grid.window,
+                              full=settings.subpixel != "gaussian", saturation=saturation,
                               workers=workers)
         kept = idx[loc.settled]
         nbhd[kept] = loc.neighbourhood[loc.settled]

@@ -7,10 +7,10 @@ the correlation is the ZNCC at that lag (1 = perfect match). Subsets go through 
 small enough to stay in a core's cache, one chunk per thread at a time.
 
 Once a warp has brought the subsets to within a fraction of a voxel, only the lags next to
-zero matter: `zncc_local` computes the ZNCC at zero lag and its six face neighbours
-directly from the volumes, which is what the three-point sub-voxel estimators read, at a
-fraction of the FFTs' cost, and says where zero lag is not the local maximum (those subsets
-need the search).
+zero matter: `zncc_local` computes the ZNCC at zero lag and its six face neighbours (what
+the three-point sub-voxel estimator reads) or all 26 (the quadric) directly from the
+volumes, at a fraction of the FFTs' cost, and says where zero lag is not the local maximum
+(those subsets need the search).
 The compiled kernels have pure-numpy references (``*_reference``) used by the tests.
 
 Public surface
@@ -19,7 +19,7 @@ fft_shape(window) -> padded FFT shape
 extract_subsets(a, b, starts, window, fft_shape, saturation) -> (sa, sb, stats)
 find_peaks(corr, max_lag) -> (lag, neighbourhood, peak)
 zncc_peaks(a, b, starts, window, *, max_lag, saturation, memory_mb, workers) -> SubsetPeaks
-zncc_local(a, b, starts, window, *, saturation, workers) -> SubsetPeaks
+zncc_local(a, b, starts, window, *, full, saturation, workers) -> SubsetPeaks
 FACE : flat indices of zero lag and its face neighbours in a 27-neighbourhood
 """
 
@@ -347,10 +347,10 @@ def _row_moments_masked(a, b, ma, mb, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True, nogil=True)
-def _lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - compiled
-    # The seven lags of one subset into acc (FACE order), and the two sums of squares. A
-    # lag of +1 pairs a voxel of a with the next of b, -1 the next of a with b; a pair
-    # counts only when both voxels lie in the window (linear correlation).
+def _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - compiled
+    # The seven face lags of one subset into acc (27, C order of the lags), and the two
+    # sums of squares. A lag of +1 pairs a voxel of a with the next of b, -1 the next of a
+    # with b; a pair counts only when both voxels lie in the window (linear correlation).
     ss_a = 0.0
     ss_b = 0.0
     for i in range(wz):
@@ -358,23 +358,23 @@ def _lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - comp
             a0 = a[z0 + i, y0 + j, x0:]
             b0 = b[z0 + i, y0 + j, x0:]
             sab, saa, sbb = _row_moments(a0, b0, ma, mb, wx)
-            acc[0] += sab
+            acc[13] += sab
             ss_a += saa
             ss_b += sbb
-            acc[5] += _row_dot(a0[1:], b0, ma, mb, wx - 1)
-            acc[6] += _row_dot(a0, b0[1:], ma, mb, wx - 1)
+            acc[12] += _row_dot(a0[1:], b0, ma, mb, wx - 1)
+            acc[14] += _row_dot(a0, b0[1:], ma, mb, wx - 1)
             if i + 1 < wz:
-                acc[1] += _row_dot(a[z0 + i + 1, y0 + j, x0:], b0, ma, mb, wx)
-                acc[2] += _row_dot(a0, b[z0 + i + 1, y0 + j, x0:], ma, mb, wx)
+                acc[4] += _row_dot(a[z0 + i + 1, y0 + j, x0:], b0, ma, mb, wx)
+                acc[22] += _row_dot(a0, b[z0 + i + 1, y0 + j, x0:], ma, mb, wx)
             if j + 1 < wy:
-                acc[3] += _row_dot(a[z0 + i, y0 + j + 1, x0:], b0, ma, mb, wx)
-                acc[4] += _row_dot(a0, b[z0 + i, y0 + j + 1, x0:], ma, mb, wx)
+                acc[10] += _row_dot(a[z0 + i, y0 + j + 1, x0:], b0, ma, mb, wx)
+                acc[16] += _row_dot(a0, b[z0 + i, y0 + j + 1, x0:], ma, mb, wx)
     return ss_a, ss_b
 
 
 @njit(cache=True, nogil=True)
-def _lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover - compiled
-    # `_lags` leaving out every voxel that is NaN in either volume.
+def _face_lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover
+    # `_face_lags` leaving out every voxel that is NaN in either volume.
     ss_a = 0.0
     ss_b = 0.0
     for i in range(wz):
@@ -382,36 +382,86 @@ def _lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover
             a0 = a[z0 + i, y0 + j, x0:]
             b0 = b[z0 + i, y0 + j, x0:]
             sab, saa, sbb = _row_moments_masked(a0, b0, ma, mb, wx)
-            acc[0] += sab
+            acc[13] += sab
             ss_a += saa
             ss_b += sbb
-            acc[5] += _row_dot_masked(a0[1:], b0[1:], a0, b0, ma, mb, wx - 1)
-            acc[6] += _row_dot_masked(a0, b0, a0[1:], b0[1:], ma, mb, wx - 1)
+            acc[12] += _row_dot_masked(a0[1:], b0[1:], a0, b0, ma, mb, wx - 1)
+            acc[14] += _row_dot_masked(a0, b0, a0[1:], b0[1:], ma, mb, wx - 1)
             if i + 1 < wz:
                 a1 = a[z0 + i + 1, y0 + j, x0:]
                 b1 = b[z0 + i + 1, y0 + j, x0:]
-                acc[1] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
-                acc[2] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
+                acc[4] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
+                acc[22] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
             if j + 1 < wy:
                 a1 = a[z0 + i, y0 + j + 1, x0:]
                 b1 = b[z0 + i, y0 + j + 1, x0:]
-                acc[3] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
-                acc[4] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
+                acc[10] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
+                acc[16] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
     return ss_a, ss_b
 
 
 @njit(cache=True, nogil=True)
-def _face(a, b, starts, window, saturation):  # pragma: no cover - compiled
+def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no cover
+    # All 27 lags of one subset into acc (C order of the lags), and the two sums of
+    # squares. Lag d pairs a at x with b at x + d, both in the window (linear
+    # correlation); each row of a meets its partner rows of b while it is in cache. Unless
+    # `complete`, every voxel that is NaN in either volume is left out (`pa`: b where a is
+    # read, `qb`: a where b is read).
+    wz, wy, wx = window[0], window[1], window[2]
+    ss_a = 0.0
+    ss_b = 0.0
+    for i in range(wz):
+        for j in range(wy):
+            ra = a[z0 + i, y0 + j, x0:]
+            pa = b[z0 + i, y0 + j, x0:]
+            for dz in range(-1, 2):
+                ib = i + dz
+                if ib < 0 or ib >= wz:
+                    continue
+                for dy in range(-1, 2):
+                    jb = j + dy
+                    if jb < 0 or jb >= wy:
+                        continue
+                    centre = dz == 0 and dy == 0
+                    q = (dz + 1) * 9 + (dy + 1) * 3 + 1
+                    rb = b[z0 + ib, y0 + jb, x0:]
+                    if complete:
+                        if centre:
+                            sab, saa, sbb = _row_moments(ra, rb, ma, mb, wx)
+                            ss_a += saa
+                            ss_b += sbb
+                        else:
+                            sab = _row_dot(ra, rb, ma, mb, wx)
+                        acc[q] += sab
+                        acc[q - 1] += _row_dot(ra[1:], rb, ma, mb, wx - 1)
+                        acc[q + 1] += _row_dot(ra, rb[1:], ma, mb, wx - 1)
+                        continue
+                    qb = a[z0 + ib, y0 + jb, x0:]
+                    if centre:
+                        sab, saa, sbb = _row_moments_masked(ra, rb, ma, mb, wx)
+                        ss_a += saa
+                        ss_b += sbb
+                    else:
+                        sab = _row_dot_masked(ra, pa, qb, rb, ma, mb, wx)
+                    acc[q] += sab
+                    acc[q - 1] += _row_dot_masked(ra[1:], pa[1:], qb, rb, ma, mb, wx - 1)
+                    acc[q + 1] += _row_dot_masked(ra, pa, qb[1:], rb[1:], ma, mb, wx - 1)
+    return ss_a, ss_b
+
+
+@njit(cache=True, nogil=True)
+def _near_zero(a, b, starts, window, saturation, full):  # pragma: no cover - compiled
     # Straight from the volumes, row by row (float32 partial sums per row, float64 over
-    # rows): one pass for the means, one for the seven lags and the sums of squares
-    # (`_lags`). A subset reaching outside the volume is left (done = False).
+    # rows): one pass for the means, then the lags and the sums of squares
+    # (`_face_lags`, `_cube_lags`). A subset reaching outside the volume is left (done =
+    # False).
     nb = starts.shape[0]
     nz, ny, nx = a.shape
     wz, wy, wx = window[0], window[1], window[2]
     nbhd = np.full((nb, 27), np.nan)
     stats = np.zeros((nb, 4))
     done = np.zeros(nb, dtype=np.bool_)
-    acc = np.zeros(7)
+    acc = np.zeros(27)
     n_full = wz * wy * wx
     for k in range(nb):
         z0, y0, x0 = starts[k, 0], starts[k, 1], starts[k, 2]
@@ -455,24 +505,27 @@ def _face(a, b, starts, window, saturation):  # pragma: no cover - compiled
         ma = np.float32(sum_a / n)
         mb = np.float32(sum_b / n)
         acc[:] = 0.0
-        if complete:
-            ss_a, ss_b = _lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
+        if full:
+            ss_a, ss_b = _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc)
+        elif complete:
+            ss_a, ss_b = _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
         else:
-            ss_a, ss_b = _lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
+            ss_a, ss_b = _face_lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
         stats[k, 0] = n
         stats[k, 1] = np.sqrt(ss_a / n)
         stats[k, 2] = np.sqrt(ss_b / n)
         stats[k, 3] = n_sat
         scale = 1.0 / np.sqrt(ss_a * ss_b) if ss_a > 0 and ss_b > 0 else 0.0
-        for q in range(7):
-            nbhd[k, FACE[q]] = acc[q] * scale
+        for q in range(27):
+            if full or abs(q // 9 - 1) + abs(q // 3 % 3 - 1) + abs(q % 3 - 1) <= 1:
+                nbhd[k, q] = acc[q] * scale
         done[k] = True
     return nbhd, stats, done
 
 
 def zncc_local_reference(a: np.ndarray, b: np.ndarray, starts: np.ndarray,
-                         window: Sequence[int]) -> np.ndarray:
-    """Pure-numpy reference of the ZNCC at the `FACE` lags: (nb, 27), NaN elsewhere.
+                         window: Sequence[int], full: bool = False) -> np.ndarray:
+    """Pure-numpy reference of `zncc_local`'s ZNCC: (nb, 27), NaN off the lags computed.
 
     Subsets must lie inside the volumes; NaN voxels are left out (as zeros after centring).
     """
@@ -486,7 +539,7 @@ def zncc_local_reference(a: np.ndarray, b: np.ndarray, starts: np.ndarray,
         db = np.where(ok, vb - vb[ok].mean(), 0.0)
         da /= np.sqrt(np.sum(da ** 2))
         db /= np.sqrt(np.sum(db ** 2))
-        for q in FACE:
+        for q in (range(27) if full else FACE):
             d = np.array(np.unravel_index(q, (3, 3, 3))) - 1
             sa = tuple(slice(max(0, -d[i]), w[i] - max(0, d[i])) for i in range(3))
             sb = tuple(slice(max(0, d[i]), w[i] - max(0, -d[i])) for i in range(3))
@@ -620,27 +673,31 @@ def zncc_peaks(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
 
 
 def zncc_local(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
-               saturation: float = np.inf, workers: int = -1) -> SubsetPeaks:
-    """ZNCC of subsets of `a` and `b` at zero lag and its six face neighbours, directly.
+               full: bool = False, saturation: float = np.inf,
+               workers: int = -1) -> SubsetPeaks:
+    """ZNCC of subsets of `a` and `b` at zero lag and its neighbours, directly.
 
     The same subsets and normalisation as `zncc_peaks`, but the sums are computed only at
-    the seven lags the three-point sub-voxel estimators read (linear correlation: nothing
-    wraps around, unlike an FFT without padding), straight from the volumes: no copies, no
-    FFTs. NaN voxels are left out as `extract_subsets` leaves them out; subsets that reach
-    outside the volumes are not served.
+    the lags the sub-voxel estimators read: the six face neighbours (the three-point
+    estimator) or all 26 (`full`, the quadric), straight from the volumes: no copies, no
+    FFTs. This is the linear correlation: nothing wraps around, unlike an FFT without
+    padding. NaN voxels are left out as `extract_subsets` leaves them out; subsets that
+    reach outside the volumes are not served. Cost per subset: 7 (27) products per voxel.
 
     Parameters
     ----------
     a, b, starts, window, saturation, workers
         As for `zncc_peaks`.
+    full : bool
+        All 26 neighbours, not only the six face neighbours.
 
     Returns
     -------
     SubsetPeaks
-        `lag` is zero, `neighbourhood` holds the seven lags at `FACE` (NaN elsewhere),
-        `peak` the zero-lag ZNCC, and `settled` where the subset was served and zero lag is
-        at least as high as every face neighbour: elsewhere the peak needs `zncc_peaks`
-        (its rows here are NaN, with zero stats).
+        `lag` is zero, `neighbourhood` holds the lags computed (at `FACE`, or all 27; NaN
+        elsewhere), `peak` the zero-lag ZNCC, and `settled` where the subset was served and
+        zero lag is at least as high as every neighbour computed: elsewhere the peak needs
+        `zncc_peaks` (its rows here are NaN, with zero stats).
     """
     window = tuple(int(w) for w in window)
     threads = _threads(workers)
@@ -657,12 +714,13 @@ def zncc_local(a: np.ndarray, b: np.ndarray, starts: np.ndarray, window: Sequenc
 
     def run(lo: int, hi: int) -> tuple[float, float, float]:
         t0 = time.perf_counter()
-        nbhd[lo:hi], stats[lo:hi], done[lo:hi] = _face(a, b, starts[lo:hi], win,
-                                                       float(saturation))
+        nbhd[lo:hi], stats[lo:hi], done[lo:hi] = _near_zero(a, b, starts[lo:hi], win,
+                                                            float(saturation), full)
         return 0.0, time.perf_counter() - t0, 0.0
 
     t = _in_chunks(nb, chunk, threads, run)
     peak = nbhd[:, FACE[0]].copy()
-    settled = done & np.all(nbhd[:, list(FACE[1:])] <= peak[:, None], axis=1)
+    with np.errstate(invalid="ignore"):
+        settled = done & np.all(np.isnan(nbhd) | (nbhd <= peak[:, None]), axis=1)
     return SubsetPeaks(lag=np.zeros((nb, 3), dtype=np.int64), neighbourhood=nbhd, peak=peak,
                        stats=stats, timings={"local_s": t["fft_s"]}, settled=settled)
