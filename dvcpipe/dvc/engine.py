@@ -45,6 +45,7 @@ import sys
 import time
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -560,7 +561,9 @@ def correlate(
             dfm = gaussian_filter(dfm, requested.presmooth, output=np.float32,
                                   mode="nearest")
         t_noise = time.perf_counter()
-        noise = (_noise.estimate_noise(ref), _noise.estimate_noise(dfm))
+        # The two medians release the GIL: side by side when a second thread is allowed.
+        with ThreadPoolExecutor(min(2, n_threads)) as pool:
+            noise = tuple(pool.map(_noise.estimate_noise, (ref, dfm)))
         t_choose0 = time.perf_counter()
         resolved, choice = resolve_for(requested, ref, vs, mask=mask_bool, noise=noise[0])
         if choice.source == "automatic" and not choice.met:
