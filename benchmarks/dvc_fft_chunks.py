@@ -191,14 +191,19 @@ def main() -> None:
                               args.threads, args.repeats))
     rows.append(correlate_row("correlate: peer volumes, window 32, spacing 8", _peer_pair(),
                               {"window": 32, "spacing": 8}, args.threads, args.repeats))
+    write_table(rows, OUT, f"{args.threads} threads, median of {args.repeats} alternating "
+                "repeats")
+
+
+def write_table(rows: list[dict], out: Path, note: str) -> None:
+    """Write `rows` to the CSV `out` (atomically) and print them with `note`."""
     df = pd.DataFrame(rows)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    tmp = OUT.with_suffix(".csv.tmp")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".csv.tmp")
     df.to_csv(tmp, index=False, float_format="%.4g")
-    tmp.replace(OUT)
+    tmp.replace(out)
     print(df.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    print(f"{args.threads} threads, median of {args.repeats} alternating repeats; "
-          f"wrote {OUT}")
+    print(f"{note}; wrote {out}")
 
 
 if __name__ == "__main__":

@@ -31,8 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
-from dvc_fft_chunks import _demo_pair, _peer_pair
+from dvc_fft_chunks import _demo_pair, _peer_pair, write_table
 
 OUT = Path(__file__).resolve().parent / "results" / "dvc_local_lags.csv"
 
@@ -131,15 +130,8 @@ def main() -> None:
                                   "spacing 8", peer,
                                   {"window": w, "spacing": 8, "preset": preset},
                                   args.threads, args.repeats))
-    df = pd.DataFrame(rows)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    tmp = OUT.with_suffix(".csv.tmp")
-    df.to_csv(tmp, index=False, float_format="%.4g")
-    tmp.replace(OUT)
-    print(df.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
-    print(f"{args.threads} threads, median of {args.repeats} alternating repeats; "
-          f"'served': share of all subset measurements the direct sums served; wrote {OUT}")
-
+    write_table(rows, OUT, f"{args.threads} threads, median of {args.repeats} alternating "
+                "repeats; 'served': share of all subset measurements the direct sums served")
 
 if __name__ == "__main__":
     main()

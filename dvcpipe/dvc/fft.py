@@ -321,8 +321,8 @@ def _row_sum_masked(a, b, n):  # pragma: no cover - compiled
 
 @njit(cache=True, nogil=True, fastmath=_FAST)
 def _row_dot_masked(pa, pb, qa, qb, ma, mb, n):  # pragma: no cover - compiled
-    # sum (pa - ma)(qb - mb) over pairs whose two voxels (pa with pb, qa with qb) are
-    # finite in both volumes, with the squares of each side over the same voxels.
+    # sum (pa - ma)(qb - mb) over the pairs whose two voxels are finite in both volumes
+    # (pb: b where pa is read, qa: a where qb is read).
     s = np.float32(0.0)
     for x in range(n):
         if (np.isfinite(pa[x]) and np.isfinite(pb[x]) and np.isfinite(qa[x])
@@ -369,34 +369,6 @@ def _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover -
             if j + 1 < wy:
                 acc[10] += _row_dot(a[z0 + i, y0 + j + 1, x0:], b0, ma, mb, wx)
                 acc[16] += _row_dot(a0, b[z0 + i, y0 + j + 1, x0:], ma, mb, wx)
-    return ss_a, ss_b
-
-
-@njit(cache=True, nogil=True)
-def _face_lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover
-    # `_face_lags` leaving out every voxel that is NaN in either volume.
-    ss_a = 0.0
-    ss_b = 0.0
-    for i in range(wz):
-        for j in range(wy):
-            a0 = a[z0 + i, y0 + j, x0:]
-            b0 = b[z0 + i, y0 + j, x0:]
-            sab, saa, sbb = _row_moments_masked(a0, b0, ma, mb, wx)
-            acc[13] += sab
-            ss_a += saa
-            ss_b += sbb
-            acc[12] += _row_dot_masked(a0[1:], b0[1:], a0, b0, ma, mb, wx - 1)
-            acc[14] += _row_dot_masked(a0, b0, a0[1:], b0[1:], ma, mb, wx - 1)
-            if i + 1 < wz:
-                a1 = a[z0 + i + 1, y0 + j, x0:]
-                b1 = b[z0 + i + 1, y0 + j, x0:]
-                acc[4] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
-                acc[22] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
-            if j + 1 < wy:
-                a1 = a[z0 + i, y0 + j + 1, x0:]
-                b1 = b[z0 + i, y0 + j + 1, x0:]
-                acc[10] += _row_dot_masked(a1, b1, a0, b0, ma, mb, wx)
-                acc[16] += _row_dot_masked(a0, b0, a1, b1, ma, mb, wx)
     return ss_a, ss_b
 
 
@@ -505,12 +477,12 @@ def _near_zero(a, b, starts, window, saturation, full):  # pragma: no cover - co
         ma = np.float32(sum_a / n)
         mb = np.float32(sum_b / n)
         acc[:] = 0.0
-        if full:
-            ss_a, ss_b = _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc)
-        elif complete:
+        if complete and not full:
             ss_a, ss_b = _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
         else:
-            ss_a, ss_b = _face_lags_masked(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
+            # The masked path is the rarer one: it sums all 27 lags, of which only those
+            # asked for are reported.
+            ss_a, ss_b = _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc)
         stats[k, 0] = n
         stats[k, 1] = np.sqrt(ss_a / n)
         stats[k, 2] = np.sqrt(ss_b / n)
