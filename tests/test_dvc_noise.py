@@ -49,3 +49,13 @@ def test_subset_moments_match_numpy():
                 float(mask[sl].any())]
         np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-12)
     assert got[:, 6].tolist() == [0.0, 0.0, 1.0]
+
+
+def test_noise_estimate_of_a_large_volume_uses_a_sample():
+    # 64 x 128 x 128 voxels hold 4x the default sample (2^18 differences): every 4th row is
+    # used. The median's relative standard error is then 1.17 / sqrt(2^18) = 0.23 %: 1 %
+    # is four of them, for the sample and for all rows alike.
+    rng = np.random.default_rng(5)
+    vol = rng.normal(100.0, 2.0, size=(64, 128, 128)).astype(np.float32)
+    assert estimate_noise(vol) == pytest.approx(2.0, rel=0.01)
+    assert estimate_noise(vol, max_samples=2 ** 30) == pytest.approx(2.0, rel=0.01)

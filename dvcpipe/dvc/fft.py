@@ -373,12 +373,12 @@ def _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc):  # pragma: no cover -
 
 
 @njit(cache=True, nogil=True)
-def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no cover
-    # All 27 lags of one subset into acc (C order of the lags), and the two sums of
-    # squares. Lag d pairs a at x with b at x + d, both in the window (linear
-    # correlation); each row of a meets its partner rows of b while it is in cache. Unless
-    # `complete`, every voxel that is NaN in either volume is left out (`pa`: b where a is
-    # read, `qb`: a where b is read).
+def _lags(a, b, z0, y0, x0, window, ma, mb, complete, full, acc):  # pragma: no cover
+    # The lags of one subset next to zero into acc (27, C order of the lags): all 27, or
+    # the face lags unless `full`; and the two sums of squares. Lag d pairs a at x with b
+    # at x + d, both in the window (linear correlation); each row of a meets its partner
+    # rows of b while it is in cache. Unless `complete`, every voxel that is NaN in either
+    # volume is left out (`pa`: b where a is read, `qb`: a where b is read).
     wz, wy, wx = window[0], window[1], window[2]
     ss_a = 0.0
     ss_b = 0.0
@@ -392,7 +392,7 @@ def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no c
                     continue
                 for dy in range(-1, 2):
                     jb = j + dy
-                    if jb < 0 or jb >= wy:
+                    if jb < 0 or jb >= wy or not (full or dz == 0 or dy == 0):
                         continue
                     centre = dz == 0 and dy == 0
                     q = (dz + 1) * 9 + (dy + 1) * 3 + 1
@@ -405,8 +405,9 @@ def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no c
                         else:
                             sab = _row_dot(ra, rb, ma, mb, wx)
                         acc[q] += sab
-                        acc[q - 1] += _row_dot(ra[1:], rb, ma, mb, wx - 1)
-                        acc[q + 1] += _row_dot(ra, rb[1:], ma, mb, wx - 1)
+                        if full or centre:
+                            acc[q - 1] += _row_dot(ra[1:], rb, ma, mb, wx - 1)
+                            acc[q + 1] += _row_dot(ra, rb[1:], ma, mb, wx - 1)
                         continue
                     qb = a[z0 + ib, y0 + jb, x0:]
                     if centre:
@@ -416,8 +417,11 @@ def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no c
                     else:
                         sab = _row_dot_masked(ra, pa, qb, rb, ma, mb, wx)
                     acc[q] += sab
-                    acc[q - 1] += _row_dot_masked(ra[1:], pa[1:], qb, rb, ma, mb, wx - 1)
-                    acc[q + 1] += _row_dot_masked(ra, pa, qb[1:], rb[1:], ma, mb, wx - 1)
+                    if full or centre:
+                        acc[q - 1] += _row_dot_masked(ra[1:], pa[1:], qb, rb, ma, mb,
+                                                      wx - 1)
+                        acc[q + 1] += _row_dot_masked(ra, pa, qb[1:], rb[1:], ma, mb,
+                                                      wx - 1)
     return ss_a, ss_b
 
 
@@ -425,7 +429,7 @@ def _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc):  # pragma: no c
 def _near_zero(a, b, starts, window, saturation, full):  # pragma: no cover - compiled
     # Straight from the volumes, row by row (float32 partial sums per row, float64 over
     # rows): one pass for the means, then the lags and the sums of squares
-    # (`_face_lags`, `_cube_lags`). A subset reaching outside the volume is left (done =
+    # (`_face_lags`, `_lags`). A subset reaching outside the volume is left (done =
     # False).
     nb = starts.shape[0]
     nz, ny, nx = a.shape
@@ -478,11 +482,10 @@ def _near_zero(a, b, starts, window, saturation, full):  # pragma: no cover - co
         mb = np.float32(sum_b / n)
         acc[:] = 0.0
         if complete and not full:
+            # The common case, with its seven lags written out: about twice as fast.
             ss_a, ss_b = _face_lags(a, b, z0, y0, x0, wz, wy, wx, ma, mb, acc)
         else:
-            # The masked path is the rarer one: it sums all 27 lags, of which only those
-            # asked for are reported.
-            ss_a, ss_b = _cube_lags(a, b, z0, y0, x0, window, ma, mb, complete, acc)
+            ss_a, ss_b = _lags(a, b, z0, y0, x0, window, ma, mb, complete, full, acc)
         stats[k, 0] = n
         stats[k, 1] = np.sqrt(ss_a / n)
         stats[k, 2] = np.sqrt(ss_b / n)

@@ -20,7 +20,7 @@ from numba import njit, prange
 __all__ = ["bound_from_moments", "cramer_rao_bound", "estimate_noise", "subset_moments"]
 
 
-def estimate_noise(volume: np.ndarray) -> float:
+def estimate_noise(volume: np.ndarray, max_samples: int = 2 ** 18) -> float:
     """Robust standard deviation of white noise in a volume.
 
     The second difference along x, ``v[x-1] - 2 v[x] + v[x+1]``, removes the smooth
@@ -31,6 +31,10 @@ def estimate_noise(volume: np.ndarray) -> float:
     Parameters
     ----------
     volume : ndarray, shape (nz, ny, nx)
+    max_samples : int
+        At most about this many differences are used, from x rows spread evenly over the
+        volume (every k-th row). The median of 2^18 has a relative standard error near
+        0.2 % (1.17 / sqrt(n) for Gaussian noise), so larger volumes cost no more.
 
     Returns
     -------
@@ -40,9 +44,12 @@ def estimate_noise(volume: np.ndarray) -> float:
     # float32 is exact for integer data up to 2^24 and loses nothing that matters to a
     # median elsewhere; its selections take two thirds of float64's time.
     v = np.asarray(volume, dtype=np.float32)
-    if v.shape[-1] < 3:
+    nx = v.shape[-1]
+    if nx < 3:
         return 0.0
-    d = (v[..., :-2] - 2.0 * v[..., 1:-1] + v[..., 2:]).ravel()
+    rows = v.reshape(-1, nx)
+    rows = rows[::max(1, -(-len(rows) * (nx - 2) // int(max_samples)))]
+    d = (rows[:, :-2] - 2.0 * rows[:, 1:-1] + rows[:, 2:]).ravel()
     d -= np.median(d)
     np.abs(d, out=d)
     return float(1.4826 * np.median(d) / np.sqrt(6.0))
