@@ -3,8 +3,8 @@
 Public surface
 --------------
 correlate(reference, deformed, *, voxel_size, settings, preset, window, spacing, workers, ...)
-    -> DisplacementField. Iterative FFT correlation with symmetric warping; see
-    `dvcpipe.dvc.engine`.
+    -> DisplacementField. Iterative correlation with symmetric warping (an FFT search,
+    then direct sums next to zero lag); see `dvcpipe.dvc.engine`.
 correlate_series(stacks, *, mode="cumulative" | "incremental", ...) -> list[DisplacementField]
 Settings
     Every knob, frozen: ``Settings.from_preset(name, **overrides)``; window and spacing in
