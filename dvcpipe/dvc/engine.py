@@ -18,11 +18,12 @@ The method (one pass per window size, coarse to fine; each iteration is `_predic
 3. batched FFT ZNCC of every subset pair; the integer peak plus a sub-voxel estimate is the
    increment of u. A point whose last measurement was kept (at the start of a pass: every
    point, when the previous pass ended with increments below half a voxel) has its peak
-   next to zero lag: with the three-point estimator its ZNCC is computed directly at the
-   seven lags the estimator reads (`dvcpipe.dvc.fft.zncc_local`), and only where zero lag
-   is not the local maximum does the FFT search run (with ``refine="gauss-newton"`` or
-   ``"hybrid"``, once the last increment was below half a voxel everywhere, a Gauss-Newton
-   step of the zero-lag ZNCC per subset instead, `dvcpipe.dvc.refine`: no FFT);
+   next to zero lag: its ZNCC is computed directly at the lags the sub-voxel estimator
+   reads (7 for the three-point one, 27 for the quadric; `dvcpipe.dvc.fft.zncc_local`),
+   and only where zero lag is not the local maximum does the FFT search run (with
+   ``refine="gauss-newton"`` or ``"hybrid"``, once the last increment was below half a
+   voxel everywhere, a Gauss-Newton step of the zero-lag ZNCC per subset instead,
+   `dvcpipe.dvc.refine`: no FFT);
 4. subsets without texture (standard deviation below `texture` times the image noise),
    saturated, mostly masked or outside the volume, or with a peak below `min_quality` are
    invalid; valid points pass a normalised median test, outliers are replaced by their
@@ -638,7 +639,7 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                 u = _resample(u, prev_grid, grid)
                 # The previous pass's increments lived on its own grid: whether it ended
                 # within the capture range is all that carries over.
-                near = np.full(grid.shape, captured) if captured else None
+                near = np.ones(grid.shape, dtype=bool) if captured else None
             prev_grid = grid
             final = p == len(grids) - 1
             starts = grid.all_starts()
