@@ -11,7 +11,12 @@ For each preset (also with the Gauss-Newton refinement, ``refine="gauss-newton"`
 ``"hybrid"``) and a grid of settings (window, spacing, iterations, interpolation,
 sub-voxel estimator, and a one-pass FFT baseline without warping) it reports bias and RMS
 error per axis in voxels, the random error against the Cramér–Rao bound computed from the
-images (noise-free rendering for the gradient, noise variance photons * expected + read^2),
+images (``random_over_crb``: the inverse Fisher information of each subset, with the exact
+derivative of the noise-free rendering, from renderings moved 0.05 voxel each way, and the
+noise variance photons * expected + read^2 of every voxel; the RMS over the points, which is
+what the spread of their errors estimates; ``random_over_crb_pan``: the bound as it was
+reported up to version 8cbb223, Pan's formula with the subset's mean noise variance and
+central differences, median over the points),
 run time (numba compile excluded), and the warp time per iteration against the FFT time
 and against all the time spent measuring increments (``warp/measure``). Around the cell,
 ``rms_3d_clear`` is the error at points whose subset stays clear of the cell (elsewhere a
@@ -38,6 +43,7 @@ from matplotlib.figure import Figure
 
 from dvcpipe import synthetic as sy
 from dvcpipe.dvc import correlate, cramer_rao_bound
+from dvcpipe.dvc.noise import subset_moments
 from dvcpipe.io.atomic import atomic_path
 
 VOXEL = (1.0, 0.5, 0.5)
@@ -100,6 +106,11 @@ def cases(shape, fractions):
     return out
 
 
+def exact_gradients(fibres, shape):
+    """Derivative of the noise-free image (photon counts) per voxel of translation, z, y, x."""
+    return [PHOTONS * g for g in sy.image_gradients(fibres, shape, VOXEL, psf_sigma_um=PSF)]
+
+
 def evaluate(res, truth, crb_ctx, label, case, kind, cell=None, fibres=None):
     vs = np.array(VOXEL)
     z, y, x = np.meshgrid(*res.grid, indexing="ij")
@@ -123,20 +134,25 @@ def evaluate(res, truth, crb_ctx, label, case, kind, cell=None, fibres=None):
            "interpolation": res.info["settings"]["interpolation"],
            "subpixel": res.info["settings"]["subpixel"],
            "refine": res.info["settings"]["refine"]}
-    clean, var = crb_ctx
+    clean, var, grads = crb_ctx
     w = np.array(res.info["settings"]["window"])
     centres = [np.round(g / v - (wa - 1) / 2).astype(np.int64)
                for g, v, wa in zip(res.grid, vs, w, strict=True)]
     sz, sy_, sx = np.meshgrid(*centres, indexing="ij")
     starts = np.stack([sz[res.valid], sy_[res.valid], sx[res.valid]], axis=1)
-    bound = (cramer_rao_bound(clean, np.sqrt(var), starts, w, noisy=False)
-             if len(starts) else np.full((0, 3), np.nan))
+    bound, pan = np.full((2, 0, 3), np.nan)
+    if len(starts):
+        bound = cramer_rao_bound(clean, np.sqrt(var), starts, w, gradients=grads)
+        m = subset_moments(clean, starts, w, variance=var)
+        with np.errstate(divide="ignore"):
+            pan = np.sqrt(2.0 * m[:, 5:6] / (np.prod(w) * m[:, 2:5]))
     for a, name in enumerate("zyx"):
         e = err[a]
         row[f"bias_{name}"] = float(np.mean(e)) if e.size else np.nan
         row[f"rms_{name}"] = float(np.sqrt(np.mean(e ** 2))) if e.size else np.nan
         row[f"random_{name}"] = float(np.std(e)) if e.size else np.nan
-        row[f"crb_{name}"] = float(np.median(bound[:, a])) if e.size else np.nan
+        row[f"crb_{name}"] = float(np.sqrt(np.mean(bound[:, a] ** 2))) if e.size else np.nan
+        row[f"crb_pan_{name}"] = float(np.median(pan[:, a])) if e.size else np.nan
     row["rms_3d"] = float(np.sqrt(np.mean(np.sum(err ** 2, axis=0)))) if err.size else np.nan
     # Around a cell a subset averages a field that changes direction across it; the points
     # whose subset box stays clear of the cell are the fair test of the method itself.
@@ -164,8 +180,9 @@ def evaluate(res, truth, crb_ctx, label, case, kind, cell=None, fibres=None):
         row["n_clear"] = int(clear.sum())
         if clear.any():
             row["rms_3d_clear"] = float(np.sqrt(np.mean(np.sum(err[:, clear] ** 2, axis=0))))
-    row["random_over_crb"] = float(np.mean([row[f"random_{a}"] / row[f"crb_{a}"]
-                                            for a in "zyx"]))
+    for suffix in ("", "_pan"):
+        row[f"random_over_crb{suffix}"] = float(np.mean(
+            [row[f"random_{a}"] / row[f"crb{suffix}_{a}"] for a in "zyx"]))
     return row
 
 
@@ -210,19 +227,22 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
-    _, clean, ref = scene(shape)
+    fib0, clean, ref = scene(shape)
+    grads = exact_gradients(fib0, shape)
     rows = []
     # Compile (or load) the kernels once, outside every timed run.
     correlate(ref, ref, voxel_size=VOXEL, preset="fast")
     for case, (kind, disp, exclude) in cases(shape, fractions).items():
         if exclude is not None:
             fib, clean_c, ref_c = scene(shape, exclude=exclude)
+            grads_c = exact_gradients(fib, shape)
         else:
-            fib, clean_c, ref_c = sy.fibre_network(shape, VOXEL, density=0.05, seed=0), clean, ref
+            fib, clean_c, ref_c, grads_c = fib0, clean, ref, grads
         dfm = sy.render(fib, shape, VOXEL, psf_sigma_um=PSF, photons=PHOTONS,
                         read_noise=READ_NOISE, bleach=args.bleach, displacement=disp, seed=7)
         crb_ctx = (PHOTONS * clean_c.astype(np.float64),
-                   PHOTONS * clean_c.astype(np.float64) + READ_NOISE ** 2)
+                   PHOTONS * clean_c.astype(np.float64) + READ_NOISE ** 2,
+                   grads_c)
         runs = PRESET_RUNS + (grid_runs if kind == "subvoxel" else [])
         for label, kw in runs:
             kw = dict(kw)
@@ -234,7 +254,8 @@ def main(argv=None) -> int:
             r = rows[-1]
             print(f"{case:22s} {label:22s} bias(z,y,x)=({r['bias_z']:+.4f},{r['bias_y']:+.4f},"
                   f"{r['bias_x']:+.4f}) rms3d={r['rms_3d']:.4f} random/CRB="
-                  f"{r['random_over_crb']:.2f} valid={r['valid_fraction']:.2f} "
+                  f"{r['random_over_crb']:.2f} (Pan {r['random_over_crb_pan']:.2f}) "
+                  f"valid={r['valid_fraction']:.2f} "
                   f"t={r['time_s']:.2f}s", flush=True)
     table = pd.DataFrame(rows)
     with atomic_path(args.out / "results.csv") as tmp:
@@ -246,7 +267,8 @@ def main(argv=None) -> int:
     sub = table[table.kind == "subvoxel"]
     summary = sub.groupby("setting", sort=False).agg(
         rms_3d=("rms_3d", "mean"),
-        random_over_crb=("random_over_crb", "mean"), time_s=("time_s", "mean"),
+        random_over_crb=("random_over_crb", "mean"),
+        random_over_crb_pan=("random_over_crb_pan", "mean"), time_s=("time_s", "mean"),
         ms_per_point=("time_per_point_ms", "mean"), warp_iter_s=("warp_per_iter_s", "mean"),
         fft_iter_s=("fft_per_iter_s", "mean"), measure_iter_s=("measure_per_iter_s", "mean"),
         valid=("valid_fraction", "mean"))

@@ -14,7 +14,11 @@ Peers, on the same node grid and window:
 Volumes: 64x128x128 voxels of (1.0, 0.5, 0.5) µm, PSF sd (1.5, 0.5, 0.5) µm, 200 photons,
 read noise 2 (as in ``dvc_accuracy.py``), a sub-voxel translation. Window half-size
 (10, 15, 15) voxels (a 21 x 31 x 31-voxel window, 21 x 15.5 x 15.5 µm), node spacing 8 voxels by
-default. Reports RMS error and bias (voxels), time per node, and the ratios of each peer to
+default. Reports RMS error and bias (voxels), the random error against the Cramér–Rao bound
+(``random_over_crb``: per axis, the standard deviation of the error over the nodes against the
+RMS over them of each window's bound, `dvcpipe.dvc.cramer_rao_bound` with the exact
+derivative of the noise-free image and every voxel's noise variance; mean over the axes),
+time per node, and the ratios of each peer to
 dvcpipe (accurate preset, default FFT refinement) measured in this run; dvcpipe also runs
 with ``refine="gauss-newton"`` and ``"hybrid"``. dvcpipe's cost is mostly per volume
 (warping) and spam's per node, so the time ratio depends on the node spacing: pass
@@ -41,7 +45,7 @@ import numpy as np
 import pandas as pd
 
 from dvcpipe import synthetic as sy
-from dvcpipe.dvc import correlate
+from dvcpipe.dvc import correlate, cramer_rao_bound
 from dvcpipe.dvc.grid import make_grid
 from dvcpipe.io.atomic import atomic_path
 
@@ -115,7 +119,7 @@ def run_ilk(ref, dfm, nodes, radius):
     return u, np.ones(len(nodes), bool), elapsed
 
 
-def stats(name, u_vox, ok, seconds, true_vox, n_nodes):
+def stats(name, u_vox, ok, seconds, true_vox, n_nodes, bound):
     err = u_vox[ok] - true_vox
     row = {"method": name, "valid_fraction": float(ok.mean()), "n_nodes": n_nodes,
            "time_s": seconds,
@@ -124,6 +128,9 @@ def stats(name, u_vox, ok, seconds, true_vox, n_nodes):
     for a, ax in enumerate("zyx"):
         row[f"bias_{ax}"] = float(err[:, a].mean()) if ok.any() else np.nan
         row[f"random_{ax}"] = float(err[:, a].std()) if ok.any() else np.nan
+        row[f"crb_{ax}"] = float(np.sqrt(np.mean(bound[ok, a] ** 2))) if ok.any() else np.nan
+    row["random_over_crb"] = float(np.mean([row[f"random_{ax}"] / row[f"crb_{ax}"]
+                                            for ax in "zyx"]))
     return row
 
 
@@ -154,6 +161,11 @@ def main(argv=None) -> int:
     fib = sy.fibre_network(shape, VOXEL, density=0.05, seed=0)
     ref = sy.render(fib, shape, VOXEL, psf_sigma_um=PSF, photons=PHOTONS,
                     read_noise=READ_NOISE, seed=1)
+    clean = PHOTONS * sy.render(fib, shape, VOXEL, psf_sigma_um=PSF,
+                                photons=None).astype(np.float64)
+    grads = [PHOTONS * g for g in sy.image_gradients(fib, shape, VOXEL, psf_sigma_um=PSF)]
+    bound = cramer_rao_bound(clean, np.sqrt(clean + READ_NOISE ** 2), nodes - np.asarray(args.hws),
+                             window, gradients=grads)
     correlate(ref, ref, voxel_size=VOXEL, preset="fast")  # compile outside the timings
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -186,10 +198,11 @@ def main(argv=None) -> int:
             results["skimage phase_cross_correlation"] = (u_p, ok_p,
                                                           sec_p * len(nodes) / len(pick))
             results["skimage optical_flow_ilk"] = run_ilk(ref, dfm, nodes, max(args.hws))
-            base = stats("base", *results["dvcpipe accurate"], true_vox, len(nodes))
+            base = stats("base", *results["dvcpipe accurate"], true_vox, len(nodes), bound)
             spam_s = results["spam ldic"][2] if "spam ldic" in results else np.nan
             for name, (u, ok, sec) in results.items():
-                row = stats(name, u, ok, sec, true_vox, len(nodes))
+                row = stats(name, u, ok, sec, true_vox, len(nodes),
+                            bound[pick] if name.endswith("phase_cross_correlation") else bound)
                 row["shift"] = json.dumps([round(v, 3) for v in true_vox.tolist()])
                 row["repeats"] = args.repeats
                 row["time_ratio_to_dvcpipe"] = row["time_s"] / base["time_s"]
@@ -197,6 +210,7 @@ def main(argv=None) -> int:
                 row["time_ratio_to_spam"] = row["time_s"] / spam_s
                 rows.append(row)
                 print(f"shift {row['shift']:18s} {name:34s} rms={row['rms_3d']:.4f} vox "
+                      f"random/CRB={row['random_over_crb']:.2f} "
                       f"bias=({row['bias_z']:+.4f},{row['bias_y']:+.4f},{row['bias_x']:+.4f}) "
                       f"valid={row['valid_fraction']:.2f} {row['ms_per_node']:.1f} ms/node "
                       f"(x{row['time_ratio_to_dvcpipe']:.1f} time, "
@@ -207,7 +221,8 @@ def main(argv=None) -> int:
     with atomic_path(args.out / "results.csv") as tmp_csv:
         table.to_csv(tmp_csv, index=False, float_format="%.6g")
     summary = table.groupby("method", sort=False)[
-        ["rms_3d", "ms_per_node", "time_ratio_to_dvcpipe", "rms_ratio_to_dvcpipe",
+        ["rms_3d", "random_over_crb", "ms_per_node", "time_ratio_to_dvcpipe",
+         "rms_ratio_to_dvcpipe",
          "time_ratio_to_spam", "valid_fraction"]].mean()
     pd.set_option("display.width", 200)
     print("\nMean over shifts (ratios: peer / dvcpipe accurate, same run, same machine):")

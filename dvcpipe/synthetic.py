@@ -12,6 +12,8 @@ Fibres
 fibre_network(shape, voxel_size, *, density, fibre_radius_um, seed, ...) -> Fibres
 render(fibres, shape, voxel_size, *, displacement=None, ...) -> float32 ZYX volume
 render_cell(shape, voxel_size, centre_zyx_um, radius_um, ...) -> float32 ZYX volume
+image_gradients(fibres, shape, voxel_size, *, step, ...) -> the noise-free image's exact
+    derivative along z, y and x per voxel of translation (for `dvc.cramer_rao_bound`)
 translation(shift_um), uniform_strain(gradient, centre_um),
 contracting_cell(centre_zyx_um, radius_um, u0_um, n) -> displacement callables
 write_series(directory, *, shape, voxel_size, cell_radius_um, u0_um, n, ...) -> dict
@@ -33,6 +35,7 @@ __all__ = [
     "Fibres",
     "contracting_cell",
     "fibre_network",
+    "image_gradients",
     "render",
     "render_cell",
     "translation",
@@ -356,6 +359,44 @@ def render_cell(
     counts = rng.poisson(expected * photons).astype(np.float64)
     counts += rng.normal(scale=read_noise, size=shape)
     return counts.astype(np.float32)
+
+
+def image_gradients(fibres: Fibres, shape: Sequence[int], voxel_size: Sequence[float], *,
+                    step: float = 0.05, **render_kwargs: Any) -> list[np.ndarray]:
+    """Derivative of the noise-free image with respect to a translation of the fibres.
+
+    The central difference of two renderings with the fibres moved by `step` voxels each
+    way along each axis: exact for the model to O(step^2), where differences of the image
+    itself read low wherever it varies within a few voxels.
+
+    Parameters
+    ----------
+    fibres, shape, voxel_size
+        As for `render`.
+    step : float
+        Half the difference step, voxels.
+    **render_kwargs
+        Passed to `render` (e.g. `psf_sigma_um`, `background`, `bleach`); `photons`,
+        `displacement` and `seed` are set here.
+
+    Returns
+    -------
+    list of three ndarrays, float64, shape `shape`
+        d image / d u along z, y and x, per voxel of displacement, in units of the fibre
+        peak (multiply by the photon count for counts).
+    """
+    if not step > 0:
+        raise ValueError(f"step must be positive, got {step}")
+    vs = _triple(voxel_size, "voxel_size")
+    out = []
+    for a in range(3):
+        shift = np.zeros(3)
+        shift[a] = step * vs[a]
+        up, down = (render(fibres, shape, voxel_size, photons=None,
+                           displacement=translation(sign * shift), **render_kwargs)
+                    for sign in (1.0, -1.0))
+        out.append((up.astype(np.float64) - down) / (2.0 * step))
+    return out
 
 
 def translation(shift_um: Sequence[float]) -> Displacement:

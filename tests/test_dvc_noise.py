@@ -32,6 +32,28 @@ def test_bound_of_a_ramp_is_analytic():
     np.testing.assert_allclose(same, bound)
 
 
+def test_bound_weights_each_voxel_by_its_own_noise():
+    x = np.arange(16, dtype=np.float64)
+    ramp = np.broadcast_to(3.0 * x, (16, 16, 16)).copy()
+    sd = np.full(ramp.shape, 0.5)
+    sd[:, :, 6:] = 1.0
+    starts = np.array([[2, 2, 2]])
+    bound = cramer_rao_bound(ramp, sd, starts, (8, 8, 8), noisy=False)
+    # The subset's x columns 2..5 have sigma 0.5 and 6..9 sigma 1: Fisher information
+    # 256 * 9 / 0.25 + 256 * 9 / 1 per unit noise of both volumes.
+    info = 256 * 9 / 0.25 + 256 * 9 / 1.0
+    assert bound[0, 2] == pytest.approx(np.sqrt(2.0 / info))
+    # The exact gradient given by the caller replaces the central differences. Steep where
+    # the noise is high (as under Poisson noise): 256 * 1 / 0.25 + 256 * 36 / 1, below
+    # Pan's 512 * 18.5 / 0.625 with the subset's mean squares.
+    gx = np.where(np.arange(16) >= 6, 6.0, 1.0) * np.ones_like(ramp)
+    given = cramer_rao_bound(ramp, sd, starts, (8, 8, 8),
+                             gradients=[np.zeros_like(ramp)] * 2 + [gx])
+    assert given[0, 2] == pytest.approx(np.sqrt(2.0 / (256 / 0.25 + 256 * 36)))
+    assert given[0, 2] > np.sqrt(2.0 / (512 * 18.5 / 0.625))
+    assert np.isinf(given[0, :2]).all()
+
+
 def test_subset_moments_match_numpy():
     rng = np.random.default_rng(2)
     v = gaussian_filter(rng.normal(size=(10, 12, 14)), 1.0).astype(np.float32)
@@ -46,7 +68,7 @@ def test_subset_moments_match_numpy():
         sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
         want = [v[sl].mean(dtype=np.float64), v[sl].var(dtype=np.float64),
                 *(np.mean(g[sl] ** 2) for g in grads), var[sl].mean(),
-                float(mask[sl].any())]
+                float(mask[sl].any()), *(np.mean(g[sl] ** 2 / var[sl]) for g in grads)]
         np.testing.assert_allclose(got[k], want, rtol=1e-5, atol=1e-12)
     assert got[:, 6].tolist() == [0.0, 0.0, 1.0]
 

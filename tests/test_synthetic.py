@@ -30,6 +30,24 @@ def test_integer_translation_of_fibres_is_a_shift_of_the_image():
     assert ref.std() > 0.05  # fibres are there, not a flat background
 
 
+def test_image_gradients_are_minus_the_spatial_derivative():
+    shape, vs = (20, 24, 24), (1.0, 1.0, 1.0)
+    fib = sy.fibre_network(shape, vs, density=0.05, seed=4)
+    psf = 2.5
+    img = sy.render(fib, shape, vs, photons=None, psf_sigma_um=psf).astype(np.float64)
+    grads = sy.image_gradients(fib, shape, vs, psf_sigma_um=psf)
+    # Moving the fibres by +u shows I(x - u): d/du = -dI/dx. The fourth-order stencil's
+    # relative error is k^4 / 30 at k rad per voxel, 0.4 % measured on this blur (2.5
+    # voxels; 2.8 % at 1.5, 1.0 % there with the sixth-order stencil): 1 % covers it.
+    for a in range(3):
+        f = np.moveaxis(img, a, 0)
+        d = (-f[4:] + 8 * f[3:-1] - 8 * f[1:-3] + f[:-4]) / 12.0
+        g = np.moveaxis(grads[a], a, 0)[2:-2]
+        assert np.sqrt(np.mean((g + d) ** 2)) < 0.01 * np.sqrt(np.mean(d ** 2))
+    with pytest.raises(ValueError, match="step"):
+        sy.image_gradients(fib, shape, vs, step=0.0)
+
+
 def test_noise_statistics_and_bleaching():
     shape, vs = (12, 24, 24), (1.0, 1.0, 1.0)
     fib = sy.fibre_network(shape, vs, seed=1)

@@ -3,10 +3,11 @@
 Public surface
 --------------
 estimate_noise(volume) -> robust noise standard deviation (same units as the volume)
-cramer_rao_bound(volume, noise_sd, starts, window, *, noisy) -> (nb, 3) lower bound on
-    the random error of each subset's displacement, in voxels
-subset_moments(volume, starts, window, *, variance, mask) -> per-subset mean, variance,
-    mean squared gradient per axis, mean noise variance and whether the mask touches it
+cramer_rao_bound(volume, noise_sd, starts, window, *, noisy, gradients) -> (nb, 3) lower
+    bound on the random error of each subset's displacement, in voxels
+subset_moments(volume, starts, window, *, variance, mask, gradients) -> per-subset mean,
+    variance, mean squared gradient per axis, mean noise variance, whether the mask touches
+    it, and the mean Fisher information per voxel along each axis
 bound_from_moments(moments, window, *, noisy) -> `cramer_rao_bound` from those moments
 """
 
@@ -73,11 +74,26 @@ def _central(v, z, y, x, axis):
     return d / (hi - lo)
 
 
+@njit(cache=True, inline="always")
+def _gradient(v, grads, z, y, x, axis):
+    if grads.shape[0] == 3:
+        return float(grads[axis, z, y, x])
+    return _central(v, z, y, x, axis)
+
+
+@njit(cache=True, inline="always")
+def _information(d2, vv, acc):
+    # A voxel's Fisher information; a noise-free voxel with a gradient pins the displacement.
+    if vv > 0.0:
+        return acc + d2 / vv
+    return np.inf if d2 > 0.0 else acc
+
+
 @njit(cache=True, parallel=True)
-def _moments(v, var, mask, starts, window):  # pragma: no cover - compiled
+def _moments(v, var, mask, grads, starts, window):  # pragma: no cover - compiled
     nb = starts.shape[0]
     nz, ny, nx = v.shape
-    out = np.zeros((nb, 7))
+    out = np.zeros((nb, 10))
     per_voxel = var.size > 1
     use_mask = mask.size > 1
     for k in prange(nb):
@@ -91,6 +107,9 @@ def _moments(v, var, mask, starts, window):  # pragma: no cover - compiled
         gz = 0.0
         gy = 0.0
         gx = 0.0
+        iz = 0.0
+        iy = 0.0
+        ix = 0.0
         sv = 0.0
         masked = 0.0
         for z in range(z0, z1):
@@ -100,14 +119,18 @@ def _moments(v, var, mask, starts, window):  # pragma: no cover - compiled
                     n += 1
                     s1 += val
                     s2 += val * val
-                    d = _central(v, z, y, x, 0)
-                    gz += d * d
-                    d = _central(v, z, y, x, 1)
-                    gy += d * d
-                    d = _central(v, z, y, x, 2)
-                    gx += d * d
+                    dz = _gradient(v, grads, z, y, x, 0) ** 2
+                    dy = _gradient(v, grads, z, y, x, 1) ** 2
+                    dx = _gradient(v, grads, z, y, x, 2) ** 2
+                    gz += dz
+                    gy += dy
+                    gx += dx
                     if per_voxel:
-                        sv += var[z, y, x]
+                        vv = var[z, y, x]
+                        sv += vv
+                        iz = _information(dz, vv, iz)
+                        iy = _information(dy, vv, iy)
+                        ix = _information(dx, vv, ix)
                     if use_mask and mask[z, y, x]:
                         masked = 1.0
         if n == 0:
@@ -120,12 +143,20 @@ def _moments(v, var, mask, starts, window):  # pragma: no cover - compiled
         out[k, 4] = gx / n
         out[k, 5] = sv / n if per_voxel else var[0, 0, 0]
         out[k, 6] = masked
+        if per_voxel:
+            out[k, 7] = iz / n
+            out[k, 8] = iy / n
+            out[k, 9] = ix / n
+        else:
+            for a in range(3):
+                out[k, 7 + a] = _information(out[k, 2 + a], out[k, 5], 0.0)
     return out
 
 
 def subset_moments(volume: np.ndarray, starts: np.ndarray, window: Sequence[int], *,
                    variance: float | np.ndarray = 0.0,
-                   mask: np.ndarray | None = None) -> np.ndarray:
+                   mask: np.ndarray | None = None,
+                   gradients: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """Per-subset statistics of a volume, in one pass over each subset.
 
     Parameters
@@ -139,13 +170,17 @@ def subset_moments(volume: np.ndarray, starts: np.ndarray, window: Sequence[int]
         Noise variance, one value or per voxel.
     mask : ndarray of bool, shape (nz, ny, nx), optional
         Excluded voxels.
+    gradients : three ndarrays, shape (nz, ny, nx), optional
+        Intensity gradient along z, y and x per voxel of displacement; by default
+        `numpy.gradient`'s differences of `volume` (central inside, one-sided at the edges).
 
     Returns
     -------
-    ndarray, float64, shape (nb, 7)
-        Columns: mean, variance (population), mean squared gradient along z, y and x
-        (`numpy.gradient`'s differences over the whole volume), mean noise variance, and 1
-        where the mask touches the subset (else 0). Zero for a subset wholly outside.
+    ndarray, float64, shape (nb, 10)
+        Columns: mean, variance (population), mean squared gradient along z, y and x, mean
+        noise variance, 1 where the mask touches the subset (else 0), and the mean of
+        gradient^2 / variance along z, y and x (inf where a noise-free voxel has a
+        gradient). Zero for a subset wholly outside.
     """
     v = np.ascontiguousarray(volume)
     if v.dtype not in (np.float32, np.float64):
@@ -155,31 +190,53 @@ def subset_moments(volume: np.ndarray, starts: np.ndarray, window: Sequence[int]
            var.reshape(1, 1, 1))
     m = (np.zeros((1, 1, 1), dtype=bool) if mask is None
          else np.ascontiguousarray(mask, dtype=bool))
-    return _moments(v, var, m, np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
+    if gradients is None:
+        g = np.zeros((1, 1, 1, 1))
+    else:
+        g = np.stack([np.asarray(a, dtype=np.float64) for a in gradients])
+        if g.shape != (3, *v.shape):
+            raise ValueError(f"gradients must be three arrays of the volume's shape "
+                             f"{v.shape}, got shape {g.shape}")
+    return _moments(v, var, m, g, np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
                     np.asarray(window, dtype=np.int64))
 
 
 def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: np.ndarray,
-                     window: Sequence[int], *, noisy: bool = True) -> np.ndarray:
+                     window: Sequence[int], *, noisy: bool = True,
+                     gradients: Sequence[np.ndarray] | None = None) -> np.ndarray:
     """Lower bound on the random displacement error of subset correlation, per axis.
 
-    ``sigma_u = sqrt(2) * sigma / (sqrt(N) * g)`` (Pan et al. 2008, for noise sigma in both
-    volumes), with N the voxels of the subset and g the RMS intensity gradient along the axis
-    over the subset, by central differences.
+    The inverse Fisher information of a subset's translation, for independent noise of
+    variance sigma_i^2 at voxel i in both volumes::
+
+        sigma_u = sqrt(2 / sum_i (g_i^2 / sigma_i^2))
+
+    with g_i the intensity gradient along the axis. For uniform noise sigma this is
+    ``sqrt(2) * sigma / (sqrt(N) * g)`` (Pan et al. 2008), with N the voxels of the subset
+    and g the RMS gradient. Under Poisson noise the bright voxels, where the gradients are,
+    are the noisy ones; the bound then lies above that formula with sigma the subset's RMS
+    noise. An estimator that weights every voxel alike (zero-normalised cross-correlation)
+    reaches ``sqrt(2 * sum(g^2 sigma^2)) / sum(g^2)`` at best, between the two.
 
     Parameters
     ----------
     volume : ndarray, shape (nz, ny, nx)
         The reference volume.
     noise_sd : float or ndarray, shape (nz, ny, nx)
-        Noise standard deviation of the volumes, same units as `volume`; per voxel (e.g.
-        Poisson noise), sigma is the RMS over each subset.
+        Noise standard deviation of the volumes, same units as `volume`, one value or per
+        voxel (e.g. Poisson noise).
     starts : ndarray, int, shape (nb, 3)
         First voxel of each subset (subsets must lie inside the volume).
     window : (wz, wy, wx)
     noisy : bool
-        True when `volume` carries the noise: its own contribution sigma^2 / 2 to the mean
-        squared central difference is then subtracted. False for a noise-free rendering.
+        True when `volume` carries the noise and the gradients are its central differences:
+        the noise's own contribution, sigma^2 / 2, to each squared difference is then
+        subtracted. False for a noise-free rendering; ignored with `gradients`.
+    gradients : three ndarrays, shape (nz, ny, nx), optional
+        The noise-free image's derivative along z, y and x per voxel of displacement, where
+        a model gives it (e.g. a rendering moved by a small step each way); by default the
+        central differences of `volume`, which read low where the image varies within a
+        few voxels.
 
     Returns
     -------
@@ -188,16 +245,17 @@ def cramer_rao_bound(volume: np.ndarray, noise_sd: float | np.ndarray, starts: n
     """
     window = tuple(int(w) for w in window)
     moments = subset_moments(volume, starts, window,
-                             variance=np.asarray(noise_sd, dtype=np.float64) ** 2)
-    return bound_from_moments(moments, window, noisy=noisy)
+                             variance=np.asarray(noise_sd, dtype=np.float64) ** 2,
+                             gradients=gradients)
+    return bound_from_moments(moments, window, noisy=noisy and gradients is None)
 
 
 def bound_from_moments(moments: np.ndarray, window: Sequence[int], *,
                        noisy: bool = True) -> np.ndarray:
     """`cramer_rao_bound` from `subset_moments` output: (nb, 3) voxels."""
     n = float(np.prod(window))
-    sigma2 = moments[:, 5:6]
-    g2 = moments[:, 2:5] - (0.5 * sigma2 if noisy else 0.0)
+    # Each voxel's squared central difference of the noisy volume carries sigma_i^2 / 2 of
+    # noise: 1/2 of the mean information per voxel.
+    info = n * (moments[:, 7:10] - (0.5 if noisy else 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(g2 > 0, np.sqrt(2.0 * sigma2 / (n * np.where(g2 > 0, g2, 1.0))),
-                        np.inf)
+        return np.where(info > 0, np.sqrt(2.0 / np.where(info > 0, info, 1.0)), np.inf)
