@@ -197,13 +197,54 @@ def _bspline(t, w, order):
         _bspline5(t, w)
 
 
-@njit(cache=True, parallel=True)
-def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
-    # Spline of `order` 3 or 5 (-3: O-MOMS, support 4): taps floor(x) - (|order| - 1) / 2
-    # .. + (|order| + 1) / 2.
+@njit(cache=True, inline="always")
+def _sample_spline(coeffs, pz, py, px, order, wz, wy, wx, iy_tap, ix_tap):
+    # The spline of `order` 3 or 5 (-3: O-MOMS, support 4) at (pz, py, px) voxels: taps
+    # floor(x) - (|order| - 1) / 2 .. + (|order| + 1) / 2; NaN outside the outer voxel
+    # centres. wz, wy, wx, iy_tap, ix_tap are scratch arrays of the support's length.
     nz, ny, nx = coeffs.shape
+    if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
+            or px < 0.0 or px > nx - 1.0):
+        return np.nan
     k = abs(order) + 1
     base = (abs(order) - 1) // 2
+    fz = np.floor(pz)
+    fy = np.floor(py)
+    fx = np.floor(px)
+    _bspline(pz - fz, wz, order)
+    _bspline(py - fy, wy, order)
+    _bspline(px - fx, wx, order)
+    z0 = int(fz) - base
+    y0 = int(fy) - base
+    x0 = int(fx) - base
+    acc = 0.0
+    if z0 >= 0 and z0 + k <= nz and y0 >= 0 and y0 + k <= ny and x0 >= 0 and x0 + k <= nx:
+        # Interior: all taps inside, contiguous rows, no reflection.
+        for a in range(k):
+            for b in range(k):
+                row = 0.0
+                for c in range(k):
+                    row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
+                acc += wz[a] * wy[b] * row
+        return acc
+    for m in range(k):
+        iy_tap[m] = _mirror(y0 + m, ny)
+        ix_tap[m] = _mirror(x0 + m, nx)
+    for a in range(k):
+        jz = _mirror(z0 + a, nz)
+        for b in range(k):
+            row = 0.0
+            jy = iy_tap[b]
+            for c in range(k):
+                row += wx[c] * coeffs[jz, jy, ix_tap[c]]
+            acc += wz[a] * wy[b] * row
+    return acc
+
+
+@njit(cache=True, parallel=True)
+def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
+    nz, ny, nx = coeffs.shape
+    k = abs(order) + 1
     out = np.empty((nz, ny, nx), dtype=np.float32)
     for iz in prange(nz):
         wz = np.empty(k)
@@ -213,46 +254,10 @@ def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
         ix_tap = np.empty(k, dtype=np.int64)
         for iy in range(ny):
             for ix in range(nx):
-                pz = iz + factor * field[0, iz, iy, ix]
-                py = iy + factor * field[1, iz, iy, ix]
-                px = ix + factor * field[2, iz, iy, ix]
-                if (pz < 0.0 or pz > nz - 1.0 or py < 0.0 or py > ny - 1.0
-                        or px < 0.0 or px > nx - 1.0):
-                    out[iz, iy, ix] = np.nan
-                    continue
-                fz = np.floor(pz)
-                fy = np.floor(py)
-                fx = np.floor(px)
-                _bspline(pz - fz, wz, order)
-                _bspline(py - fy, wy, order)
-                _bspline(px - fx, wx, order)
-                z0 = int(fz) - base
-                y0 = int(fy) - base
-                x0 = int(fx) - base
-                acc = 0.0
-                if (z0 >= 0 and z0 + k <= nz and y0 >= 0 and y0 + k <= ny and x0 >= 0
-                        and x0 + k <= nx):
-                    # Interior: all taps inside, contiguous rows, no reflection.
-                    for a in range(k):
-                        for b in range(k):
-                            row = 0.0
-                            for c in range(k):
-                                row += wx[c] * coeffs[z0 + a, y0 + b, x0 + c]
-                            acc += wz[a] * wy[b] * row
-                    out[iz, iy, ix] = acc
-                    continue
-                for m in range(k):
-                    iy_tap[m] = _mirror(y0 + m, ny)
-                    ix_tap[m] = _mirror(x0 + m, nx)
-                for a in range(k):
-                    jz = _mirror(z0 + a, nz)
-                    for b in range(k):
-                        row = 0.0
-                        jy = iy_tap[b]
-                        for c in range(k):
-                            row += wx[c] * coeffs[jz, jy, ix_tap[c]]
-                        acc += wz[a] * wy[b] * row
-                out[iz, iy, ix] = acc
+                out[iz, iy, ix] = _sample_spline(
+                    coeffs, iz + factor * field[0, iz, iy, ix],
+                    iy + factor * field[1, iz, iy, ix], ix + factor * field[2, iz, iy, ix],
+                    order, wz, wy, wx, iy_tap, ix_tap)
     return out
 
 
@@ -351,6 +356,18 @@ def _axis_weights(n_grid: int, origin: float, step: float, coords: np.ndarray):
     return i0, t - i0
 
 
+@njit(cache=True, inline="always")
+def _grid_line(values, a0, sz, b0, sy, dz, dy, line):
+    # The field bilinear in (z, y) at every grid column x: one voxel row's line of nodes,
+    # between which x is then linear (trilinear interpolation, done separably).
+    for c in range(values.shape[0]):
+        for j in range(values.shape[3]):
+            line[c, j] = ((values[c, a0, b0, j] * (1 - sy) + values[c, a0, b0 + dy, j] * sy)
+                          * (1 - sz)
+                          + (values[c, a0 + dz, b0, j] * (1 - sy)
+                             + values[c, a0 + dz, b0 + dy, j] * sy) * sz)
+
+
 @njit(cache=True, parallel=True)
 def _grid_to_points(values, iz0, tz, iy0, ty, ix0, tx):  # pragma: no cover - compiled
     nc, gz, gy, gx = values.shape
@@ -360,24 +377,14 @@ def _grid_to_points(values, iz0, tz, iy0, ty, ix0, tx):  # pragma: no cover - co
     dy = 1 if gy > 1 else 0
     dx = 1 if gx > 1 else 0
     for iz in prange(nz):
-        a0 = iz0[iz]
-        wz = tz[iz]
+        line = np.empty((nc, gx))
         for iy in range(ny):
-            b0 = iy0[iy]
-            wy = ty[iy]
+            _grid_line(values, iz0[iz], tz[iz], iy0[iy], ty[iy], dz, dy, line)
             for ix in range(nx):
                 c0 = ix0[ix]
-                wx = tx[ix]
+                sx = tx[ix]
                 for c in range(nc):
-                    v00 = values[c, a0, b0, c0] * (1 - wx) + values[c, a0, b0, c0 + dx] * wx
-                    v01 = (values[c, a0, b0 + dy, c0] * (1 - wx)
-                           + values[c, a0, b0 + dy, c0 + dx] * wx)
-                    v10 = (values[c, a0 + dz, b0, c0] * (1 - wx)
-                           + values[c, a0 + dz, b0, c0 + dx] * wx)
-                    v11 = (values[c, a0 + dz, b0 + dy, c0] * (1 - wx)
-                           + values[c, a0 + dz, b0 + dy, c0 + dx] * wx)
-                    out[c, iz, iy, ix] = ((v00 * (1 - wy) + v01 * wy) * (1 - wz)
-                                          + (v10 * (1 - wy) + v11 * wy) * wz)
+                    out[c, iz, iy, ix] = line[c, c0] * (1 - sx) + line[c, c0 + dx] * sx
     return out
 
 
