@@ -73,6 +73,25 @@ def test_subset_moments_match_numpy():
     assert got[:, 6].tolist() == [0.0, 0.0, 1.0]
 
 
+def test_subset_moments_of_an_offset_volume_with_one_noise_value():
+    # One noise value and no mask: the row-sum path inside the one-voxel margin, the
+    # general one at the edges. An offset of 1000 over a signal of sd ~0.3 would cost
+    # float32 sums of squares their variance without the shift.
+    rng = np.random.default_rng(3)
+    v = (1000.0 + gaussian_filter(rng.normal(size=(12, 14, 16)), 1.0)).astype(np.float32)
+    starts = np.array([[1, 1, 1], [3, 4, 5], [0, 2, 3], [5, 6, 7]])
+    window = (6, 7, 8)
+    got = subset_moments(v, starts, window, variance=0.25)
+    v64 = v.astype(np.float64)
+    grads = np.gradient(v64)
+    for k, s in enumerate(starts):
+        sl = tuple(slice(s[i], s[i] + window[i]) for i in range(3))
+        g2 = [np.mean(g[sl] ** 2) for g in grads]
+        want = [v64[sl].mean(), v64[sl].var(), *g2, 0.25, 0.0, *(x / 0.25 for x in g2)]
+        # float32 row sums of up to 8 terms: relative round-off near 1e-6.
+        np.testing.assert_allclose(got[k], want, rtol=2e-5, atol=0)
+
+
 def test_noise_estimate_of_a_large_volume_uses_a_sample():
     # 64 x 128 x 128 voxels hold 4x the default sample (2^18 differences): every 4th row is
     # used. The median's relative standard error is then 1.17 / sqrt(2^18) = 0.23 %: 1 %

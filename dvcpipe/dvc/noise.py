@@ -59,6 +59,7 @@ def estimate_noise(volume: np.ndarray, max_samples: int = 2 ** 18) -> float:
 @njit(cache=True, inline="always")
 def _central(v, z, y, x, axis):
     # np.gradient's differences (edge_order=1): central inside, one-sided at the edges.
+    # np.float64, not float(): compiled, float() leaves a float32 a float32.
     n = v.shape[axis]
     if n < 2:
         return 0.0
@@ -66,18 +67,18 @@ def _central(v, z, y, x, axis):
     lo = max(i - 1, 0)
     hi = min(i + 1, n - 1)
     if axis == 0:
-        d = float(v[hi, y, x]) - float(v[lo, y, x])
+        d = np.float64(v[hi, y, x]) - np.float64(v[lo, y, x])
     elif axis == 1:
-        d = float(v[z, hi, x]) - float(v[z, lo, x])
+        d = np.float64(v[z, hi, x]) - np.float64(v[z, lo, x])
     else:
-        d = float(v[z, y, hi]) - float(v[z, y, lo])
+        d = np.float64(v[z, y, hi]) - np.float64(v[z, y, lo])
     return d / (hi - lo)
 
 
 @njit(cache=True, inline="always")
 def _gradient(v, grads, z, y, x, axis):
     if grads.shape[0] == 3:
-        return float(grads[axis, z, y, x])
+        return grads[axis, z, y, x]
     return _central(v, z, y, x, axis)
 
 
@@ -87,6 +88,33 @@ def _information(d2, vv, acc):
     if vv > 0.0:
         return acc + d2 / vv
     return np.inf if d2 > 0.0 else acc
+
+
+# Reassociation lets the row sums vectorise; no "nnan": a NaN must reach the sums.
+_FAST = {"reassoc", "nsz", "contract"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _row_stats(v, z, y, x0, x1, shift):  # pragma: no cover - compiled
+    # Sum and sum of squares of (v - shift), and the squared central differences (times
+    # 4), of one row inside the volume's one-voxel margin, in the volume's precision. The
+    # shift (a value of the subset) keeps an offset's square out of the float32 sums.
+    s1 = v.dtype.type(0.0)
+    s2 = v.dtype.type(0.0)
+    gz = v.dtype.type(0.0)
+    gy = v.dtype.type(0.0)
+    gx = v.dtype.type(0.0)
+    for x in range(x0, x1):
+        val = v[z, y, x] - shift
+        s1 += val
+        s2 += val * val
+        d = v[z + 1, y, x] - v[z - 1, y, x]
+        gz += d * d
+        d = v[z, y + 1, x] - v[z, y - 1, x]
+        gy += d * d
+        d = v[z, y, x + 1] - v[z, y, x - 1]
+        gx += d * d
+    return s1, s2, gz, gy, gx
 
 
 @njit(cache=True, parallel=True)
@@ -112,31 +140,47 @@ def _moments(v, var, mask, grads, starts, window):  # pragma: no cover - compile
         ix = 0.0
         sv = 0.0
         masked = 0.0
-        for z in range(z0, z1):
-            for y in range(y0, y1):
-                for x in range(x0, x1):
-                    val = float(v[z, y, x])
-                    n += 1
-                    s1 += val
-                    s2 += val * val
-                    dz = _gradient(v, grads, z, y, x, 0) ** 2
-                    dy = _gradient(v, grads, z, y, x, 1) ** 2
-                    dx = _gradient(v, grads, z, y, x, 2) ** 2
-                    gz += dz
-                    gy += dy
-                    gx += dx
-                    if per_voxel:
-                        vv = var[z, y, x]
-                        sv += vv
-                        iz = _information(dz, vv, iz)
-                        iy = _information(dy, vv, iy)
-                        ix = _information(dx, vv, ix)
-                    if use_mask and mask[z, y, x]:
-                        masked = 1.0
+        shift = 0.0
+        if (not per_voxel and not use_mask and grads.shape[0] != 3 and z0 > 0 and y0 > 0
+                and x0 > 0 and z1 < nz and y1 < ny and x1 < nx):
+            # The common case (one noise value, no mask, central differences, away from
+            # the edges): sums per row in the volume's precision, float64 across rows.
+            shift = np.float64(v[(z0 + z1) // 2, (y0 + y1) // 2, (x0 + x1) // 2])
+            for z in range(z0, z1):
+                for y in range(y0, y1):
+                    r1, r2, rz, ry, rx = _row_stats(v, z, y, x0, x1, v.dtype.type(shift))
+                    s1 += r1
+                    s2 += r2
+                    gz += 0.25 * rz
+                    gy += 0.25 * ry
+                    gx += 0.25 * rx
+            n = (z1 - z0) * (y1 - y0) * (x1 - x0)
+        else:
+            for z in range(z0, z1):
+                for y in range(y0, y1):
+                    for x in range(x0, x1):
+                        val = np.float64(v[z, y, x])
+                        n += 1
+                        s1 += val
+                        s2 += val * val
+                        dz = _gradient(v, grads, z, y, x, 0) ** 2
+                        dy = _gradient(v, grads, z, y, x, 1) ** 2
+                        dx = _gradient(v, grads, z, y, x, 2) ** 2
+                        gz += dz
+                        gy += dy
+                        gx += dx
+                        if per_voxel:
+                            vv = var[z, y, x]
+                            sv += vv
+                            iz = _information(dz, vv, iz)
+                            iy = _information(dy, vv, iy)
+                            ix = _information(dx, vv, ix)
+                        if use_mask and mask[z, y, x]:
+                            masked = 1.0
         if n == 0:
             continue
         mean = s1 / n
-        out[k, 0] = mean
+        out[k, 0] = mean + shift
         out[k, 1] = max(s2 / n - mean * mean, 0.0)
         out[k, 2] = gz / n
         out[k, 3] = gy / n
