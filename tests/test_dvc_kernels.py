@@ -30,6 +30,23 @@ def test_warp_matches_scipy_reference(volume, interpolation):
     np.testing.assert_allclose(got[np.isfinite(got)], want[np.isfinite(want)], atol=2e-5)
 
 
+@pytest.mark.parametrize("interpolation", ["omoms", "linear"])
+def test_warp_of_a_region_equals_the_full_warp_there(volume, interpolation):
+    rng = np.random.default_rng(4)
+    field = rng.uniform(-1, 1, size=(3, *volume.shape)).astype(np.float32)
+    order = warp.INTERPOLATIONS[interpolation]
+    image = warp.prefilter(volume, order) if order != 1 else volume
+    full = warp.warp(image, field, 0.5, interpolation=interpolation)
+    # A box reaching past the far x edge: clipped to the volume.
+    region = [(2, 9), (3, 11), (5, 40)]
+    part = warp.warp(image, field, 0.5, interpolation=interpolation, region=region)
+    inside = (slice(2, 9), slice(3, 11), slice(5, None))
+    np.testing.assert_array_equal(part[inside], full[inside])
+    outside = np.ones(volume.shape, dtype=bool)
+    outside[inside] = False
+    assert np.isnan(part[outside]).all()
+
+
 @pytest.mark.parametrize("interpolation", ["quintic", "cubic", "omoms"])
 def test_spline_warp_interpolates_samples(volume, interpolation):
     # Integer displacements land on voxels: a B-spline interpolant returns the samples.

@@ -82,6 +82,10 @@ _GN_CAPTURE = 0.5
 # Largest contraction per iteration used to estimate the remaining error from the last two
 # changes: a plateau of the change (noise, a limit cycle) reads as this slow a convergence.
 _MAX_CONTRACTION = 0.8
+# Voxels beyond a subset that the Gauss-Newton gradients read (`refine._diff`). The warps
+# sample the subsets' bounding box (grown by this much where the step may run) and nothing
+# else: the FFT and the direct sums read only the subsets.
+_GRADIENT_REACH = 2
 
 
 def _volume(x, name: str) -> np.ndarray:
@@ -263,19 +267,26 @@ def _predict(u: np.ndarray, grid: Grid, smoothing: Sequence[int], shape) -> tupl
     return predictor, _dense(predictor, grid, shape)
 
 
+def _read_region(grid: Grid, reach: int) -> list[tuple[int, int]]:
+    """The box of voxels the subsets of `grid` read, grown by `reach` voxels."""
+    return [(int(st[0]) - reach, int(st[-1]) + w + reach)
+            for st, w in zip(grid.starts, grid.window, strict=True)]
+
+
 def _warp_pair(vols: _Volumes, dense: np.ndarray, grid: Grid, final: bool,
-               interpolation: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+               interpolation: str, reach: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Both volumes warped halfway, masked voxels NaN, and which grid centres are masked."""
     # Coarse passes only seed the final one: trilinear warping is enough there.
     if final:
         interp, pair = interpolation, (vols.src_ref, vols.src_dfm)
     else:
         interp, pair = "linear", (vols.ref, vols.dfm)
-    a = _warp.warp(pair[0], dense, -0.5, interpolation=interp)
-    b = _warp.warp(pair[1], dense, 0.5, interpolation=interp)
+    region = _read_region(grid, reach)
+    a = _warp.warp(pair[0], dense, -0.5, interpolation=interp, region=region)
+    b = _warp.warp(pair[1], dense, 0.5, interpolation=interp, region=region)
     centre_masked = np.zeros(grid.shape, dtype=bool)
     if vols.maskf is not None:
-        mw = _warp.warp(vols.maskf, dense, -0.5, interpolation="linear")
+        mw = _warp.warp(vols.maskf, dense, -0.5, interpolation="linear", region=region)
         # Any overlap with the mask excludes a voxel: the mask's edge blurs in the
         # interpolated images. NaN (outside the volume) is excluded too.
         excluded = ~(mw <= 0.0)
@@ -631,6 +642,7 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
     # The Gauss-Newton step needs the warp within its capture range: an FFT iteration first,
     # and again after any iteration that moved a point by more than that.
     gn_possible = settings.refine != "fft"
+    reach = _GRADIENT_REACH if gn_possible else 0
     use_gn = polish = captured = False
     near = None
     try:
@@ -654,7 +666,7 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
                 predictor, dense = _predict(u, grid, smoothing, shape)
                 tw = time.perf_counter()
                 a, b, centre_masked = _warp_pair(vols, dense, grid, final,
-                                                 settings.interpolation)
+                                                 settings.interpolation, reach)
                 tc = time.perf_counter()
                 m = _measure(a, b, grid, starts, use_gn=use_gn, max_lag=max_lag,
                              saturation=vols.saturation, settings=settings, workers=workers,

@@ -242,18 +242,20 @@ def _sample_spline(coeffs, pz, py, px, order, wz, wy, wx, iy_tap, ix_tap):
 
 
 @njit(cache=True, parallel=True)
-def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
+def _warp_spline(coeffs, field, factor, order, lo, hi):  # pragma: no cover - compiled
+    # Voxels lo <= (z, y, x) < hi only; the caller fills the rest.
     nz, ny, nx = coeffs.shape
     k = abs(order) + 1
     out = np.empty((nz, ny, nx), dtype=np.float32)
-    for iz in prange(nz):
+    for jz in prange(hi[0] - lo[0]):
+        iz = lo[0] + jz
         wz = np.empty(k)
         wy = np.empty(k)
         wx = np.empty(k)
         iy_tap = np.empty(k, dtype=np.int64)
         ix_tap = np.empty(k, dtype=np.int64)
-        for iy in range(ny):
-            for ix in range(nx):
+        for iy in range(lo[1], hi[1]):
+            for ix in range(lo[2], hi[2]):
                 out[iz, iy, ix] = _sample_spline(
                     coeffs, iz + factor * field[0, iz, iy, ix],
                     iy + factor * field[1, iz, iy, ix], ix + factor * field[2, iz, iy, ix],
@@ -262,12 +264,13 @@ def _warp_spline(coeffs, field, factor, order):  # pragma: no cover - compiled
 
 
 @njit(cache=True, parallel=True)
-def _warp_linear(image, field, factor):  # pragma: no cover - compiled
+def _warp_linear(image, field, factor, lo, hi):  # pragma: no cover - compiled
     nz, ny, nx = image.shape
     out = np.empty((nz, ny, nx), dtype=np.float32)
-    for iz in prange(nz):
-        for iy in range(ny):
-            for ix in range(nx):
+    for jz in prange(hi[0] - lo[0]):
+        iz = lo[0] + jz
+        for iy in range(lo[1], hi[1]):
+            for ix in range(lo[2], hi[2]):
                 pz = iz + factor * field[0, iz, iy, ix]
                 py = iy + factor * field[1, iz, iy, ix]
                 px = ix + factor * field[2, iz, iy, ix]
@@ -294,7 +297,8 @@ def _warp_linear(image, field, factor):  # pragma: no cover - compiled
 
 
 def warp(image: np.ndarray, field: np.ndarray, factor: float, *,
-         interpolation: str = "cubic") -> np.ndarray:
+         interpolation: str = "cubic",
+         region: Sequence[tuple[int, int]] | None = None) -> np.ndarray:
     """Sample `image` at ``x + factor * field(x)`` for every voxel x.
 
     Parameters
@@ -307,6 +311,9 @@ def warp(image: np.ndarray, field: np.ndarray, factor: float, *,
     factor : float
         Multiplies the field (e.g. -0.5 and +0.5 for symmetric warping).
     interpolation : {"quintic", "cubic", "omoms", "linear"}
+    region : ((z0, z1), (y0, y1), (x0, x1)), optional
+        Only the voxels z0 <= z < z1, ... are sampled (e.g. those some subset reads); the
+        others are NaN. Default: all.
 
     Returns
     -------
@@ -318,12 +325,32 @@ def warp(image: np.ndarray, field: np.ndarray, factor: float, *,
     field = np.ascontiguousarray(field, dtype=np.float32)
     if field.shape != (3, *image.shape):
         raise ValueError(f"field shape {field.shape} does not match image {image.shape}")
+    if region is None:
+        region = [(0, n) for n in image.shape]
+    lo = np.array([max(0, int(r[0])) for r in region], dtype=np.int64)
+    hi = np.array([min(n, int(r[1])) for r, n in zip(region, image.shape, strict=True)],
+                  dtype=np.int64)
+    hi = np.maximum(hi, lo)
     if interpolation in ("quintic", "cubic", "omoms"):
-        return _warp_spline(image, field, float(factor), INTERPOLATIONS[interpolation])
-    if interpolation == "linear":
-        return _warp_linear(image, field, float(factor))
-    raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, "
-                     f"got {interpolation!r}")
+        out = _warp_spline(image, field, float(factor), INTERPOLATIONS[interpolation], lo, hi)
+    elif interpolation == "linear":
+        out = _warp_linear(image, field, float(factor), lo, hi)
+    else:
+        raise ValueError(f"interpolation must be one of {sorted(INTERPOLATIONS)}, "
+                         f"got {interpolation!r}")
+    _fill_outside(out, lo, hi)
+    return out
+
+
+def _fill_outside(out: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+    # NaN around the box lo <= (z, y, x) < hi, slab by slab.
+    out[:lo[0]] = np.nan
+    out[hi[0]:] = np.nan
+    inner = out[lo[0]:hi[0]]
+    inner[:, :lo[1]] = np.nan
+    inner[:, hi[1]:] = np.nan
+    inner[:, lo[1]:hi[1], :lo[2]] = np.nan
+    inner[:, lo[1]:hi[1], hi[2]:] = np.nan
 
 
 def warp_reference(image: np.ndarray, field: np.ndarray, factor: float, *,
