@@ -144,16 +144,26 @@ def _mirror(j, n):
     return period - j if j > n - 1 else j
 
 
+# The weights' constant factors as products: a division by a constant that is not a power
+# of two stays a division (tens of cycles) in compiled code, a dozen of them per sample.
+_SIXTH = 1.0 / 6.0
+_ONE_14TH = 1.0 / 14.0
+_ONE_120TH = 1.0 / 120.0
+_13_21 = 13.0 / 21.0
+_29_21 = 29.0 / 21.0
+_85_42 = 85.0 / 42.0
+
+
 @njit(cache=True, inline="always")
 def _bspline3(t, w):
     # Cubic B-spline weights of the taps floor(x)-1 .. floor(x)+2, t = x - floor(x).
     t2 = t * t
     t3 = t2 * t
     s = 1.0 - t
-    w[0] = s * s * s / 6.0
-    w[1] = (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0
-    w[2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0
-    w[3] = t3 / 6.0
+    w[0] = s * s * s * _SIXTH
+    w[1] = (3.0 * t3 - 6.0 * t2 + 4.0) * _SIXTH
+    w[2] = (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) * _SIXTH
+    w[3] = t3 * _SIXTH
 
 
 @njit(cache=True, inline="always")
@@ -170,7 +180,7 @@ def _bspline5(t, w):
                 sign = 1.0 if k % 2 == 0 else -1.0
                 v2 = v * v
                 acc += sign * binom[k] * v2 * v2 * v
-        w[m] = acc / 120.0
+        w[m] = acc * _ONE_120TH
 
 
 @njit(cache=True, inline="always")
@@ -181,10 +191,10 @@ def _omoms3(t, w):
     s = 1.0 - t
     a = t + 1.0
     b = 2.0 - t
-    w[0] = 29.0 / 21.0 - 85.0 * a / 42.0 + a * a - a * a * a / 6.0
-    w[1] = 13.0 / 21.0 + t / 14.0 - t * t + t * t * t / 2.0
-    w[2] = 13.0 / 21.0 + s / 14.0 - s * s + s * s * s / 2.0
-    w[3] = 29.0 / 21.0 - 85.0 * b / 42.0 + b * b - b * b * b / 6.0
+    w[0] = _29_21 - _85_42 * a + a * a - a * a * a * _SIXTH
+    w[1] = _13_21 + t * _ONE_14TH - t * t + t * t * t * 0.5
+    w[2] = _13_21 + s * _ONE_14TH - s * s + s * s * s * 0.5
+    w[3] = _29_21 - _85_42 * b + b * b - b * b * b * _SIXTH
 
 
 @njit(cache=True, inline="always")
