@@ -145,10 +145,11 @@ def _moments(v, var, mask, grads, starts, window):  # pragma: no cover - compile
                 and x0 > 0 and z1 < nz and y1 < ny and x1 < nx):
             # The common case (one noise value, no mask, central differences, away from
             # the edges): sums per row in the volume's precision, float64 across rows.
-            shift = np.float64(v[(z0 + z1) // 2, (y0 + y1) // 2, (x0 + x1) // 2])
+            centre = v[(z0 + z1) // 2, (y0 + y1) // 2, (x0 + x1) // 2]
+            shift = np.float64(centre)
             for z in range(z0, z1):
                 for y in range(y0, y1):
-                    r1, r2, rz, ry, rx = _row_stats(v, z, y, x0, x1, v.dtype.type(shift))
+                    r1, r2, rz, ry, rx = _row_stats(v, z, y, x0, x1, centre)
                     s1 += r1
                     s2 += r2
                     gz += 0.25 * rz
