@@ -129,13 +129,13 @@ def evaluate(res, truth, crb_ctx, label, case, kind, cell=None, fibres=None):
            "measure_per_iter_s": sum(t.get(k, 0.0) for k in ("extract_s", "fft_s", "peak_s",
                                                              "gn_s")) / len(hist),
            "gn_iterations": sum(h.get("method") == "gauss-newton" for h in hist),
-           "window": "x".join(map(str, res.info["settings"]["window"])),
-           "spacing": "x".join(map(str, res.info["settings"]["spacing"])),
-           "interpolation": res.info["settings"]["interpolation"],
-           "subpixel": res.info["settings"]["subpixel"],
-           "refine": res.info["settings"]["refine"]}
+           "window": "x".join(map(str, res.settings.window)),
+           "spacing": "x".join(map(str, res.settings.spacing)),
+           "interpolation": res.settings.interpolation,
+           "subpixel": res.settings.subpixel,
+           "refine": res.settings.refine}
     clean, var, grads = crb_ctx
-    w = np.array(res.info["settings"]["window"])
+    w = np.array(res.settings.window)
     centres = [np.round(g / v - (wa - 1) / 2).astype(np.int64)
                for g, v, wa in zip(res.grid, vs, w, strict=True)]
     sz, sy_, sx = np.meshgrid(*centres, indexing="ij")
@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     grads = exact_gradients(fib0, shape)
     rows = []
     # Compile (or load) the kernels once, outside every timed run.
-    correlate(ref, ref, voxel_size=VOXEL, preset="fast")
+    correlate(ref, ref, voxel_size=VOXEL, settings="fast")
     for case, (kind, disp, exclude) in cases(shape, fractions).items():
         if exclude is not None:
             fib, clean_c, ref_c = scene(shape, exclude=exclude)
@@ -248,7 +248,7 @@ def main(argv=None) -> int:
             kw = dict(kw)
             preset = kw.pop("preset", "balanced")
             kw = {**PINNED[preset], **kw}
-            res = correlate(ref_c, dfm, voxel_size=VOXEL, preset=preset, **kw)
+            res = correlate(ref_c, dfm, voxel_size=VOXEL, settings=preset, **kw)
             rows.append(evaluate(res, disp, crb_ctx, label, case, kind, cell=exclude,
                                  fibres=fib))
             r = rows[-1]

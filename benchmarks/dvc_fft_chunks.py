@@ -170,7 +170,7 @@ def correlate_row(case: str, pair, options: dict, threads: int, repeats: int) ->
     med = {k: float(np.median(v)) for k, v in times.items()}
     res = fields["chunked"]
     points = int(np.prod(res.u.shape[1:]))
-    return {"case": case, "window": "x".join(map(str, res.info["settings"]["window"])),
+    return {"case": case, "window": "x".join(map(str, res.settings.window)),
             "subsets": points,
             "one_batch_ms_per_subset": 1e3 * med["one batch"] / points,
             "chunked_ms_per_subset": 1e3 * med["chunked"] / points,

@@ -70,7 +70,7 @@ def measure(kind: str, shape, extra: dict) -> dict:
         settings = Settings.from_preset("balanced")
         if extra.get("quarter"):
             resolved, _ = settings.resolve(stack.data[0], stack.voxel_size, mask=mask)
-            settings = settings.replace(window=resolved.window, spacing=tuple(
+            settings = settings.with_overrides(window=resolved.window, spacing=tuple(
                 max(1, w // 4) for w in resolved.window))
         scheduler = cluster = client = None
         if extra.get("workers"):

@@ -132,7 +132,8 @@ def _score(res, vs, truth) -> dict:
 
 
 def run(names, repeats: int) -> pd.DataFrame:
-    correlate(*_translation_case((32, 32, 32), (0.5, 0.5, 0.5))[:2], window=8, workers=1)
+    correlate(*_translation_case((32, 32, 32), (0.5, 0.5, 0.5))[:2], voxel_size=(1.0, 1.0, 1.0),
+              window=8, workers=1)
     rows = []
     for name in names:
         ref, dfm, vs, truth = CASES[name]()

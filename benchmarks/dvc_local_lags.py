@@ -105,7 +105,7 @@ def correlate_row(case: str, pair, options: dict, threads: int, repeats: int) ->
     points = int(np.prod(new.u.shape[1:]))
     hist = new.info["history"]
     served = sum(h["n_local"] for h in hist) / sum(h["n_points"] for h in hist)
-    return {"case": case, "window": "x".join(map(str, new.info["settings"]["window"])),
+    return {"case": case, "window": "x".join(map(str, new.settings.window)),
             "points": points, "fft_ms_per_point": 1e3 * med["fft search"] / points,
             "direct_ms_per_point": 1e3 * med["direct"] / points,
             "speedup": med["fft search"] / med["direct"], "served": served,
@@ -128,7 +128,7 @@ def main() -> None:
     for w, preset in ((33, "balanced"), (33, "accurate"), (32, "balanced")):
         rows.append(correlate_row(f"correlate: peer volumes, {preset}, window {w}, "
                                   "spacing 8", peer,
-                                  {"window": w, "spacing": 8, "preset": preset},
+                                  {"window": w, "spacing": 8, "settings": preset},
                                   args.threads, args.repeats))
     write_table(rows, OUT, f"{args.threads} threads, median of {args.repeats} alternating "
                 "repeats; 'served': share of all subset measurements the direct sums served")

@@ -44,10 +44,10 @@ PSF = (1.5, 0.5, 0.5)
 PHOTONS = 200.0
 READ_NOISE = 2.0
 SETTINGS = [
-    ("balanced, automatic window", {"preset": "balanced"}),
-    ("balanced (32/16)", {"preset": "balanced", "window": 32, "spacing": 16}),
-    ("accurate (32/8)", {"preset": "accurate", "window": 32, "spacing": 8}),
-    ("balanced (32/16) + gauss-newton", {"preset": "balanced", "window": 32, "spacing": 16,
+    ("balanced, automatic window", {"settings": "balanced"}),
+    ("balanced (32/16)", {"settings": "balanced", "window": 32, "spacing": 16}),
+    ("accurate (32/8)", {"settings": "accurate", "window": 32, "spacing": 8}),
+    ("balanced (32/16) + gauss-newton", {"settings": "balanced", "window": 32, "spacing": 16,
                                          "refine": "gauss-newton"}),
 ]
 
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     grads = [PHOTONS * g for g in sy.image_gradients(fib, shape, VOXEL, psf_sigma_um=PSF)]
     refs = [sy.render(fib, shape, VOXEL, psf_sigma_um=PSF, photons=PHOTONS,
                       read_noise=READ_NOISE, seed=100 + s) for s in range(args.seeds)]
-    correlate(refs[0], refs[0], voxel_size=VOXEL, preset="fast")  # compile outside
+    correlate(refs[0], refs[0], voxel_size=VOXEL, settings="fast")  # compile outside
     rows = []
     for f in args.fractions:
         shift = (np.array([0.0, 1.0, 2.0]) + f) * vs
@@ -105,7 +105,7 @@ def main(argv=None) -> int:
                 errs.append(e)
                 valid = res.valid if valid is None else valid & res.valid
             errs = np.stack([e[:, valid] for e in errs])  # (seeds, 3, points)
-            w = np.array(res.info["settings"]["window"])
+            w = np.array(res.settings.window)
             centres = [np.round(g / v - (wa - 1) / 2).astype(np.int64)
                        for g, v, wa in zip(res.grid, vs, w, strict=True)]
             starts = np.stack([c[valid] for c in np.meshgrid(*centres, indexing="ij")], axis=1)

@@ -4,9 +4,11 @@ A reader never sees a half-written result, and a failure leaves any earlier file
 A target that is a symbolic link is written through: its target is replaced, the link kept.
 
 The checks every command makes before it computes anything live here too:
+`check_output_dir` (an output directory is a directory or does not exist yet),
 `check_outputs_free` (existing outputs need ``--overwrite``), `check_inputs_untouched` (no
 output may be, contain or lie inside an input) and `check_writable` (the output's directory
-takes a file).
+takes a file). And the one JSON normaliser: `json_safe` makes any result writable (NaN
+becomes null), `json_plain` gives it as it reads back from the file.
 """
 
 from __future__ import annotations
@@ -31,8 +33,10 @@ __all__ = [
     "atomic_dir",
     "atomic_path",
     "check_inputs_untouched",
+    "check_output_dir",
     "check_outputs_free",
     "check_writable",
+    "json_plain",
     "json_safe",
     "os_error_advice",
     "os_error_reason",
@@ -172,8 +176,7 @@ def replaced_dir(path: str | os.PathLike, overwrite: bool, *,
             if top in names:
                 raise InputError(f"output {path / top} would overwrite the input {given}; "
                                  "write the output somewhere else")
-    if path.exists() and not path.is_dir():
-        raise InputError(f"--out {path} exists and is not a directory")
+    check_output_dir(path)
     present = sorted(p.name for p in path.iterdir()) if path.is_dir() else []
     ours = [n for n in present if n in names]
     if ours and not overwrite:
@@ -251,6 +254,13 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def check_output_dir(path: str | os.PathLike) -> None:
+    """Raise `InputError` if `path`, where an output directory goes, exists and is not one."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"output {path} exists and is not a directory")
 
 
 def check_outputs_free(paths: list[Path], overwrite: bool) -> None:
@@ -359,6 +369,21 @@ def json_safe(obj: Any) -> Any:
     if isinstance(obj, os.PathLike):
         return os.fspath(obj)
     return repr(obj)
+
+
+def json_plain(obj: Any) -> Any:
+    """`obj` as it reads back from the JSON file `write_json` writes it to.
+
+    Only dicts with string keys, lists, numbers, strings, booleans and None: it compares
+    equal to what ``json.load`` gives for the file (a recorded configuration against the
+    one a rerun would record), and is a plain copy to store as attributes.
+
+    Examples
+    --------
+    >>> json_plain({"window": (32, 32, 32), 1: np.float32(0.5), "sd": float("nan")})
+    {'window': [32, 32, 32], '1': 0.5, 'sd': None}
+    """
+    return json.loads(json.dumps(json_safe(obj)))
 
 
 def write_json(path: str | os.PathLike, data: Any, *, indent: int = 2) -> Path:

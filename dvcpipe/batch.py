@@ -10,9 +10,14 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import contextlib
+import ctypes
 import functools
 import multiprocessing
 import os
+import signal
+import sys
+import threading
+import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -71,6 +76,7 @@ def thread_limit(threads: int | None) -> Iterator[None]:
     if threads is None:
         yield
         return
+    # Slow to import, and the fan-out needs them only to limit threads.
     import numba
     import scipy.fft
 
@@ -171,14 +177,7 @@ def _die_with_parent(parent: int) -> None:
     the kernel sends SIGKILL to the worker (``prctl(PR_SET_PDEATHSIG)``); elsewhere a
     daemon thread polls the parent's pid.
     """
-    import signal
-    import sys
-    import threading
-    import time
-
     if sys.platform.startswith("linux"):
-        import ctypes
-
         try:
             libc = ctypes.CDLL(None, use_errno=True)
             if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0:
@@ -214,7 +213,7 @@ def _run_local(todo: Sequence[Task], workers: int, finish) -> None:
 
 
 def _run_dask(todo: Sequence[Task], scheduler: str, finish) -> None:
-    try:
+    try:  # dask.distributed is an optional extra
         from distributed import Client, as_completed
     except ImportError as exc:
         raise RuntimeError(

@@ -32,9 +32,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tifffile
 from numba import njit, prange
 
 from dvcpipe.atomic import atomic_path, write_json
+from dvcpipe.errors import check_voxel_size
 
 __all__ = [
     "Fibres",
@@ -281,9 +283,7 @@ def render(
         Intensity in photon counts (or relative units if `photons` is None).
     """
     shape = tuple(int(n) for n in shape)
-    vs = _triple(voxel_size, "voxel_size")
-    if np.any(vs <= 0):
-        raise ValueError(f"voxel_size must be positive, got {voxel_size!r}")
+    vs = np.asarray(check_voxel_size(voxel_size), dtype=np.float64)
     psf = _triple(psf_sigma_um, "psf_sigma_um")
     if not 0.0 <= bleach < 1.0:
         raise ValueError(f"bleach must be in [0, 1), got {bleach}")
@@ -339,7 +339,7 @@ def render_cell(
     -------
     ndarray, float32, shape `shape`
     """
-    from scipy.ndimage import gaussian_filter
+    from scipy.ndimage import gaussian_filter  # slow to import; only the cell image needs it
 
     shape = tuple(int(n) for n in shape)
     vs = _triple(voxel_size, "voxel_size")
@@ -500,8 +500,6 @@ def write_series(
     dict
         The truth: centre (µm), radius, u0 per time point, n, voxel size, files.
     """
-    import tifffile
-
     directory = Path(directory)
     vs = tuple(float(v) for v in voxel_size)
     centre = tuple(float((s - 1) * d / 2.0) for s, d in zip(shape, vs, strict=True))

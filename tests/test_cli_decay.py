@@ -8,9 +8,11 @@ import sys
 import numpy as np
 import pandas as pd
 import pytest
+from test_experiment import CENTRE, DECAY_FAST, SHAPE, _analytic, _store
 
 from dvcpipe import __version__
 from dvcpipe.cli import main
+from dvcpipe.dvc import DisplacementField
 
 FAST = ["--bootstrap", "20"]
 
@@ -177,3 +179,253 @@ def test_model_valid_column_and_error_bars_from_the_table(tmp_path):
     # Within the model's range (r <= 70 µm) the same cell is ok.
     ok = fit_cells(table, FitOptions(noise_sd=0.0026, n_boot=50, r_max=70.0))
     assert ok.fits["ok"][0] and "not ok" not in plot_decay(ok).axes[0].get_title()
+
+
+# ------------------------------------------------------------- decay CLI on a correlate store
+
+
+@pytest.mark.parametrize("fmt", ["zarr", "npz"])
+def test_decay_cli_samples_a_correlate_output(tmp_path, fmt):
+
+    store = _store(tmp_path, fmt=fmt)
+    out = tmp_path / "fit"
+    assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
+                 "--noise-from", "given", "--noise-sd", "0.01", *DECAY_FAST]) == 0
+    fit = pd.read_csv(out / "fits.csv").iloc[0]
+    # Samples at grid points of the exact field u = 0.2 (2/r)^0.5 (mean amplitude of
+    # t = 1, 2, 3): the log fit returns n = 0.5 to round-off.
+    assert fit["n"] == pytest.approx(0.5, abs=1e-5)
+    assert fit["A"] == pytest.approx(0.2 * 2 ** 0.5, rel=1e-5)
+    # Voxel units: the same centre is voxel (6, 10, 10) at 1 µm voxels; --times picks t=3.
+    out3 = tmp_path / "fit3"
+    assert main(["decay", str(store), "--out", str(out3), "--centre", "6", "10", "10",
+                 "--centre-units", "voxel", "--times", "3", "--noise-from", "given",
+                 "--noise-sd", "0.01", *DECAY_FAST]) == 0
+    assert pd.read_csv(out3 / "fits.csv").iloc[0]["A"] == pytest.approx(0.3 * 2 ** 0.5,
+                                                                        rel=1e-5)
+
+
+def test_decay_cli_removes_stage_drift(tmp_path, capsys):
+    from dvcpipe.io.results import write_displacements
+
+    drift = np.array([0.01, -0.02, 0.015])       # µm per time point
+    fields = []
+    for t in (1, 2, 3):
+        f = _analytic(0.1 * t)
+        f.u = np.where(f.valid, f.u + t * drift.reshape(3, 1, 1, 1), np.nan)
+        fields.append(f)
+    store = write_displacements(tmp_path / "run.zarr", fields,
+                                attrs={"voxel_size": [1.0, 1.0, 1.0],
+                                       "stack_shape": [4, *SHAPE]})
+    base = ["decay", str(store), "--centre", "6", "10", "10", "--noise-from", "given",
+            "--noise-sd", "0.01", *DECAY_FAST]
+    assert main([*base, "--out", str(tmp_path / "fit")]) == 0
+    assert "stage drift removed" in capsys.readouterr().out
+    summary = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    for t in (1, 2, 3):
+        np.testing.assert_allclose(summary["drift"]["times"][str(t)]["shift_um"], t * drift,
+                                   atol=1e-4)
+    # The exact field once the drift is gone: n = 0.5 as without any drift.
+    fit = pd.read_csv(tmp_path / "fit" / "fits.csv").iloc[0]
+    assert fit["n"] == pytest.approx(0.5, abs=1e-3)
+    # Kept, the drift adds +-(D . d) to the two paths and the power is off.
+    assert main([*base, "--out", str(tmp_path / "raw"), "--drift", "none"]) == 0
+    raw = pd.read_csv(tmp_path / "raw" / "fits.csv").iloc[0]
+    assert abs(raw["n"] - 0.5) > 0.01
+    assert json.loads((tmp_path / "raw" / "summary.json").read_text())["drift"] == {
+        "method": "none"}
+
+
+@pytest.mark.parametrize("second", [False, True])
+def test_every_body_of_the_cell_channel_is_analysed(tmp_path, capsys, second):
+    # The field is one cell's; the cell channel holds a second, smaller body, which is
+    # analysed too and written to cells.csv. Its fitted field (none) is taken out of the
+    # first's u(r), whose n stays the exact 0.5.
+    import tifffile
+
+
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in SHAPE], indexing="ij")
+    channel = np.zeros(SHAPE, np.float32)
+    channel[(z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 <= 4.0] = 100
+    if second:
+        channel[(z - 6.0) ** 2 + (y - 3.0) ** 2 + (x - 16.0) ** 2 <= 2.25] = 100
+    tifffile.imwrite(tmp_path / "cell.tif", channel, imagej=True, metadata={"axes": "ZYX"})
+    store = _store(tmp_path)
+    out = tmp_path / "fit"
+    # Two grid lines that stay on the 20 µm grid from both centres.
+    assert main(["decay", str(store), "--out", str(out), "--cell-channel",
+                 str(tmp_path / "cell.tif"), "--cell-channel-index", "0", "--noise-from",
+                 "given", "--noise-sd", "0.01", "--transfer", "none", "--bootstrap", "20",
+                 "--direction", "0", "1", "0", "--direction", "0", "0", "-1",
+                 "--path-length", "8", "--path-start", "2", "--path-step", "2"]) == 0
+    printed = capsys.readouterr().out
+    cells = pd.read_csv(out / "cells.csv", dtype={"label": str})
+    fits = pd.read_csv(out / "fits.csv", dtype={"cell": str})
+    expected = [CENTRE, (6.0, 3.0, 16.0)] if second else [CENTRE]
+    assert list(cells["label"]) == list(fits["cell"]) == [str(k + 1)
+                                                          for k in range(len(expected))]
+    # (The smoothed, thresholded segmentation trims a ball's outermost voxels.)
+    np.testing.assert_allclose(cells[["z_um", "y_um", "x_um"]], expected, atol=0.3)
+    np.testing.assert_allclose(fits[["z_um", "y_um", "x_um"]], expected, atol=0.3)
+    assert f"cells ({len(expected)} analysed)" in printed
+    assert "another cell" not in printed
+    assert fits["n"].iloc[0] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_a_cell_left_out_of_a_hand_placed_list_is_in_the_model(tmp_path, capsys):
+    # The store records a cell channel with two bodies; the cell is placed with --centre
+    # on the first. The second is not analysed, but it is a cell: listed as such, its
+    # (here absent) field in the model, so the first's n is the exact 0.5.
+    import tifffile
+
+    from dvcpipe.io.results import read_displacements, write_displacements
+
+    z, y, x = np.meshgrid(*[np.arange(n, dtype=float) for n in SHAPE], indexing="ij")
+    channel = np.zeros(SHAPE, np.float32)
+    channel[(z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2 <= 4.0] = 100
+    channel[(z - 6.0) ** 2 + (y - 3.0) ** 2 + (x - 16.0) ** 2 <= 2.25] = 100
+    tifffile.imwrite(tmp_path / "cell.tif", channel, imagej=True, metadata={"axes": "ZYX"})
+    fields = read_displacements(_store(tmp_path / "plain"))
+    store = write_displacements(tmp_path / "run.zarr", fields, attrs={
+        "voxel_size": [1.0, 1.0, 1.0], "stack_shape": [4, *SHAPE],
+        "cell": {"stack": str(tmp_path / "cell.tif"), "channel": 0}})
+    args = ["decay", str(store), "--centre", *map(str, CENTRE), "--noise-from", "given",
+            "--noise-sd", "0.01", "--transfer", "none", *DECAY_FAST]
+    assert main([*args, "--out", str(tmp_path / "fit")]) == 0
+    fits = pd.read_csv(tmp_path / "fit" / "fits.csv")
+    assert len(fits) == 1 and fits["n"].iloc[0] == pytest.approx(0.5, abs=1e-3)
+    printed = capsys.readouterr().out
+    # The listed cell's own body is not counted as another cell.
+    assert "cells (1 analysed, 1 in the cell channel not listed)" in printed
+    assert "(not listed): (6.0, 3.0, 16.0)" in printed
+
+
+def _two_cell_store(path, separation, extent_x):
+    """Analytic fields of two equal cells (radius 6 µm, n = 0.5) on a 4 µm grid, noise 5 nm."""
+    from dvcpipe.io.results import write_displacements
+
+    grid = [np.arange(0, 40.01, 4.0), np.arange(0, 100.01, 4.0),
+            np.arange(0, extent_x + 0.01, 4.0)]
+    z, y, x = np.meshgrid(*grid, indexing="ij")
+    centres = [(20.0, 50.0, extent_x / 2 + s * separation / 2) for s in (-1, 1)]
+    rng = np.random.default_rng(0)
+    fields = []
+    for t in (1, 2, 3):
+        u = rng.normal(0.0, 0.005, (3, *z.shape))
+        valid = np.ones(z.shape, bool)
+        for c in centres:
+            d = np.stack([z - c[0], y - c[1], x - c[2]])
+            r = np.maximum(np.sqrt((d ** 2).sum(0)), 1e-9)
+            u -= 0.5 * t * (6.0 / np.maximum(r, 6.0)) ** 0.5 * d / r
+            valid &= r >= 6.0
+        fields.append(DisplacementField(grid=grid, u=np.where(valid, u, np.nan),
+                                        quality=np.full(z.shape, 0.9), valid=valid))
+    store = write_displacements(path / "two.zarr", fields, attrs={
+        "voxel_size": [1.0, 1.0, 1.0], "stack_shape": [4, 41, 101, int(extent_x) + 1]})
+    pd.DataFrame({"label": [1, 2], "z": [c[0] for c in centres], "y": [c[1] for c in centres],
+                  "x": [c[2] for c in centres], "radius": [6.0, 6.0]}).to_csv(
+        path / "cells.csv", index=False)
+    return store
+
+
+@pytest.mark.parametrize("separation, extent", [(40.0, 100.0), (120.0, 200.0)])
+def test_listed_neighbours_are_subtracted(tmp_path, capsys, separation, extent):
+    # Each cell's paths also hold the other's field; the field minus the other's fitted
+    # field gives each n = 0.5, and the spread of n over replicates of that fit widens the
+    # interval. Left in (--neighbours none), the other's field lifts the far end of u(r):
+    # n is off and the cells are refused with the share.
+
+    store = _two_cell_store(tmp_path, separation, extent)
+    base = ["decay", str(store), "--cells", str(tmp_path / "cells.csv"), "--noise-from",
+            "given", "--noise-sd", "0.005", "--path-start", "14", "--bootstrap", "50"]
+    assert main([*base, "--out", str(tmp_path / "fit")]) == 0
+    fits = pd.read_csv(tmp_path / "fit" / "fits.csv")
+    # (Trilinear sampling of r^-0.5 on the 4 µm grid reads n about 0.006 low.)
+    np.testing.assert_allclose(fits["n"], 0.5, atol=0.01)
+    assert fits["ok"].all(), fits["reason"]
+    summary = json.loads((tmp_path / "fit" / "summary.json").read_text())
+    assert summary["neighbours"]["method"] == "subtract"
+    cells = summary["neighbours"]["cells"]
+    sd = fits["n_neighbour_sd"].to_numpy()
+    # (fits.csv keeps six digits.)
+    np.testing.assert_allclose(sd, [cells[str(k)]["n_sd"] for k in fits["cell"]], rtol=1e-5)
+    assert np.all((sd > 0) & (sd < 0.02))
+    # The interval holds the neighbours' part: at least ±1.96 of their SD.
+    assert np.all(fits["n_ci_high"] - fits["n_ci_low"] >= 2 * 1.96 * sd - 1e-9)
+    assert np.all((fits["n_ci_low"] < fits["n"]) & (fits["n_ci_high"] > fits["n"]))
+    np.testing.assert_allclose(fits["x_um"], [extent / 2 - separation / 2,
+                                              extent / 2 + separation / 2])
+    np.testing.assert_allclose(fits["radius_um"], 6.0)
+    # As measured, each u(r) holds the other's field too: n is off, and said.
+    assert main([*base, "--out", str(tmp_path / "raw"), "--neighbours", "none"]) == 0
+    raw = pd.read_csv(tmp_path / "raw" / "fits.csv")
+    assert (np.abs(raw["n"] - 0.5) > 0.01).all()
+    assert not raw["ok"].any()
+    assert raw["reason"].str.contains("are not subtracted").all()
+
+
+def test_decay_cli_estimates_the_noise(tmp_path, capsys):
+
+    sd = 0.01
+    store = _store(tmp_path, noise=sd)
+    out = tmp_path / "fit"
+    assert main(["decay", str(store), "--out", str(out), "--centre", "6", "10", "10",
+                 *DECAY_FAST]) == 0
+    assert "per grid point (roughness)" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    # Per grid point the roughness estimate sees sd; the averaged u(r) has 2 paths x 3
+    # times = 6 samples, so sd / sqrt(6). The small grid (~1000 second differences, a
+    # steep field near the cell) allows a 35% tolerance.
+    assert summary["noise"]["sd_um"] == pytest.approx(sd / np.sqrt(6), rel=0.35)
+
+
+@pytest.mark.parametrize("extra, message", [
+    ([], "place the cell with one of --centre, --cell-mask, --cells or --cell-channel"),
+    (["--centre", "6", "10", "40"], "outside the volume"),
+    (["--centre", "6", "10", "10", "--radius", "2", "--times", "4"],
+     r"'times' \[4\] out of range"),
+    (["--centre", "6", "10", "10", "--radius", "2", "--path-length", "30"],
+     "leaves the displacement grid"),
+    (["--centre", "6", "10", "10"], "a centre alone does not say where the correlation "
+     "windows clear the cell"),
+    (["--radius", "2"], "--radius goes with --centre"),
+])
+def test_decay_cli_bad_correlate_options(tmp_path, capsys, extra, message):
+    import re
+
+
+    store = _store(tmp_path)
+    out = tmp_path / "fit"
+    args = ["decay", str(store), "--out", str(out), "--bootstrap", "20",
+            "--direction", "0", "1", "0", "--path-length", "8", *extra]
+    assert main(args) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not out.exists()
+
+
+def test_decay_cli_transfer_none_skips_the_calibration(tmp_path, capsys):
+
+    store = _store(tmp_path)   # records no stack files: no reference to calibrate on
+    base = ["decay", str(store), "--centre", "6", "10", "10", "--noise-from", "given",
+            "--noise-sd", "0.01", *DECAY_FAST]
+    assert main([*base, "--out", str(tmp_path / "cal")]) == 0
+    assert "reference stack is not readable" in capsys.readouterr().out
+    assert main([*base, "--out", str(tmp_path / "none"), "--transfer", "none"]) == 0
+    assert "not readable" not in capsys.readouterr().out
+    for name, method in (("cal", "calibrate"), ("none", "none")):
+        resolved = json.loads((tmp_path / name / "config.resolved.json").read_text())
+        assert resolved["transfer"]["method"] == method
+    summary = json.loads((tmp_path / "none" / "summary.json").read_text())
+    assert summary["transfer"] == {"method": "none"}
+
+
+def test_decay_cli_csv_rejects_sampling_options(tmp_path, capsys, bundled_table_path):
+
+    out = tmp_path / "fit"
+    assert main(["decay", str(bundled_table_path), "--out", str(out), "--centre", "1", "2",
+                 "3"]) == 2
+    assert "--centre apply only to a correlate output" in capsys.readouterr().err
+    assert main(["decay", str(bundled_table_path), "--out", str(out), "--transfer",
+                 "none"]) == 2
+    assert "--transfer apply only to a correlate output" in capsys.readouterr().err
+    assert not out.exists()

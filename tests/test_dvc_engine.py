@@ -119,7 +119,7 @@ def test_anisotropic_voxels_give_micrometres(fibres):
     assert res.grid[2][1] - res.grid[2][0] == pytest.approx(12 * 0.5)
     err_vox = _errors(res, shift_um, vs)
     assert np.abs(err_vox).max() < POINT_TOL
-    assert res.info["settings"]["voxel_size"] == list(vs)
+    assert res.voxel_size == res.settings.voxel_size == vs
 
 
 def test_textureless_regions_are_invalid(fibres):
@@ -145,11 +145,11 @@ def test_textureless_regions_are_invalid(fibres):
 def test_noise_only_and_constant_volumes_give_no_measurement():
     rng = np.random.default_rng(0)
     a, b = rng.normal(10, 1, SHAPE), rng.normal(10, 1, SHAPE)
-    res = correlate(a, b, **KW)
+    res = correlate(a, b, voxel_size=VS, **KW)
     assert not res.valid.any() and np.isnan(res.u).all()
     assert not res.converged
     flat = np.full(SHAPE, 7.0)
-    res = correlate(flat, flat, **KW)
+    res = correlate(flat, flat, voxel_size=VS, **KW)
     assert not res.valid.any() and not res.converged
 
 
@@ -239,9 +239,9 @@ def test_initial_guess_and_inputs_untouched(fibres, reference):
 def test_presets_run(fibres, reference, preset):
     shift = (0.4, -0.7, 0.25)
     dfm = _deformed(fibres, sy.translation(shift))
-    res = correlate(reference, dfm, voxel_size=VS, preset=preset, window=16,
+    res = correlate(reference, dfm, voxel_size=VS, settings=preset, window=16,
                     spacing=8 if preset == "fast" else 6)
-    assert res.info["settings"]["interpolation"] == PRESETS[preset]["interpolation"]
+    assert res.settings.interpolation == PRESETS[preset]["interpolation"]
     # The fast preset's trilinear warp adds up to ~0.035 voxel of bias.
     assert np.abs(_errors(res, shift)).max() < POINT_TOL + (0.035 if preset == "fast" else 0)
 
@@ -256,9 +256,10 @@ def test_presets_run(fibres, reference, preset):
         ((np.zeros((12, 40, 40)),) * 2, {"window": 16}, "leave 0 grid point.*--window"),
         ((np.zeros((20, 20, 20)),) * 2, {"window": 8, "spacing": 0}, "spacing"),
         ((np.zeros((20, 20, 20)),) * 2, {"window": 8, "spacing": 2.5}, "whole voxels"),
-        ((np.zeros((20, 20, 20)),) * 2, {"voxel_size": (1, -1, 1), "window": 8}, "voxel_size"),
-        ((np.zeros((20, 20, 20)),) * 2, {"voxel_size": (1, 1), "window": 8}, "voxel_size"),
-        ((np.zeros((20, 20, 20)),) * 2, {"preset": "best", "window": 8}, "preset"),
+        ((np.zeros((20, 20, 20)),) * 2, {"voxel_size": (1, -1, 1), "window": 8}, "voxel size"),
+        ((np.zeros((20, 20, 20)),) * 2, {"voxel_size": (1, 1), "window": 8}, "voxel size"),
+        ((np.zeros((20, 20, 20)),) * 2, {"settings": "best", "window": 8},
+         "unknown preset 'best'"),
         ((np.zeros((20, 20, 20)),) * 2, {"subpixel": "spline", "window": 8}, "subpixel"),
         ((np.zeros((20, 20, 20)),) * 2, {"window": 8, "mask": np.zeros((20, 20, 19), bool)},
          "mask shape"),
@@ -267,7 +268,7 @@ def test_presets_run(fibres, reference, preset):
 )
 def test_bad_input_is_a_clear_error(args, kwargs, message):
     with pytest.raises(InputError, match=message):
-        correlate(*args, **kwargs)
+        correlate(*args, **{"voxel_size": (1.0, 1.0, 1.0), **kwargs})
 
 
 def test_convergence_ignores_points_that_flip_validity():

@@ -82,7 +82,8 @@ def pair():
 @pytest.mark.parametrize("refine_mode", ["gauss-newton", "hybrid", "fft"])
 def test_engine_refinements_agree_on_a_translation(pair, refine_mode):
     ref, dfm, true = pair
-    res = correlate(ref, dfm, window=16, spacing=8, refine=refine_mode)
+    res = correlate(ref, dfm, voxel_size=(1.0, 1.0, 1.0), window=16, spacing=8,
+                    refine=refine_mode)
     methods = [h["method"] for h in res.info["history"]]
     # The first iteration has to search (FFT); the Gauss-Newton step only follows once the
     # warp is within its range; "fft" never uses it, "hybrid" ends on an FFT iteration.
@@ -106,9 +107,10 @@ def test_engine_refinements_agree_on_a_translation(pair, refine_mode):
 def test_presmooth_keeps_a_translation_and_the_inputs(pair):
     ref, dfm, true = pair
     before = ref.copy()
-    res = correlate(ref, dfm, window=16, spacing=8, presmooth=(0.8, 1.0, 1.0))
+    res = correlate(ref, dfm, voxel_size=(1.0, 1.0, 1.0), window=16, spacing=8,
+                    presmooth=(0.8, 1.0, 1.0))
     np.testing.assert_array_equal(ref, before)
-    assert res.info["settings"]["presmooth"] == (0.8, 1.0, 1.0)
+    assert res.settings.presmooth == (0.8, 1.0, 1.0)
     # A low-pass of both volumes does not move the match: tolerances as above.
     err = res.u.reshape(3, -1).T - true
     assert res.valid.all() and np.abs(err).max() < 0.05
@@ -122,4 +124,4 @@ def test_bad_refinement_options_are_input_errors(pair, bad):
 
     ref, dfm, _ = pair
     with pytest.raises(InputError):
-        correlate(ref, dfm, window=16, spacing=8, **bad)
+        correlate(ref, dfm, voxel_size=(1.0, 1.0, 1.0), window=16, spacing=8, **bad)

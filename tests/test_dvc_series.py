@@ -66,11 +66,13 @@ def test_incremental_mode_keeps_the_first_automatic_window(series, monkeypatch):
     monkeypatch.setattr(series_module, "correlate",
                         lambda *a, **kw: calls.append(kw) or real(*a, **kw))
     fields = correlate_series(stacks, mode="incremental", voxel_size=VS, max_iterations=2)
-    first = fields[0].info["settings"]
-    assert first["choice"].source == "automatic" and "window" not in calls[0]
-    assert calls[1]["window"] == first["window"] and calls[1]["spacing"] == first["spacing"]
-    # The composed field keeps the volumes' voxel size and shape.
+    first = fields[0].settings
+    assert fields[0].info["settings"]["choice"].source == "automatic"
+    assert "window" not in calls[0]
+    assert calls[1]["window"] == first.window and calls[1]["spacing"] == first.spacing
+    # The composed field keeps the volumes' voxel size and shape, and the window.
     assert fields[1].voxel_size == VS and fields[1].volume_shape == SHAPE
+    assert fields[1].settings.window == first.window
 
 
 def test_sample_field_is_trilinear_and_honest():

@@ -15,6 +15,7 @@ from dvcpipe.dvc import (
     MIN_GRID_POINTS,
     MIN_WINDOW,
     PRESETS,
+    ResolvedSettings,
     Settings,
     WindowChoice,
     correlate,
@@ -54,10 +55,19 @@ def test_from_preset_overrides_and_defaults():
     assert t.window == (12, 12, 12) and t.spacing == (3, 6, 6)
     with pytest.raises(AttributeError):
         t.window = (8, 8, 8)
-    # A unit given replaces the preset's other unit; replace() checks like the original.
-    assert t.replace(window=None, window_um=5.0).window_um == 5.0
+    # A unit given replaces the other unit's value; with_overrides checks like the
+    # original, from a mapping or keywords, None keeping a value.
+    um = t.with_overrides(window_um=5.0)
+    assert um.window_um == 5.0 and um.window is None and um.spacing == (3, 6, 6)
+    assert um.with_overrides({"spacing_um": 2.0, "tolerance": None}).spacing is None
+    assert um.with_overrides({}) is um and um.tolerance == t.tolerance
     with pytest.raises(InputError, match="not both"):
-        t.replace(window_um=5.0)
+        t.with_overrides(window=8, window_um=5.0)
+    with pytest.raises(InputError, match=r"unknown setting\(s\) \['preset', 'windw'\]; "
+                       r"choose from \[.*'window'"):
+        t.with_overrides({"windw": 8}, preset="fast")
+    with pytest.raises(InputError, match="mapping"):
+        t.with_overrides([("window", 8)])
     text = describe_presets()
     for name in PRESETS:
         assert f"{name}: target {PRESETS[name]['target_error']:g} voxel" in text
@@ -176,8 +186,11 @@ def test_automatic_run_recovers_a_translation_and_meets_its_prediction(iso):
     res = correlate(ref, dfm, voxel_size=vs)
     choice = res.info["settings"]["choice"]
     assert isinstance(choice, WindowChoice) and choice.source == "automatic" and choice.met
-    assert res.info["settings"]["window"] == choice.window
+    assert res.settings.window == choice.window and res.settings.spacing == choice.spacing
+    assert res.settings.window_um == choice.window_um and res.settings.voxel_size == vs
     assert res.voxel_size == vs and res.volume_shape == shape
+    assert set(res.info["settings"]) == {"window_um", "spacing_um", "passes_windows",
+                                         "initial", "masked", "workers", "choice"}
     assert res.converged and res.valid.mean() > 0.9 and min(res.shape) >= MIN_GRID_POINTS
     err = (res.u - np.array(shift)[:, None, None, None])[:, res.valid]
     # Bias (the mean over points) within 0.01 voxel as in test_dvc_engine. The prediction
@@ -197,14 +210,23 @@ def test_automatic_run_recovers_a_translation_and_meets_its_prediction(iso):
 def test_settings_and_keywords_combine():
     rng = np.random.default_rng(1)
     a = rng.normal(size=(24, 24, 24)).astype(np.float32)
-    with pytest.raises(InputError, match=r"settings must be a dvcpipe\.dvc\.Settings"):
-        correlate(a, a, settings={"window": 8})
+    vs = (1.0, 1.0, 1.0)
+    with pytest.raises(InputError, match=r"settings must be a dvcpipe\.dvc\.Settings or a "
+                       r"preset name, got dict"):
+        correlate(a, a, voxel_size=vs, settings={"window": 8})
     with pytest.raises(InputError, match="workers"):
-        correlate(a, a, window=8, workers=0)
-    res = correlate(a, a, settings=Settings.from_preset("fast", window=12), window=8,
-                    max_iterations=1)
-    assert res.info["settings"]["window"] == (8, 8, 8)
-    assert res.info["settings"]["interpolation"] == "linear"
+        correlate(a, a, voxel_size=vs, window=8, workers=0)
+    with pytest.raises(InputError, match=r"unknown setting\(s\) \['preset'\]"):
+        correlate(a, a, voxel_size=vs, window=8, preset="fast")
+    res = correlate(a, a, voxel_size=vs, settings=Settings.from_preset("fast", window=12),
+                    window=8, max_iterations=1)
+    assert res.settings.window == (8, 8, 8) and res.settings.interpolation == "linear"
+    assert res.settings.preset == "fast" and res.settings.max_iterations == 1
+    # A preset by name, a window in µm replacing the preset's automatic one.
+    named = correlate(a, a, voxel_size=(2.0, 1.0, 1.0), settings="accurate", window_um=8.0,
+                      max_iterations=1)
+    assert named.settings.window == (4, 8, 8) and named.settings.interpolation == "quintic"
+    assert named.info["settings"]["window_um"] == 8.0
 
 
 def test_compile_notice_only_when_kernels_are_not_cached(monkeypatch, capsys):
@@ -230,10 +252,18 @@ def test_field_voxel_size_and_volume_shape_are_optional_and_checked():
     assert bare.voxel_size is None and bare.volume_shape is None
     full = DisplacementField(**parts, voxel_size=[2, 1, 1], volume_shape=np.array([8, 9, 9]))
     assert full.voxel_size == (2.0, 1.0, 1.0) and full.volume_shape == (8, 9, 9)
-    with pytest.raises(ValueError, match="voxel_size"):
+    with pytest.raises(ValueError, match="voxel size"):
         DisplacementField(**parts, voxel_size=(1.0, 0.0, 1.0))
     with pytest.raises(ValueError, match="volume_shape"):
         DisplacementField(**parts, volume_shape=(8, 9))
+    # The resolved settings carry the voxel size; a second, different one is an error.
+    rs = ResolvedSettings.from_record({"window": 8, "spacing": 4, "voxel_size": (2, 1, 1)})
+    typed = DisplacementField(**parts, settings=rs)
+    assert typed.voxel_size == (2.0, 1.0, 1.0) and typed.settings is rs
+    with pytest.raises(ValueError, match="differs"):
+        DisplacementField(**parts, voxel_size=(1, 1, 1), settings=rs)
+    with pytest.raises(ValueError, match="ResolvedSettings"):
+        DisplacementField(**parts, settings={"window": 8})
 
 
 def test_automatic_window_warns_when_the_volume_caps_it():
@@ -269,6 +299,52 @@ def test_max_window_um_caps_the_automatic_window_below_its_floor():
     assert given.window == (6, 20, 20)
     with pytest.raises(InputError, match="max_window_um"):
         Settings(max_window_um=0.0)
+
+
+def test_resolved_settings_in_um_and_back():
+    rs = ResolvedSettings.from_record({"window": [6, 20, 20], "spacing": [3, 10, 10],
+                                       "voxel_size": [2.5, 0.7, 0.7], "refine": "hybrid",
+                                       "preset": "fast", "choice": "ignored"})
+    assert rs.window_um == pytest.approx((15.0, 14.0, 14.0))
+    assert rs.spacing_um == pytest.approx((7.5, 7.0, 7.0))
+    # Half a window plus a grid spacing: the box a sample between grid points depends on.
+    assert rs.clearance_box_um == pytest.approx((15.0, 14.0, 14.0))
+    # Unrecorded settings are the defaults; as Settings, the window is given in voxels.
+    assert rs.passes == Settings().passes and rs.refine == "hybrid"
+    back = rs.as_settings()
+    assert back.window == rs.window and back.window_um is None and back.preset == "fast"
+    _, ref = _volume((24, 48, 48), (2.5, 0.7, 0.7))
+    again, _ = back.resolve(ref, rs.voxel_size)
+    assert again == rs
+    with pytest.raises(InputError, match="needs spacing, voxel_size"):
+        ResolvedSettings.from_record({"window": 8})
+
+
+def test_room_caps_the_automatic_window():
+    shape, vs = (24, 96, 96), (2.5, 0.7, 0.7)
+    _, ref = _volume(shape, vs, psf=(1.5, 0.6, 0.6))
+    free, _ = Settings().resolve(ref, vs)
+    seen = []
+
+    def room(candidate):
+        seen.append(candidate.window)
+        assert candidate.spacing == tuple(max(1, round(w / 2)) for w in candidate.window)
+        return max(candidate.window_um) <= 12.6
+
+    capped, choice = Settings().resolve(ref, vs, room=room)
+    assert seen[0] == free.window and max(free.window_um) > 12.6
+    # The cap is lowered by one finest voxel (0.7 µm) at a time from the free window's
+    # largest edge; the window chosen under it passes.
+    assert capped.max_window_um == pytest.approx(max(free.window_um) - 0.7 * (
+        round((max(free.window_um) - capped.max_window_um) / 0.7)))
+    assert max(capped.window_um) <= 12.6 and capped.window == choice.window
+    assert capped == Settings(max_window_um=capped.max_window_um).resolve(ref, vs)[0]
+    # Nothing passes: the first choice stays. A given window or cap is left alone.
+    assert Settings().resolve(ref, vs, room=lambda c: False)[0] == free
+    given = Settings(window=(6, 20, 20)).resolve(ref, vs, room=lambda c: 1 / 0)[0]
+    assert given.window == (6, 20, 20) and given.max_window_um is None
+    cap = Settings(max_window_um=15.0).resolve(ref, vs, room=lambda c: 1 / 0)[0]
+    assert cap.max_window_um == 15.0
 
 
 def test_automatic_window_leaves_five_points_where_the_volume_allows():

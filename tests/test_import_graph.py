@@ -1,4 +1,4 @@
-"""The package's import graph: no cycles, and the computing rooms import no I/O or figures.
+"""The package's import graph: no cycles, the floors of the plan, imports at module top.
 
 The graph is read from the source (every ``import``, at module level or inside a function),
 so a lazy import that would close a cycle counts too; a fresh interpreter then imports every
@@ -108,9 +108,10 @@ def test_no_import_cycle_in_the_package():
     assert _cycles(GRAPH) == []
 
 
-@pytest.mark.parametrize("room", ["dvcpipe.network"])
+@pytest.mark.parametrize("room", ["dvcpipe.dvc", "dvcpipe.fit", "dvcpipe.network"])
 def test_computing_rooms_import_no_io_plots_pipelines_or_cli(room):
-    banned = ("dvcpipe.io", "dvcpipe.plots", "dvcpipe.pipelines", "dvcpipe.cli")
+    banned = ("dvcpipe.io", "dvcpipe.paths", "dvcpipe.workflow", "dvcpipe.plots",
+              "dvcpipe.viewer", "dvcpipe.pipelines", "dvcpipe.cli")
     bad = {m: sorted(i for i in deps if i.startswith(banned))
            for m, deps in GRAPH.items() if m == room or m.startswith(room + ".")}
     assert {m: d for m, d in bad.items() if d} == {}
@@ -132,10 +133,10 @@ FLOORS = {
     "dvcpipe.viewer": 4, "dvcpipe.pipelines": 4,
     "dvcpipe.cli": 5,
 }
-# Same-floor arrows the plan allows: the scenes' exponents, the paths on dvc's field, and on
-# the ground floor the atomic writers' InputError and the synthetic series written through them.
-SIDEWAYS = {("dvcpipe.network", "dvcpipe.fit"), ("dvcpipe.paths", "dvcpipe.dvc"),
-            ("dvcpipe.atomic", "dvcpipe.errors"), ("dvcpipe.synthetic", "dvcpipe.atomic")}
+# Same-floor arrows the plan allows: the scenes' exponents, and on the ground floor the
+# InputError of the atomic writers and of the synthetic series, written through the writers.
+SIDEWAYS = {("dvcpipe.network", "dvcpipe.fit"), ("dvcpipe.atomic", "dvcpipe.errors"),
+            ("dvcpipe.synthetic", "dvcpipe.errors"), ("dvcpipe.synthetic", "dvcpipe.atomic")}
 
 
 def _room(module: str) -> str | None:
@@ -146,6 +147,7 @@ def _room(module: str) -> str | None:
 def test_every_room_is_on_a_floor():
     rooms = {".".join(m.split(".")[:2]) for m in MODULES if m.count(".") >= 1}
     assert rooms - set(FLOORS) == set()
+    assert set(FLOORS) - rooms == set()
 
 
 def test_rooms_import_only_downwards():
@@ -160,6 +162,39 @@ def test_rooms_import_only_downwards():
 def test_nothing_imports_the_cli():
     assert sorted(m for m, deps in GRAPH.items() if not m.startswith("dvcpipe.cli")
                   and any(d.startswith("dvcpipe.cli") for d in deps)) == []
+
+
+def _package_import(node: ast.AST) -> bool:
+    if isinstance(node, ast.ImportFrom):
+        return node.level > 0 or (node.module or "").split(".")[0] == "dvcpipe"
+    return isinstance(node, ast.Import) and any(a.name.split(".")[0] == "dvcpipe"
+                                                for a in node.names)
+
+
+def test_package_imports_sit_at_module_top():
+    # An import inside a function hides a floor from whoever reads the module's head.
+    bad = set()
+    for path in MODULES.values():
+        for fn in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                bad.update(f"{path.relative_to(ROOT.parent)}:{node.lineno}"
+                           for node in ast.walk(fn) if _package_import(node))
+    assert not bad, "package imports inside functions:\n" + "\n".join(sorted(bad))
+
+
+def test_cli_help_imports_no_subcommand():
+    # `dvcpipe --help` lists every subcommand without importing its module, and so without
+    # what the subcommands run on.
+    done = subprocess.run([sys.executable, "-X", "importtime", "-m", "dvcpipe.cli", "--help"],
+                          capture_output=True, text=True, timeout=120, check=True)
+    loaded = {line.rsplit("|", 1)[-1].strip() for line in done.stderr.splitlines()
+              if line.startswith("import time:")}
+    commands = {m for m in MODULES if m.startswith("dvcpipe.cli.")
+                and m.rsplit(".", 1)[-1] not in ("__main__", "_options")}
+    assert sorted(commands & loaded) == []
+    assert sorted({"matplotlib", "numba", "pandas", "zarr"} & loaded) == []
+    listed = done.stdout.split()
+    assert all(m.rsplit(".", 1)[-1] in listed for m in commands)
 
 
 def test_tests_take_only_main_from_the_cli():

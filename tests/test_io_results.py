@@ -8,12 +8,15 @@ The VTK files are parsed back with xml.etree and decoded independently of the wr
 from __future__ import annotations
 
 import base64
+import dataclasses
+import json
 import xml.etree.ElementTree as ET
 
 import numpy as np
 import pytest
 
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.settings import ResolvedSettings
 from dvcpipe.errors import InputError
 from dvcpipe.io.results import DisplacementStore, read_displacements, write_displacements
 from dvcpipe.io.vtk import write_vtk
@@ -134,6 +137,57 @@ def test_store_of_another_run_is_not_mixed(tmp_path, fmt):
     assert back[0].info["attrs"]["settings"] == {"window": 16}
     np.testing.assert_array_equal(back[1].u, make_field(5).u)
     assert sorted(p.name for p in tmp_path.iterdir()) == [f"s.{fmt}", f"s.{fmt}.lock"]
+
+
+def _rewrite_meta(path, fmt, change) -> None:
+    """Apply `change(meta)` to a store's attributes in place (to fake an older store)."""
+    if fmt == "zarr":
+        import zarr
+
+        group = zarr.open_group(path, mode="r+")
+        meta = dict(group.attrs)
+        change(meta)
+        group.attrs.put(meta)
+        return
+    with np.load(path, allow_pickle=False) as npz:
+        arrays = {name: npz[name] for name in npz.files}
+    meta = json.loads(str(arrays.pop("attrs_json")))
+    change(meta)
+    np.savez_compressed(path, attrs_json=np.array(json.dumps(meta)), **arrays)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_resolved_settings_round_trip_and_older_records(tmp_path, fmt):
+    rs = ResolvedSettings.from_record({"window": [8, 16, 16], "spacing": [4, 8, 4],
+                                       "voxel_size": [2.0, 0.5, 0.5], "refine": "hybrid",
+                                       "max_window_um": 9.0, "preset": "fast"})
+    typed = dataclasses.replace(make_field(0), settings=rs, volume_shape=(20, 40, 40))
+    path = write_displacements(tmp_path / f"r.{fmt}", [typed, make_field(1)])
+    back = read_displacements(path)
+    assert back[0].settings == rs and back[0].voxel_size == rs.voxel_size
+    assert back[0].info["settings"] == {"window": [32, 32, 16]}  # the caller's own record
+    assert back[1].settings is None and back[1].voxel_size is None
+
+    # Format 2 kept the settings in each field's info["settings"], as correlate wrote them
+    # (or, in fields built elsewhere, only a window and the voxel size): they come back
+    # typed, the record keeping what they do not hold.
+    full = {**dataclasses.asdict(rs), "voxel_size": [2.0, 0.5, 0.5], "window_um": None,
+            "passes_windows": [[16, 32, 32], [8, 16, 16]], "choice": {"source": "µm"}}
+
+    def older(meta):
+        del meta["resolved_settings"]
+        meta["dvcpipe"]["format"] = "dvcpipe.displacements/2"
+        meta["time_info"]["0"]["settings"] = json.loads(json.dumps(full))
+        meta["time_info"]["1"]["settings"] = {"window": [8, 16, 16], "voxel_size": [2, 1, 1]}
+
+    _rewrite_meta(path, fmt, older)
+    old = read_displacements(path)
+    assert old[0].settings == rs and old[0].voxel_size == rs.voxel_size
+    assert old[0].info["settings"] == {"window_um": None, "passes_windows": [[16, 32, 32],
+                                       [8, 16, 16]], "choice": {"source": "µm"}}
+    # No spacing recorded: the grid's step (8, 4, 2 µm) in voxels of the record's size.
+    assert old[1].settings.window == (8, 16, 16) and old[1].settings.spacing == (4, 4, 2)
+    assert old[1].voxel_size == (2.0, 1.0, 1.0) and old[1].info["settings"] == {}
 
 
 @pytest.mark.parametrize("fmt", FORMATS)

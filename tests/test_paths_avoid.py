@@ -6,7 +6,7 @@ import warnings
 import numpy as np
 import pytest
 
-from dvcpipe.dvc import DisplacementField
+from dvcpipe.dvc import DisplacementField, ResolvedSettings
 from dvcpipe.errors import InputError
 from dvcpipe.fit import FitOptions, fit_cells
 from dvcpipe.paths import (
@@ -46,10 +46,10 @@ def _field(centre=CENTRE, window=WINDOW, invalid=None):
         valid &= ~invalid
     rs = np.where(r > 0, r, 1.0)
     u = np.where(valid, -(R_CELL / rs) ** 2 * d / rs, np.nan)
-    info = {} if window is None else {"settings": {"window": [window] * 3,
-                                                   "voxel_size": [1.0, 1.0, 1.0]}}
+    settings = None if window is None else ResolvedSettings.from_record(
+        {"window": window, "spacing": H, "voxel_size": (1.0, 1.0, 1.0)})
     return DisplacementField(grid=g, u=u, quality=np.where(valid, 0.9, np.nan), valid=valid,
-                             info=info)
+                             settings=settings)
 
 
 def _closest(centre, d, s, e, b):

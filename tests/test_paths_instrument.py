@@ -5,7 +5,7 @@ import warnings
 import numpy as np
 import pytest
 
-from dvcpipe.dvc import DisplacementField
+from dvcpipe.dvc import DisplacementField, ResolvedSettings
 from dvcpipe.fit import FitOptions, fit_cells
 from dvcpipe.paths import CellBody, PathSpec, make_paths
 from dvcpipe.paths.instrument import window_shape
@@ -17,16 +17,18 @@ WINDOW_VOX = (16, 16, 16)
 W_UM = np.array(WINDOW_VOX) * np.array(VS)
 
 
-def _grid_field(u_of, spacing, shape, centre, radius):
+def _grid_field(u_of, spacing, shape, centre, radius, window=WINDOW_VOX):
     g = [np.arange(n) * h for n, h in zip(shape, spacing, strict=True)]
     z, y, x = np.meshgrid(*g, indexing="ij")
     pts = np.stack([z, y, x], axis=-1)
     valid = np.linalg.norm(pts - centre, axis=-1) >= radius
     u = np.moveaxis(u_of(pts), -1, 0)
+    settings = ResolvedSettings.from_record(
+        {"window": list(window), "voxel_size": list(VS),
+         "spacing": [round(h / d) for h, d in zip(spacing, VS, strict=True)]})
     return DisplacementField(grid=g, u=np.where(valid, u, np.nan),
                              quality=np.where(valid, 0.9, np.nan), valid=valid,
-                             info={"settings": {"window": list(WINDOW_VOX),
-                                                "voxel_size": list(VS)}})
+                             settings=settings)
 
 
 def _box_mean(points, centre, n, w_um, m=24):
@@ -63,8 +65,8 @@ def test_model_is_the_window_mean_and_its_second_order_bias():
     np.testing.assert_allclose(got - 1.0, expected - 1.0, rtol=0.15)
     # A cube of the same volume: the second-order terms cancel (each component of
     # r^-2 r_hat is harmonic): within 1e-3 of r^-2 beyond 40 µm.
-    cube = _grid_field(lambda p: np.zeros(p.shape), spacing, shape, centre, 6.0)
-    cube.info["settings"] = {"window": [8, 20, 20], "voxel_size": list(VS)}
+    cube = _grid_field(lambda p: np.zeros(p.shape), spacing, shape, centre, 6.0,
+                       window=(8, 20, 20))
     np.testing.assert_allclose(window_shape(cube, paths)(r[far], 2.0) * r[far] ** 2, 1.0,
                                atol=1e-3)
     # Between the paths' radii (a plotted curve) the correction is interpolated in log r.

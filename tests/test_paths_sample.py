@@ -1,9 +1,16 @@
 """Radial paths, interpolation over valid grid points, u(r) averaging and noise estimates."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from dvcpipe.dvc import DisplacementField, interpolate_field, interpolate_field_reference
+from dvcpipe.dvc import (
+    DisplacementField,
+    ResolvedSettings,
+    interpolate_field,
+    interpolate_field_reference,
+)
 from dvcpipe.errors import InputError
 from dvcpipe.paths import (
     CellBody,
@@ -324,8 +331,14 @@ def test_auto_directions_prefer_fine_axes():
 
 
 def _with_window(field, window_vox, vs=(1.0, 1.0, 1.0)):
-    field.info["settings"] = {"window": list(window_vox), "voxel_size": list(vs)}
-    return field
+    return dataclasses.replace(field, settings=_resolved(field, window_vox, vs))
+
+
+def _resolved(field, window_vox, vs):
+    spacing = [max(1, round(float(g[1] - g[0]) / d)) for g, d in zip(field.grid, vs,
+                                                                     strict=True)]
+    return ResolvedSettings.from_record({"window": list(window_vox), "spacing": spacing,
+                                         "voxel_size": list(vs)})
 
 
 def test_default_start_clears_the_cell_by_half_a_window():
@@ -467,8 +480,8 @@ def test_room_for_paths_counts_what_path_placement_finds(window):
                              indexing="ij")
     mask = (zz - centre[0]) ** 2 + (yy - centre[1]) ** 2 + (xx - centre[2]) ** 2 <= 36.0
     body = CellBody(centre_um=centre, radius_um=6.0, mask=mask, method="mask")
-    room = room_for_paths(body, volume_shape=shape, voxel_size=vs, window=window,
-                          spacing=spacing)
+    room = room_for_paths(body, ResolvedSettings.from_record(
+        {"window": window, "spacing": spacing, "voxel_size": vs}), volume_shape=shape)
     grid = make_grid(shape, window, spacing)
     g = [c * d for c, d in zip(grid.centres, vs, strict=True)]
     n = tuple(len(c) for c in g)

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from dvcpipe.errors import InputError
+from dvcpipe.io import parse_channel
+
 
 def positive_int(text: str) -> int:
     """argparse type: an integer >= 1."""
@@ -43,17 +46,12 @@ def triple(values: list[int] | None, flag: str) -> int | tuple[int, int, int] | 
     if values is None:
         return None
     if len(values) not in (1, 3):
-        from dvcpipe.errors import InputError
-
         raise InputError(f"{flag} takes one value or three (z y x), got {len(values)}")
     return values[0] if len(values) == 1 else tuple(values)
 
 
 def channel(text: str) -> int | str:
     """argparse type: a channel index or a channel name (`dvcpipe.io.parse_channel`)."""
-    from dvcpipe.errors import InputError
-    from dvcpipe.io import parse_channel
-
     try:
         return parse_channel(text)
     except InputError as exc:

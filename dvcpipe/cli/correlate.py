@@ -18,6 +18,8 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from dvcpipe import workflow
+from dvcpipe.atomic import check_inputs_untouched, check_outputs_free, check_writable
 from dvcpipe.cli._options import (
     add_batch_options,
     channel,
@@ -25,14 +27,16 @@ from dvcpipe.cli._options import (
     positive_int,
     triple,
 )
+from dvcpipe.dvc import PRESETS, Settings, describe_presets
+from dvcpipe.io import write_vtk
+from dvcpipe.io.vtk import vtk_outputs
+from dvcpipe.workflow import CellSpec, SeriesSource, cells_mask, field_of_view, file_id
 
 HELP = "3D displacement fields between a reference stack and each later stack (DVC)"
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add the ``correlate`` subcommand to `sub` and return its parser."""
-    from dvcpipe.dvc import PRESETS, describe_presets
-
     p = sub.add_parser(
         "correlate", help=HELP, description=HELP[0].upper() + HELP[1:] + ".",
         epilog="Presets and the automatic window:\n" + describe_presets() + "\n"
@@ -88,27 +92,15 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe correlate`` with parsed `args`; return the exit status."""
-    from dvcpipe.atomic import check_inputs_untouched, check_outputs_free, check_writable
-    from dvcpipe.io import write_vtk
-    from dvcpipe.io.vtk import vtk_outputs
-    from dvcpipe.workflow import (
-        CellSpec,
-        SeriesSource,
-        cells_mask,
-        correlate_to_store,
-        field_of_view,
-        file_id,
-    )
-
     # Before anything is read or computed: --overwrite replaces an output whole, so no
     # output may be, hold or lie inside an input; and each output must be writable.
     check_inputs_untouched([args.out, args.vtk], [*args.stacks, args.cell_mask])
     for out in (args.out, args.vtk):
         if out is not None:
             check_writable(out)
-    settings = {"preset": args.preset, "window": triple(args.window, "--window"),
-                "spacing": triple(args.spacing, "--spacing"),
-                "window_um": args.window_um, "spacing_um": args.spacing_um}
+    settings = Settings.from_preset(args.preset, window=triple(args.window, "--window"),
+                                    spacing=triple(args.spacing, "--spacing"),
+                                    window_um=args.window_um, spacing_um=args.spacing_um)
     source = SeriesSource(tuple(str(p) for p in args.stacks), channel=args.channel,
                           voxel_size=tuple(args.voxel_size) if args.voxel_size else None,
                           axes=args.axes, scene=args.scene)
@@ -134,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
     if args.vtk is not None:
         check_outputs_free(vtk_outputs(args.vtk, n_times), args.overwrite)
     with _terminate_as_interrupt():
-        fields = correlate_to_store(
+        # Looked up at call time, so that a patched runner is the one called.
+        fields = workflow.correlate_to_store(
             source, args.out, settings=settings, mode=args.mode, mask=mask, cells=cells,
             provenance=provenance, workers=args.workers, threads=args.threads,
             scheduler=args.scheduler, progress=not args.no_progress,

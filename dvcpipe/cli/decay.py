@@ -11,10 +11,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import pandas as pd
+
+from dvcpipe.atomic import check_inputs_untouched, check_writable, replaced_dir
+from dvcpipe.cli import COMMANDS
 from dvcpipe.cli._options import channel, positive_float
 from dvcpipe.errors import InputError
+from dvcpipe.fit import FitOptions
+from dvcpipe.io.results import read_store_attrs
+from dvcpipe.paths import PathSpec
+from dvcpipe.pipelines import experiment, run_pipeline
+from dvcpipe.pipelines.decay import OUTPUTS, Config, format_table
+from dvcpipe.workflow import CellSpec, read_cells_table
 
-HELP = "fit u = A r^-n, the reference power and A r^-n + B r^n to each cell's u(r)"
+HELP = COMMANDS["decay"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -115,8 +125,6 @@ _CORRELATE_ONLY = ("centre", "radius", "cell_channel", "cell_channel_index", "ce
 
 
 def _cells(args: argparse.Namespace, attrs: dict):
-    from dvcpipe.workflow import CellSpec, read_cells_table
-
     given = [x is not None for x in (args.centre, args.cell_mask, args.cells)]
     if sum(given) > 1 or (any(given) and args.cell_channel is not None):
         raise InputError("give one of --centre, --cell-mask, --cells, --cell-channel to "
@@ -145,32 +153,25 @@ def _cells(args: argparse.Namespace, attrs: dict):
 
 
 def _experiment(args: argparse.Namespace):
-    from dvcpipe.fit import FitOptions
-    from dvcpipe.io.results import read_displacements
-    from dvcpipe.paths import PathSpec
-    from dvcpipe.pipelines import experiment as ex
-
-    attrs = read_displacements(args.input)[0].info.get("attrs", {})
+    attrs = read_store_attrs(args.input)
     cells, cell_stack, cell_channel = _cells(args, attrs)
-    if args.noise_from == "given" and args.noise_sd is None:
-        raise InputError("--noise-from given needs --noise-sd (µm per grid point)")
     spec = PathSpec(n_paths=args.paths, directions=args.direction, start_um=args.path_start,
                     length_um=args.path_length, step_um=args.path_step,
                     truncate=args.truncate_paths, times=args.times)
-    return ex.Config(
-        input=ex.InputConfig(store=args.input, cell_stack=cell_stack,
-                             cell_channel=cell_channel),
+    return experiment.Config(
+        input=experiment.InputConfig(store=args.input, cell_stack=cell_stack,
+                                     cell_channel=cell_channel),
         cells=cells, paths=spec, decay_dir=".",
-        noise=ex.NoiseConfig(method=args.noise_from,
-                             point_sd_um=args.noise_sd if args.noise_from == "given" else None,
-                             snr=args.snr),
+        noise=experiment.NoiseConfig(
+            method=args.noise_from,
+            point_sd_um=args.noise_sd if args.noise_from == "given" else None, snr=args.snr),
         fit=FitOptions(method=args.method, reference_power=args.reference_power,
                        r_min=args.r_min, r_max=args.r_max, n_boot=args.bootstrap,
                        seed=args.seed),
-        drift=ex.DriftConfig(method=args.drift or "fit"),
-        neighbours=ex.NeighboursConfig(method=args.neighbours or "subtract"),
-        transfer=ex.TransferConfig(method=args.transfer or "calibrate"),
-        dvc=ex.DVCConfig(mask_cells=False))
+        drift=experiment.DriftConfig(method=args.drift or "fit"),
+        neighbours=experiment.NeighboursConfig(method=args.neighbours or "subtract"),
+        transfer=experiment.TransferConfig(method=args.transfer or "calibrate"),
+        dvc=experiment.DVCConfig(mask_cells=False))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -180,12 +181,6 @@ def run(args: argparse.Namespace) -> int:
     one is written (`dvcpipe.atomic.replaced_dir`): a failed run leaves the old outputs
     as they were, and ``--overwrite`` leaves no file of the old run beside the new ones.
     """
-    from dvcpipe.atomic import check_inputs_untouched, check_writable, replaced_dir
-    from dvcpipe.fit import FitOptions
-    from dvcpipe.pipelines import experiment as ex
-    from dvcpipe.pipelines import run_pipeline
-    from dvcpipe.pipelines.decay import OUTPUTS, Config, format_table
-
     store = args.input.suffix.lower() in (".zarr", ".npz")
     if not store:
         used = [f"--{n.replace('_', '-')}" for n in _CORRELATE_ONLY
@@ -204,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
         n_boot=args.bootstrap, seed=args.seed)
     # Every name either kind of run writes: a table run over an earlier store analysis
     # replaces its profiles and figures too, instead of leaving them beside new fits.
-    names = (*ex.OUTPUTS, *OUTPUTS, "cells")
+    names = (*experiment.OUTPUTS, *OUTPUTS, "cells")
     with replaced_dir(args.out, args.overwrite, outputs=names, inputs=inputs) as stage:
         if store:
             summary = run_pipeline(_experiment(args), stage, overwrite=True,
@@ -212,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
         else:
             summary = run_pipeline(Config(input=args.input, fit=fit), stage,
                                    overwrite=True, progress=False, echo=False)
-            table = format_table(_read_fits(stage / "fits.csv"), summary)
+            table = format_table(pd.read_csv(stage / "fits.csv"), summary)
     if store:
         noise = summary["noise"]
         print(f"noise: {noise['point_sd_um']:.2g} µm per grid point ({noise['method']}), "
@@ -223,9 +218,3 @@ def run(args: argparse.Namespace) -> int:
         print(table)
         print(f"wrote {', '.join(str(args.out / n) for n in OUTPUTS)}")
     return 0
-
-
-def _read_fits(path: Path):
-    import pandas as pd
-
-    return pd.read_csv(path)

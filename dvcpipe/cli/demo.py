@@ -3,11 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 
-from dvcpipe.cli._options import HelpFormatter, add_batch_options
+import pandas as pd
 
-HELP = "synthetic contracting cell in a fibrous gel: correlate → sample → decay, truth vs fit"
+from dvcpipe.atomic import atomic_path, check_output_dir, check_outputs_free
+from dvcpipe.cli import COMMANDS
+from dvcpipe.cli._options import HelpFormatter, add_batch_options
+from dvcpipe.pipelines import run_pipeline
+from dvcpipe.pipelines.config import to_toml
+from dvcpipe.synthetic import demo_sections, write_series
+
+HELP = COMMANDS["demo"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -31,19 +39,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe demo`` with parsed `args`; return the exit status."""
-    import time
-
-    import pandas as pd
-
-    from dvcpipe.atomic import atomic_path, check_outputs_free
-    from dvcpipe.errors import InputError
-    from dvcpipe.pipelines import run_pipeline
-    from dvcpipe.pipelines.config import to_toml
-    from dvcpipe.synthetic import demo_sections, write_series
-
     out = args.out
-    if out.exists() and not out.is_dir():
-        raise InputError(f"--out {out} exists and is not a directory")
+    check_output_dir(out)
     check_outputs_free([out / "experiment.toml", out / "results"], args.overwrite)
     start = time.perf_counter()
     print(f"writing the synthetic series to {out} ...")

@@ -6,9 +6,12 @@ import argparse
 import json
 from pathlib import Path
 
+from dvcpipe.atomic import json_safe
+from dvcpipe.cli import COMMANDS
 from dvcpipe.cli._options import HelpFormatter, add_batch_options
+from dvcpipe.pipelines import run_pipeline
 
-HELP = "run a pipeline file (kind = decay, experiment, simulate, ...)"
+HELP = COMMANDS["run"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -32,9 +35,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe run`` with parsed `args`; return the exit status."""
-    from dvcpipe.atomic import json_safe
-    from dvcpipe.pipelines import run_pipeline
-
     out = args.out if args.out is not None else Path("results") / args.pipeline.stem
     summary = run_pipeline(args.pipeline, out, overwrite=args.overwrite,
                            scheduler=args.scheduler, workers=args.workers,

@@ -9,7 +9,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dvcpipe.batch import BatchError
+from dvcpipe.cli import COMMANDS
 from dvcpipe.cli._options import add_batch_options
+from dvcpipe.errors import InputError
+from dvcpipe.pipelines import load_pipeline, run_pipeline
+from dvcpipe.pipelines.simulate import format_summary
 
 __all__ = ["add_parser", "run"]
 
@@ -18,7 +23,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add the ``simulate`` subcommand to `subparsers` and return its parser."""
     p = subparsers.add_parser(
         "simulate",
-        help="run a fibre-network model sweep (e.g. pipelines/fig3_circle.toml)",
+        help=COMMANDS["simulate"],
         description="Run every combination of a scene's swept parameters, store each run as "
         "it finishes (DIR/runs/), and write runs.csv, summary.csv and the n-versus-parameter "
         "figure. A rerun skips finished runs. The file is read as 'dvcpipe run' reads it "
@@ -35,11 +40,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe simulate`` with parsed `args`; return the exit status."""
-    from dvcpipe.batch import BatchError
-    from dvcpipe.errors import InputError
-    from dvcpipe.pipelines import load_pipeline, run_pipeline
-    from dvcpipe.pipelines.simulate import format_summary
-
     module, config = load_pipeline(args.pipeline)
     if module.__name__ != "dvcpipe.pipelines.simulate":
         raise InputError(f"{args.pipeline}: kind must be \"simulate\", got {config.kind!r}; "

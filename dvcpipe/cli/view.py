@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dvcpipe.cli import COMMANDS
 from dvcpipe.cli._options import HelpFormatter
+from dvcpipe.viewer import show_store
 
-HELP = "show a correlate store (.zarr or .npz) in napari: reference volume, vectors, quality"
+HELP = COMMANDS["view"]
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -27,9 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dvcpipe view`` with parsed `args`; return the exit status."""
-    from dvcpipe.viewer import show_store
-
     show_store(args.store, vector_scale=args.vector_scale)
+    # napari is an optional extra, imported only here: show_store has found it installed.
     import napari
 
     napari.run()

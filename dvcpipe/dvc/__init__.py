@@ -2,15 +2,22 @@
 
 Public surface
 --------------
-correlate(reference, deformed, *, voxel_size, settings, preset, window, spacing, workers, ...)
-    -> DisplacementField. Iterative correlation with symmetric warping (an FFT search,
-    then direct sums next to zero lag); see `dvcpipe.dvc.engine`.
+correlate(reference, deformed, *, voxel_size, settings=None, mask, initial, workers,
+          progress, **overrides) -> DisplacementField
+    Iterative correlation with symmetric warping (an FFT search, then direct sums next to
+    zero lag); `settings` a `Settings` or a preset name, any setting as an override
+    keyword; see `dvcpipe.dvc.engine`.
 correlate_series(stacks, *, mode="cumulative" | "incremental", ...) -> list[DisplacementField]
 Settings
-    Every knob, frozen: ``Settings.from_preset(name, **overrides)``; window and spacing in
-    voxels, in µm (``window_um``, ``spacing_um``) or automatic;
-    ``settings.resolve(reference, voxel_size, *, mask) -> (ResolvedSettings, WindowChoice)``.
-    See `dvcpipe.dvc.settings`.
+    Every knob, frozen: ``Settings.from_preset(name, **overrides)``, and
+    ``settings.with_overrides(mapping, **more)``, the one way to change some; window and
+    spacing in voxels, in µm (``window_um``, ``spacing_um``) or automatic;
+    ``settings.resolve(reference, voxel_size, *, mask, room) -> (ResolvedSettings,
+    WindowChoice)``. See `dvcpipe.dvc.settings`.
+ResolvedSettings
+    The settings of one correlation, window and spacing in voxels (z, y, x), with the
+    voxel size, their µm extents and the box a sample depends on (``clearance_box_um``);
+    carried by `DisplacementField.settings`.
 WindowChoice
     The window and spacing used and why (predicted error, target, volume, grid).
 PRESETS, describe_presets()
@@ -19,7 +26,7 @@ MIN_WINDOW, MIN_GRID_POINTS
     The smallest window (voxels per axis) and the fewest grid points per axis accepted.
 DisplacementField
     The result: grid (µm), u (3, nz, ny, nx) µm, quality, valid, info, voxel_size,
-    volume_shape.
+    volume_shape, settings (its `ResolvedSettings`).
 sample_field(field, points_um) -> displacement at arbitrary points (trilinear, NaN outside).
 interpolate_field, interpolate_field_reference, NAN_POLICIES
     Trilinear interpolation of a gridded field at arbitrary points, invalid grid points
@@ -41,6 +48,7 @@ from dvcpipe.dvc.settings import (
     MIN_GRID_POINTS,
     MIN_WINDOW,
     PRESETS,
+    ResolvedSettings,
     Settings,
     WindowChoice,
     describe_presets,
@@ -53,6 +61,7 @@ __all__ = [
     "PRESETS",
     "DisplacementField",
     "Preregistration",
+    "ResolvedSettings",
     "Settings",
     "WindowChoice",
     "correlate",

@@ -2,13 +2,14 @@
 
 Public surface
 --------------
-correlate(reference, deformed, *, voxel_size, settings, preset, workers, ...)
-    -> DisplacementField
+correlate(reference, deformed, *, voxel_size, settings=None, mask=None, initial=None,
+          workers=None, progress=False, **overrides) -> DisplacementField
+    `settings` a `Settings` or a preset name; any other setting as an override keyword
 make_grid(shape, window, spacing) -> Grid, the subset layout correlate uses (voxels)
 PRESETS, REFINEMENTS : re-exported from `dvcpipe.dvc.settings`
 
-The method (one pass per window size, coarse to fine; each iteration is `_predict`,
-`_warp_pair`, `_measure`, `_validate`, `_update`, then the convergence test):
+The method (one pass per window size, coarse to fine, `_pass`; each iteration, `_iteration`,
+is `_predict`, `_warp_pair`, `_measure`, `_validate`, `_update`, then the convergence test):
 
 0. without an `initial` field, the dominant translation s of the whole volumes by phase
    correlation (`dvcpipe.dvc.register.preregister`); when it stands out of the noise it
@@ -59,7 +60,7 @@ import time
 import warnings
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numba
@@ -82,9 +83,8 @@ from dvcpipe.dvc.settings import (
     ResolvedSettings,
     Settings,
     resolve_for,
-    settings_from_arguments,
 )
-from dvcpipe.errors import InputError
+from dvcpipe.errors import InputError, check_voxel_size
 
 __all__ = ["PRESETS", "REFINEMENTS", "Grid", "correlate", "make_grid"]
 
@@ -501,21 +501,13 @@ def correlate(
     reference: np.ndarray,
     deformed: np.ndarray,
     *,
-    voxel_size: Sequence[float] = (1.0, 1.0, 1.0),
-    settings: Settings | None = None,
-    preset: str = "balanced",
-    window: int | Sequence[int] | None = None,
-    spacing: int | Sequence[int] | None = None,
-    subpixel: str | None = None,
-    interpolation: str | None = None,
-    max_iterations: int | None = None,
-    tolerance: float | None = None,
+    voxel_size: Sequence[float],
+    settings: Settings | str | None = None,
     mask: np.ndarray | None = None,
     initial: DisplacementField | None = None,
-    min_quality: float | None = None,
     workers: int | None = None,
     progress: bool = False,
-    **options: Any,
+    **overrides: Any,
 ) -> DisplacementField:
     """Displacement field between two volumes by iterative, warped FFT correlation.
 
@@ -525,27 +517,10 @@ def correlate(
         The volumes, axis order (z, y, x), any real dtype (used as float32; never modified).
     voxel_size : (dz, dy, dx)
         Voxel size in µm.
-    settings : Settings, optional
-        All settings at once (`Settings.from_preset`); the keyword arguments below, when
-        given, replace its values. Without it, `preset` plus the keyword arguments.
-    preset : {"fast", "balanced", "accurate"}
-        Default settings (see `PRESETS`) when `settings` is not given.
-    window : int or (wz, wy, wx), optional
-        Final subset edge in voxels. Default: automatic (`Settings`), or ``window_um``.
-    spacing : int or (sz, sy, sx), optional
-        Grid spacing in voxels. Default: half the window, or ``spacing_um``.
-    subpixel : {"gaussian", "quadratic"}, optional
-        Sub-voxel peak estimator: 3-point Gaussian per axis, or least-squares quadric over
-        the 27-neighbourhood.
-    interpolation : {"quintic", "cubic", "omoms", "linear"}, optional
-        Image interpolation for warping: quintic or cubic B-spline, cubic O-MOMS, or
-        trilinear.
-    max_iterations : int, optional
-        Iteration cap of the final pass.
-    tolerance : float, optional
-        Convergence threshold, voxels: on the RMS change of the field between iterations
-        over the points valid in both, times max(1, rho / (1 - rho)) for the observed
-        contraction rho (the estimated distance from the fixed point).
+    settings : Settings or {"fast", "balanced", "accurate"}, optional
+        All settings at once (`Settings.from_preset`), or the name of a preset (see
+        `PRESETS`); default "balanced". The `overrides` replace its values
+        (`Settings.with_overrides`).
     mask : array_like of bool, shape (nz, ny, nx), optional
         True marks voxels of the reference (e.g. the cell) left out of every subset; grid
         points inside the mask are invalid.
@@ -554,15 +529,23 @@ def correlate(
         pre-registration finds a drift that the guess's median misses by more than two
         blocks (a series' new drift), the guess is moved by the difference and the coarse
         passes run (``info["preregistration"]["guess_corrected_vox"]``).
-    min_quality : float, optional
-        Smallest accepted ZNCC peak height (see also ``min_significance``).
     workers : int, optional
         Threads of the compiled kernels and of scipy.fft together; None: numba's current
         thread count (all cores unless the caller limited it).
     progress : bool
         Show a progress bar over iterations.
-    **options
-        Any other field of `Settings`: window_um, spacing_um, target_error, passes,
+    **overrides
+        Any other field of `Settings` (None keeps the value of `settings`), among them:
+        window (int or (wz, wy, wx): final subset edge in voxels; default automatic, or
+        window_um), spacing (int or (sz, sy, sx) voxels; default half the window, or
+        spacing_um), window_um and spacing_um (the same in µm), subpixel ("gaussian": a
+        3-point Gaussian per axis, "quadratic": a least-squares quadric over the
+        27-neighbourhood), interpolation (of the warp: "quintic" or "cubic" B-spline,
+        "omoms" cubic O-MOMS, "linear" trilinear), max_iterations (of the final pass),
+        tolerance (convergence threshold, voxels: on the RMS change of the field between
+        iterations over the points valid in both, times max(1, rho / (1 - rho)) for the
+        observed contraction rho, the estimated distance from the fixed point),
+        min_quality (smallest accepted ZNCC peak), target_error, passes,
         coarse_iterations, texture, min_coverage, max_saturated, median_eps,
         median_threshold, memory_mb, refine (one of `REFINEMENTS`), presmooth (Gaussian sd
         in voxels, one or (z, y, x), applied to both volumes before correlating; for images
@@ -580,12 +563,14 @@ def correlate(
     DisplacementField
         `grid` in µm (grid_z = iz * dz, subset centres), `u` (3, nz, ny, nx) in µm (position
         in `deformed` minus position in `reference`; NaN where invalid), `quality` (ZNCC
-        peak), `valid`, `voxel_size`, `volume_shape`, and `info` with "converged",
-        "iterations", "history" (one dict per iteration, with the increment "method" it
-        used and the "min_peak" it accepted), "settings" (the resolved values; "choice" is
-        the `WindowChoice`; "passes_windows" the windows of the passes), "preregistration"
-        ("used"; when it ran, "shift_vox" (z, y, x) voxels, "significance", "confident",
-        "factor" the block size, "threshold"), "noise",
+        peak), `valid`, `voxel_size`, `volume_shape`, `settings` (the `ResolvedSettings`:
+        window and spacing in voxels, every other setting used), and `info` with
+        "converged", "iterations", "history" (one dict per iteration, with the increment
+        "method" it used and the "min_peak" it accepted), "settings" (how the window was
+        chosen: "choice" is the `WindowChoice`, "window_um" and "spacing_um" what was
+        asked for, "passes_windows" the windows of the passes, "initial", "masked",
+        "workers"), "preregistration" ("used"; when it ran, "shift_vox" (z, y, x) voxels,
+        "significance", "confident", "factor" the block size, "threshold"), "noise",
         "timings" (seconds; "compile_s" is numba's load or compile time, kept apart from
         "total_s").
 
@@ -593,8 +578,8 @@ def correlate(
     ------
     InputError
         Shapes differ, an input is not 3D or holds NaN/Inf, the volume is too small for the
-        window and spacing (the message names the option to change), or a setting is out
-        of range.
+        window and spacing (the message names the option to change), an unknown setting,
+        or a setting out of range.
 
     Warns
     -----
@@ -612,33 +597,13 @@ def correlate(
     >>> res = correlate(ref, dfm, voxel_size=vs, window=16, spacing=8)
     >>> [round(float(np.nanmedian(c)), 1) for c in res.u]
     [0.3, -1.2, 2.5]
+    >>> res.settings.window, res.settings.spacing_um
+    ((16, 16, 16), (8.0, 8.0, 8.0))
     """
     t_start = time.perf_counter()
-    ref = _volume(reference, "reference")
-    dfm = _volume(deformed, "deformed")
-    if ref.shape != dfm.shape:
-        raise InputError(f"reference {ref.shape} and deformed {dfm.shape} shapes differ")
-    vs = np.asarray(voxel_size, dtype=np.float64)
-    if vs.shape != (3,) or not np.all(np.isfinite(vs)) or np.any(vs <= 0):
-        raise InputError(f"voxel_size must be three positive numbers (dz, dy, dx) µm, "
-                         f"got {voxel_size!r}")
-    if workers is not None and (isinstance(workers, bool) or int(workers) != workers
-                                or workers < 1):
-        raise InputError(f"workers must be a positive integer or None, got {workers!r}")
-    requested = settings_from_arguments(settings, preset, {
-        "window": window, "spacing": spacing, "subpixel": subpixel,
-        "interpolation": interpolation, "max_iterations": max_iterations,
-        "tolerance": tolerance, "min_quality": min_quality, **options})
-    maskf = mask_bool = None
-    if mask is not None:
-        mask_bool = np.asarray(mask)
-        if mask_bool.shape != ref.shape:
-            raise InputError(f"mask shape {mask_bool.shape} differs from the volumes' "
-                             f"{ref.shape}")
-        if mask_bool.dtype != bool:
-            raise InputError(f"mask must be boolean (True = excluded), got dtype "
-                             f"{mask_bool.dtype}")
-        maskf = mask_bool.astype(np.float32)
+    ref, dfm, vs = _checked_volumes(reference, deformed, voxel_size, workers)
+    requested = _requested(settings, overrides)
+    mask_bool, maskf = _checked_mask(mask, ref.shape)
     if initial is not None and not isinstance(initial, DisplacementField):
         raise InputError("initial must be a DisplacementField or None")
 
@@ -646,18 +611,7 @@ def correlate(
         n_threads = numba.get_num_threads()
         compile_s = _warm_up()
         t0 = time.perf_counter()
-        if any(requested.presmooth):
-            # Undersampled images (PSF sd below about one voxel) alias: a sub-voxel shift of
-            # the fibres is not a shift of the sampled image, and interpolating it biases
-            # sub-voxel displacements (docs/dvc.md). A Gaussian low-pass of both volumes
-            # moves the weight of the match to well-sampled frequencies, at some cost in
-            # random error. New arrays: the inputs stay untouched.
-            from scipy.ndimage import gaussian_filter
-
-            ref = gaussian_filter(ref, requested.presmooth, output=np.float32,
-                                  mode="nearest")
-            dfm = gaussian_filter(dfm, requested.presmooth, output=np.float32,
-                                  mode="nearest")
+        ref, dfm = _presmoothed(ref, dfm, requested.presmooth)
         t_noise = time.perf_counter()
         # The two medians release the GIL: side by side when a second thread is allowed.
         with ThreadPoolExecutor(min(2, n_threads)) as pool:
@@ -672,13 +626,7 @@ def correlate(
                                  "peak_s", "local_s", "gn_s", "validate_s"), 0.0)
         timings["prefilter_s"] = time.perf_counter() - t_choose
         t_pre = time.perf_counter()
-        pre = None
-        if resolved.preregister:
-            pre = _register.preregister(ref, dfm, mask=mask_bool, workers=n_threads)
-        if resolved.min_significance > 0:
-            lags = [min(_CHANCE_LAGS, n - 1) for n in ref.shape]
-            vols.rho = (_register.autocorrelation(ref, lags),
-                        _register.autocorrelation(dfm, lags))
+        pre = _preregistration(vols, resolved, mask_bool, n_threads)
         timings["preregister_s"] = time.perf_counter() - t_pre
         timings["presmooth_s"] = t_noise - t0
         timings["noise_s"] = t_choose0 - t_noise
@@ -700,10 +648,7 @@ def correlate(
         "iterations": final_iterations,
         "total_iterations": len(history),
         "history": history,
-        "settings": {**asdict(resolved), "preset": requested.preset,
-                     "target_error": requested.target_error,
-                     "window_um": requested.window_um, "spacing_um": requested.spacing_um,
-                     "voxel_size": vs.tolist(),
+        "settings": {"window_um": requested.window_um, "spacing_um": requested.spacing_um,
                      "passes_windows": [list(g.window) for g in grids],
                      "initial": initial is not None, "masked": maskf is not None,
                      "workers": n_threads, "choice": choice},
@@ -715,8 +660,73 @@ def correlate(
                     "wall_s": time.perf_counter() - t_start},
     }
     return DisplacementField(grid=grid_um, u=u_um, quality=quality, valid=valid, info=info,
-                             voxel_size=tuple(float(v) for v in vs),
-                             volume_shape=tuple(int(n) for n in ref.shape))
+                             volume_shape=tuple(int(n) for n in ref.shape), settings=resolved)
+
+
+def _checked_volumes(reference, deformed, voxel_size, workers
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Both volumes as float32 and the voxel size as float64, after the input checks."""
+    ref = _volume(reference, "reference")
+    dfm = _volume(deformed, "deformed")
+    if ref.shape != dfm.shape:
+        raise InputError(f"reference {ref.shape} and deformed {dfm.shape} shapes differ")
+    vs = np.asarray(check_voxel_size(voxel_size), dtype=np.float64)
+    if workers is not None and (isinstance(workers, bool) or int(workers) != workers
+                                or workers < 1):
+        raise InputError(f"workers must be a positive integer or None, got {workers!r}")
+    return ref, dfm, vs
+
+
+def _requested(settings: Settings | str | None, overrides: dict[str, Any]) -> Settings:
+    """The settings asked for: `settings` (an object or a preset name) with `overrides`."""
+    if settings is None or isinstance(settings, str):
+        return Settings.from_preset(settings or "balanced", **overrides)
+    if not isinstance(settings, Settings):
+        raise InputError(f"settings must be a dvcpipe.dvc.Settings or a preset name, got "
+                         f"{type(settings).__name__}")
+    return settings.with_overrides(overrides)
+
+
+def _checked_mask(mask, shape) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The mask as given (bool) and as float32 (1 = excluded), or None twice."""
+    if mask is None:
+        return None, None
+    mask_bool = np.asarray(mask)
+    if mask_bool.shape != shape:
+        raise InputError(f"mask shape {mask_bool.shape} differs from the volumes' {shape}")
+    if mask_bool.dtype != bool:
+        raise InputError(f"mask must be boolean (True = excluded), got dtype "
+                         f"{mask_bool.dtype}")
+    return mask_bool, mask_bool.astype(np.float32)
+
+
+def _presmoothed(ref: np.ndarray, dfm: np.ndarray, presmooth: Sequence[float]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Both volumes low-passed by a Gaussian of sd `presmooth` (voxels), when any is > 0."""
+    if not any(presmooth):
+        return ref, dfm
+    # Undersampled images (PSF sd below about one voxel) alias: a sub-voxel shift of the
+    # fibres is not a shift of the sampled image, and interpolating it biases sub-voxel
+    # displacements (docs/dvc.md). A Gaussian low-pass of both volumes moves the weight of
+    # the match to well-sampled frequencies, at some cost in random error. New arrays: the
+    # inputs stay untouched.
+    from scipy.ndimage import gaussian_filter
+
+    return (gaussian_filter(ref, presmooth, output=np.float32, mode="nearest"),
+            gaussian_filter(dfm, presmooth, output=np.float32, mode="nearest"))
+
+
+def _preregistration(vols: _Volumes, settings: ResolvedSettings, mask: np.ndarray | None,
+                     workers: int) -> _register.Preregistration | None:
+    """The whole volumes' translation (when asked for) and the chance-ZNCC textures."""
+    pre = None
+    if settings.preregister:
+        pre = _register.preregister(vols.ref, vols.dfm, mask=mask, workers=workers)
+    if settings.min_significance > 0:
+        lags = [min(_CHANCE_LAGS, n - 1) for n in vols.ref.shape]
+        vols.rho = (_register.autocorrelation(vols.ref, lags),
+                    _register.autocorrelation(vols.dfm, lags))
+    return pre
 
 
 def _min_peak(vols: _Volumes, grid: Grid, settings: ResolvedSettings) -> float:
@@ -740,137 +750,177 @@ def _iterate(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementFi
     (``vols.offset``). `notes` receives "used" (whether `pre` moved the starting field)
     and, with an `initial` field, "guess_corrected_vox" (the translation added to it).
     """
-    shape = vols.ref.shape
     notes = {} if notes is None else notes
+    grids, u, search_all = _start(vols, settings, initial, vs, pre, notes)
+    caps = [settings.coarse_iterations] * (len(grids) - 1) + [settings.max_iterations]
+    loop = _Loop(u=u, timings=dict.fromkeys(("field_s", "warp_s", "extract_s", "fft_s",
+                                             "peak_s", "local_s", "gn_s", "validate_s"), 0.0))
+    converged = False
+    bar = tqdm(total=sum(caps), desc="correlate", unit="it", disable=not progress)
+    prev_grid = grids[0]
+    try:
+        for p, (grid, cap) in enumerate(zip(grids, caps, strict=True)):
+            if grid is not prev_grid:
+                loop.u = _resample(loop.u, prev_grid, grid)
+                # The previous pass's increments lived on its own grid: whether it ended
+                # within the capture range is all that carries over.
+                loop.near = np.ones(grid.shape, dtype=bool) if loop.captured else None
+            prev_grid = grid
+            converged = _pass(vols, settings, grid, cap, p, loop, final=p == len(grids) - 1,
+                              search=search_all and p == 0, workers=workers, bar=bar)
+    finally:
+        bar.close()
+    return (prev_grid, loop.u, loop.valid, loop.quality, converged, loop.history, grids,
+            loop.timings)
+
+
+def _start(vols: _Volumes, settings: ResolvedSettings, initial: DisplacementField | None,
+           vs: np.ndarray, pre: _register.Preregistration | None, notes: dict[str, Any]
+           ) -> tuple[list[Grid], np.ndarray, bool]:
+    """The grids of the passes, the starting field on the first, and whether to search it.
+
+    The first iteration searches half a window; with a guess only once the guess was
+    corrected (it is otherwise trusted to within the narrow search).
+    """
+    shape = vols.ref.shape
     confident = pre is not None and pre.confident
-    # The first iteration searches half a window; with a guess only once the guess was
-    # corrected (it is otherwise trusted to within the narrow search).
-    search_all = initial is None
-    if initial is not None:
-        grids = _passes(shape, settings)[-1:]
-        u = _initial_on(initial, grids[0], vs)
-        notes["used"] = False
-        notes["guess_corrected_vox"] = None
-        if confident:
-            # A guess from the previous time point misses the drift since: where the drift
-            # differs from the guess's median by more than the reading error (two blocks),
-            # the guess is moved by the difference, its local field kept.
-            drift = pre.shift - np.median(u.reshape(3, -1), axis=1)
-            if np.any(np.abs(drift) > 2.0 * np.asarray(pre.factor, dtype=np.float64)):
-                # Then as without a guess: the coarse passes find what the drift leaves.
-                grids = _passes(shape, settings, _to_find(shape, settings, pre)
-                                if settings.capture > 0 else (0.0, 0.0, 0.0))
-                u = _initial_on(initial, grids[0], vs) + drift[:, None, None, None]
-                vols.offset = np.asarray(pre.shift, dtype=np.float64)
-                search_all = True
-                notes["used"] = True
-                notes["guess_corrected_vox"] = [float(d) for d in drift]
-    else:
-        grids = _passes(shape, settings, _to_find(shape, settings, pre)
-                        if settings.capture > 0 else (0.0, 0.0, 0.0))
+    to_find = (_to_find(shape, settings, pre) if settings.capture > 0 else (0.0, 0.0, 0.0))
+    if initial is None:
+        grids = _passes(shape, settings, to_find)
         u = np.zeros((3, *grids[0].shape))
         notes["used"] = confident
         if confident:
             # The drift is the starting field of every point; the passes find the rest.
             u += pre.shift[:, None, None, None]
             vols.offset = np.asarray(pre.shift, dtype=np.float64)
-    caps = [settings.coarse_iterations] * (len(grids) - 1) + [settings.max_iterations]
-    timings = dict.fromkeys(("field_s", "warp_s", "extract_s", "fft_s", "peak_s", "local_s",
-                             "gn_s", "validate_s"), 0.0)
-    history: list[dict[str, Any]] = []
-    converged = False
-    bar = tqdm(total=sum(caps), desc="correlate", unit="it", disable=not progress)
-    prev_grid = grids[0]
-    quality = valid = None
-    # The Gauss-Newton step needs the warp within its capture range: an FFT iteration first,
-    # and again after any iteration that moved a point by more than that.
+        return grids, u, True
+    grids = _passes(shape, settings)[-1:]
+    u = _initial_on(initial, grids[0], vs)
+    notes["used"] = False
+    notes["guess_corrected_vox"] = None
+    if confident:
+        # A guess from the previous time point misses the drift since: where the drift
+        # differs from the guess's median by more than the reading error (two blocks),
+        # the guess is moved by the difference, its local field kept.
+        drift = pre.shift - np.median(u.reshape(3, -1), axis=1)
+        if np.any(np.abs(drift) > 2.0 * np.asarray(pre.factor, dtype=np.float64)):
+            # Then as without a guess: the coarse passes find what the drift leaves.
+            grids = _passes(shape, settings, to_find)
+            u = _initial_on(initial, grids[0], vs) + drift[:, None, None, None]
+            vols.offset = np.asarray(pre.shift, dtype=np.float64)
+            notes["used"] = True
+            notes["guess_corrected_vox"] = [float(d) for d in drift]
+            return grids, u, True
+    return grids, u, False
+
+
+@dataclass
+class _Loop:
+    """What one iteration of `_iterate` leaves to the next (fields on the current grid)."""
+
+    u: np.ndarray  # (3, *grid) voxels, the midpoint field
+    timings: dict[str, float]
+    history: list[dict[str, Any]] = field(default_factory=list)
+    valid: np.ndarray | None = None
+    quality: np.ndarray | None = None
+    # The Gauss-Newton step needs the warp within its capture range: an FFT iteration
+    # first, and again after any iteration that moved a point by more than that.
+    use_gn: bool = False
+    captured: bool = False  # the last increments were all below `_GN_CAPTURE`
+    polish: bool = False  # the hybrid's last FFT iteration is running
+    near: np.ndarray | None = None  # points whose next peak is next to zero lag
+    prev_valid: np.ndarray | None = None  # within this pass
+    prev_rms: float | None = None
+
+
+def _pass(vols: _Volumes, settings: ResolvedSettings, grid: Grid, cap: int, p: int,
+          loop: _Loop, *, final: bool, search: bool, workers: int, bar) -> bool:
+    """Iterate on one grid until its tolerance or `cap` iterations: whether it converged.
+
+    A coarse pass stops at ten times the tolerance and never counts as converged; `search`
+    makes the first iteration search half a window.
+    """
+    starts = grid.all_starts()
+    smoothing = ([settings.predictor_passes] * 3 if settings.predictor_passes
+                 else [max(1, round(w / sp))
+                       for w, sp in zip(grid.window, grid.spacing, strict=True)])
+    loop.prev_valid = loop.prev_rms = None
+    min_peak = _min_peak(vols, grid, settings)
+    for it in range(cap):
+        method = _iteration(vols, settings, grid, loop, p, it, starts=starts,
+                            smoothing=smoothing, min_peak=min_peak, first=search and it == 0,
+                            final=final, workers=workers)
+        record = loop.history[-1]
+        bar.update(1)
+        if record["n_valid"] == 0:
+            return False
+        remaining = _remaining_error(record["rms_change_vox"], loop.prev_rms)
+        loop.prev_rms = record["rms_change_vox"]
+        record["remaining_vox"] = remaining
+        if remaining < (settings.tolerance if final else 10 * settings.tolerance):
+            if final and method == "gauss-newton" and settings.refine == "hybrid":
+                # One FFT measurement against the converged warp to finish (see
+                # REFINEMENTS); its change is not held to the tolerance.
+                loop.use_gn, loop.polish = False, True
+                if it + 1 < cap:
+                    continue
+            return final
+        if loop.polish:
+            return True
+    return False
+
+
+def _iteration(vols: _Volumes, settings: ResolvedSettings, grid: Grid, loop: _Loop, p: int,
+               it: int, *, starts: np.ndarray, smoothing: Sequence[int], min_peak: float,
+               first: bool, final: bool, workers: int) -> str:
+    """One iteration: warp, measure, validate, update `loop`; the method it measured with.
+
+    Appends the iteration's record to ``loop.history``.
+    """
     gn_possible = settings.refine != "fft"
-    reach = _GRADIENT_REACH if gn_possible else 0
-    use_gn = polish = captured = False
-    near = None
-    try:
-        for p, (grid, cap) in enumerate(zip(grids, caps, strict=True)):
-            if grid is not prev_grid:
-                u = _resample(u, prev_grid, grid)
-                # The previous pass's increments lived on its own grid: whether it ended
-                # within the capture range is all that carries over.
-                near = np.ones(grid.shape, dtype=bool) if captured else None
-            prev_grid = grid
-            final = p == len(grids) - 1
-            starts = grid.all_starts()
-            smoothing = ([settings.predictor_passes] * 3 if settings.predictor_passes
-                         else [max(1, round(w / sp))
-                               for w, sp in zip(grid.window, grid.spacing, strict=True)])
-            prev_valid = prev_rms = None
-            min_peak = _min_peak(vols, grid, settings)
-            for it in range(cap):
-                first = p == 0 and it == 0 and search_all
-                max_lag = _search_radius(grid, first)
-                ti = time.perf_counter()
-                predictor, dense = _predict(u, grid, smoothing, shape)
-                tw = time.perf_counter()
-                a, b, centre_masked = _warp_pair(vols, dense, grid, final,
-                                                 settings.interpolation, reach)
-                tc = time.perf_counter()
-                m = _measure(a, b, grid, starts, use_gn=use_gn, max_lag=max_lag,
-                             saturation=vols.saturation, settings=settings, workers=workers,
-                             near=None if near is None else near.ravel())
-                tv = time.perf_counter()
-                del a, b, dense
-                ok, usable = _validate(m, grid, vols, settings, centre_masked, min_peak)
-                u_new, du, valid, outlier = _update(predictor, m, ok, grid, settings)
-                change = u_new - u
-                u = u_new
-                n_used = m.stats[:, _fft.N_USED]
-                quality = np.where(n_used > 0, m.peak, np.nan).reshape(grid.shape)
-                # A subset the Gauss-Newton step could not serve (ill-posed, or a step beyond
-                # its range) while textured asks for the FFT again.
-                lost = use_gn and bool(np.any(~m.sub_ok.reshape(grid.shape) & usable))
-                captured = bool(ok.any()) and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE
-                use_gn = gn_possible and not lost and captured
-                # The warp has just moved a point measured and kept by its increment: its
-                # next peak is next to zero lag (`_measure` checks it).
-                near = valid.copy()
-                n_valid = int(valid.sum())
-                rms = _rms_change(change, valid, prev_valid)
-                n_flipped = 0 if prev_valid is None else int(np.sum(valid != prev_valid))
-                prev_valid = valid
-                residual = (float(np.mean(1.0 - quality[valid])) if n_valid
-                            else float("nan"))
-                te = time.perf_counter()
-                timings["field_s"] += tw - ti
-                timings["warp_s"] += tc - tw
-                for key, value in m.timings.items():
-                    timings[key] += value
-                timings["validate_s"] += te - tv
-                history.append({
-                    "pass": p, "iteration": it, "window": list(grid.window),
-                    "spacing": list(grid.spacing), "min_peak": min_peak,
-                    "rms_change_vox": rms,
-                    "residual": residual, "n_valid": n_valid, "n_flipped": n_flipped,
-                    "n_outliers": int(outlier.sum()), "n_points": int(ok.size),
-                    "method": m.method, "n_local": m.n_local, "warp_s": tc - tw,
-                    "fft_s": m.timings.get("fft_s", 0.0),
-                    "gn_s": m.timings.get("gn_s", 0.0),
-                })
-                bar.update(1)
-                if n_valid == 0:
-                    break
-                remaining = _remaining_error(rms, prev_rms)
-                prev_rms = rms
-                history[-1]["remaining_vox"] = remaining
-                if remaining < (settings.tolerance if final else 10 * settings.tolerance):
-                    if final and m.method == "gauss-newton" and settings.refine == "hybrid":
-                        # One FFT measurement against the converged warp to finish (see
-                        # REFINEMENTS); its change is not held to the tolerance.
-                        use_gn, polish = False, True
-                        if it + 1 < cap:
-                            continue
-                    converged = final
-                    break
-                if polish:
-                    converged = True
-                    break
-    finally:
-        bar.close()
-    return prev_grid, u, valid, quality, converged, history, grids, timings
+    max_lag = _search_radius(grid, first)
+    ti = time.perf_counter()
+    predictor, dense = _predict(loop.u, grid, smoothing, vols.ref.shape)
+    tw = time.perf_counter()
+    a, b, centre_masked = _warp_pair(vols, dense, grid, final, settings.interpolation,
+                                     _GRADIENT_REACH if gn_possible else 0)
+    tc = time.perf_counter()
+    m = _measure(a, b, grid, starts, use_gn=loop.use_gn, max_lag=max_lag,
+                 saturation=vols.saturation, settings=settings, workers=workers,
+                 near=None if loop.near is None else loop.near.ravel())
+    tv = time.perf_counter()
+    del a, b, dense
+    ok, usable = _validate(m, grid, vols, settings, centre_masked, min_peak)
+    u_new, du, valid, outlier = _update(predictor, m, ok, grid, settings)
+    change = u_new - loop.u
+    loop.u = u_new
+    n_used = m.stats[:, _fft.N_USED]
+    loop.quality = np.where(n_used > 0, m.peak, np.nan).reshape(grid.shape)
+    # A subset the Gauss-Newton step could not serve (ill-posed, or a step beyond its
+    # range) while textured asks for the FFT again.
+    lost = loop.use_gn and bool(np.any(~m.sub_ok.reshape(grid.shape) & usable))
+    loop.captured = bool(ok.any()) and float(np.max(np.abs(du[:, ok]))) < _GN_CAPTURE
+    loop.use_gn = gn_possible and not lost and loop.captured
+    # The warp has just moved a point measured and kept by its increment: its next peak
+    # is next to zero lag (`_measure` checks it).
+    loop.near = valid.copy()
+    n_valid = int(valid.sum())
+    rms = _rms_change(change, valid, loop.prev_valid)
+    n_flipped = 0 if loop.prev_valid is None else int(np.sum(valid != loop.prev_valid))
+    loop.prev_valid = loop.valid = valid
+    residual = float(np.mean(1.0 - loop.quality[valid])) if n_valid else float("nan")
+    te = time.perf_counter()
+    loop.timings["field_s"] += tw - ti
+    loop.timings["warp_s"] += tc - tw
+    for key, value in m.timings.items():
+        loop.timings[key] += value
+    loop.timings["validate_s"] += te - tv
+    loop.history.append({
+        "pass": p, "iteration": it, "window": list(grid.window),
+        "spacing": list(grid.spacing), "min_peak": min_peak, "rms_change_vox": rms,
+        "residual": residual, "n_valid": n_valid, "n_flipped": n_flipped,
+        "n_outliers": int(outlier.sum()), "n_points": int(ok.size), "method": m.method,
+        "n_local": m.n_local, "warp_s": tc - tw, "fft_s": m.timings.get("fft_s", 0.0),
+        "gn_s": m.timings.get("gn_s", 0.0),
+    })
+    return m.method

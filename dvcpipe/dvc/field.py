@@ -7,6 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from dvcpipe.dvc.settings import ResolvedSettings
+from dvcpipe.errors import check_voxel_size
+
 __all__ = ["DisplacementField"]
 
 
@@ -29,12 +32,17 @@ class DisplacementField:
         True where the displacement is a measurement (textured subset, peak above threshold,
         passed the outlier test).
     info : dict
-        Iterations, convergence history, settings, timings; ``info["converged"]`` says
-        whether the iteration met its criterion.
+        Iterations, convergence history, how the window was chosen, timings;
+        ``info["converged"]`` says whether the iteration met its criterion.
     voxel_size : (dz, dy, dx) float, optional
-        Voxel size of the correlated volumes in µm (None for fields built elsewhere).
+        Voxel size of the correlated volumes in µm (None for fields built elsewhere; taken
+        from `settings` when only that is given).
     volume_shape : (nz, ny, nx) int, optional
         Shape of the correlated volumes in voxels (None for fields built elsewhere).
+    settings : dvcpipe.dvc.settings.ResolvedSettings, optional
+        The settings the field was measured with: window and spacing in voxels, with
+        their extents in µm (``window_um``, ``spacing_um``) and the box a sample depends
+        on (``clearance_box_um``). None for fields built elsewhere.
     """
 
     grid: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -44,14 +52,20 @@ class DisplacementField:
     info: dict[str, Any] = field(default_factory=dict)
     voxel_size: tuple[float, float, float] | None = None
     volume_shape: tuple[int, int, int] | None = None
+    settings: ResolvedSettings | None = None
 
     def __post_init__(self) -> None:
         if self.voxel_size is not None:
-            vs = tuple(float(v) for v in np.ravel(self.voxel_size))
-            if len(vs) != 3 or not all(np.isfinite(v) and v > 0 for v in vs):
-                raise ValueError(f"voxel_size must be three positive numbers (dz, dy, dx) "
-                                 f"µm, got {self.voxel_size!r}")
-            self.voxel_size = vs
+            self.voxel_size = check_voxel_size(np.ravel(self.voxel_size))
+        if self.settings is not None:
+            if not isinstance(self.settings, ResolvedSettings):
+                raise ValueError(f"settings must be a ResolvedSettings, got "
+                                 f"{type(self.settings).__name__}")
+            if self.voxel_size is None:
+                self.voxel_size = self.settings.voxel_size
+            elif self.voxel_size != self.settings.voxel_size:
+                raise ValueError(f"voxel_size {self.voxel_size} differs from the settings' "
+                                 f"{self.settings.voxel_size}")
         if self.volume_shape is not None:
             shape = tuple(int(n) for n in np.ravel(self.volume_shape))
             if len(shape) != 3 or min(shape) < 1:

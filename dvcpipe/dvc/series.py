@@ -80,7 +80,8 @@ def _compose(total: DisplacementField, increment: DisplacementField) -> Displace
             "converged": total.converged and increment.converged,
             "increment_n_valid": int(increment.valid.sum())}
     return DisplacementField(grid=total.grid, u=u, quality=quality, valid=valid, info=info,
-                             voxel_size=total.voxel_size, volume_shape=total.volume_shape)
+                             voxel_size=total.voxel_size, volume_shape=total.volume_shape,
+                             settings=increment.settings)
 
 
 def correlate_series(
@@ -111,7 +112,7 @@ def correlate_series(
     progress : bool
         Progress bar over time points (and `correlate`'s own over iterations).
     **correlate_kwargs
-        Passed to `dvcpipe.dvc.correlate` (voxel_size, preset, window, ...).
+        Passed to `dvcpipe.dvc.correlate` (voxel_size, settings, window, ...).
 
     Returns
     -------
@@ -146,9 +147,9 @@ def correlate_series(
                 if k == 0 or "window" not in correlate_kwargs:
                     # Every increment on the window and spacing chosen for the first pair
                     # (an automatic window would otherwise follow each stack's texture).
-                    chosen = increment.info["settings"]
-                    correlate_kwargs = {**correlate_kwargs, "window": chosen["window"],
-                                        "spacing": chosen["spacing"], "window_um": None,
+                    chosen = increment.settings
+                    correlate_kwargs = {**correlate_kwargs, "window": chosen.window,
+                                        "spacing": chosen.spacing, "window_um": None,
                                         "spacing_um": None}
                 field = increment if previous is None else _compose(previous, increment)
                 previous_increment = increment

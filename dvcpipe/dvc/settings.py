@@ -10,16 +10,22 @@ correlation (`dvcpipe.dvc.noise.cramer_rao_bound`: the reference's own intensity
 and noise, over subsets outside the mask) times `EFFICIENCY`, the measured ratio of the
 engine's random error to that bound. The search starts at `AUTO_MIN_EDGE` voxels along the
 coarsest axis and stops where the grid would keep fewer than `AUTO_GRID_POINTS` points along
-an axis (`MIN_GRID_POINTS` in volumes too small for that), or at ``max_window_um``. The
-spacing is half the window.
+an axis (`MIN_GRID_POINTS` in volumes too small for that), or at ``max_window_um`` (which
+`Settings.resolve` sets where a caller's ``room`` test needs a smaller window). The spacing
+is half the window.
 See docs/dvc.md for the measurements behind the constants.
 
 Public surface
 --------------
 Settings(window, spacing, window_um, spacing_um, target_error, passes, ...) : frozen
     Settings.from_preset(name="balanced", **overrides) -> Settings
-    Settings.resolve(reference, voxel_size, *, mask=None) -> (ResolvedSettings, WindowChoice)
-ResolvedSettings : the settings of one volume, windows and spacings in voxels (z, y, x)
+    Settings.with_overrides(overrides=None, /, **more) -> Settings: the one way to change
+        settings (None keeps a value; a window or spacing in one unit clears the other)
+    Settings.resolve(reference, voxel_size, *, mask=None, room=None)
+        -> (ResolvedSettings, WindowChoice)
+ResolvedSettings : the settings of one volume, window and spacing in voxels (z, y, x), the
+    voxel size; ``window_um``, ``spacing_um``, ``clearance_box_um`` (half-edges of the box a
+    sample depends on), ``as_settings()``, ``ResolvedSettings.from_record(mapping)``
 WindowChoice : the window and spacing used, their source, the predicted error, the target,
     the volume and the grid; ``str()`` is one or two lines
 PRESETS : dict name -> the preset's values ("fast", "balanced", "accurate")
@@ -32,7 +38,7 @@ MIN_WINDOW, MIN_GRID_POINTS, AUTO_GRID_POINTS, AUTO_MIN_EDGE, EFFICIENCY : the l
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,7 +48,7 @@ from dvcpipe.dvc import subpixel as _subpixel
 from dvcpipe.dvc import warp as _warp
 from dvcpipe.dvc.grid import make_grid
 from dvcpipe.dvc.noise import bound_from_moments, estimate_noise, subset_moments
-from dvcpipe.errors import InputError
+from dvcpipe.errors import InputError, check_voxel_size
 
 __all__ = [
     "AUTO_GRID_POINTS",
@@ -174,8 +180,8 @@ class Settings:
     max_window_um : float, optional
         Largest edge of an automatic window, µm (per axis at least `MIN_WINDOW` voxels),
         below `AUTO_MIN_EDGE` voxels where needed; ignored when the window is given.
-        `dvcpipe.workflow.correlate_to_store` sets it so that paths from the cells have room
-        in the grid (`dvcpipe.paths.room_for_paths`).
+        Unset, `Settings.resolve` given a ``room`` requirement sets it where the window
+        must be smaller (e.g. for paths from the cells, `dvcpipe.paths.room_for_paths`).
     passes : tuple of int
         Window multiples of the coarse-to-fine passes, ending with 1.
     coarse_iterations, max_iterations : int
@@ -339,13 +345,13 @@ class Settings:
 
     @classmethod
     def from_preset(cls, name: str = "balanced", **overrides: Any) -> Settings:
-        """A preset's settings with some replaced.
+        """A preset's settings with some replaced (`Settings.with_overrides`).
 
         Parameters
         ----------
         name : {"fast", "balanced", "accurate"}
         **overrides
-            Any field of `Settings`; None keeps the preset's value.
+            Any field of `Settings` but ``preset``; None keeps the preset's value.
 
         Raises
         ------
@@ -360,26 +366,56 @@ class Settings:
         """
         if name not in PRESETS:
             raise InputError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
-        fields = {f.name for f in dataclasses.fields(cls)} - {"preset"}
-        unknown = sorted(set(overrides) - fields)
+        return cls(**PRESETS[name], preset=name).with_overrides(overrides)
+
+    def with_overrides(self, overrides: Mapping[str, Any] | None = None, /,
+                       **more: Any) -> Settings:
+        """A copy with the settings in `overrides` (and `more`) replaced, checked again.
+
+        None keeps a value. A window given in one unit clears the other unit's value
+        (``window`` and ``window_um``; ``spacing`` and ``spacing_um``), so that a given
+        window replaces an automatic or physical one; both units of one at once is an error.
+
+        Parameters
+        ----------
+        overrides : mapping, optional
+            Field name -> value; any field of `Settings` but ``preset``.
+        **more
+            More of the same.
+
+        Raises
+        ------
+        InputError
+            An unknown setting (the message lists the valid ones), or a value out of range.
+
+        Examples
+        --------
+        >>> s = Settings.from_preset("fast", window_um=8.0)
+        >>> s.with_overrides({"window": 12, "tolerance": None}).window, s.tolerance
+        ((12, 12, 12), 0.02)
+        """
+        if overrides is not None and not isinstance(overrides, Mapping):
+            raise InputError(f"settings overrides must be a mapping of names to values, got "
+                             f"{type(overrides).__name__}")
+        merged = {**(overrides or {}), **more}
+        fields = {f.name for f in dataclasses.fields(self)} - {"preset"}
+        unknown = sorted(set(merged) - fields)
         if unknown:
             raise InputError(f"unknown setting(s) {unknown}; choose from {sorted(fields)}")
-        given = {k: v for k, v in overrides.items() if v is not None}
-        merged = {**PRESETS[name], **given}
-        # A unit given explicitly replaces the other unit's preset value.
+        given = {k: v for k, v in merged.items() if v is not None}
+        if not given:
+            return self
         for vox, um in (("window", "window_um"), ("spacing", "spacing_um")):
             if vox in given and um not in given:
-                merged[um] = None
+                given[um] = None
             if um in given and vox not in given:
-                merged[vox] = None
-        return cls(**merged, preset=name)
-
-    def replace(self, **changes: Any) -> Settings:
-        """A copy with some fields changed (checked like the original)."""
-        return dataclasses.replace(self, **changes)
+                given[vox] = None
+        return dataclasses.replace(self, **given)
 
     def resolve(self, reference: np.ndarray, voxel_size: Sequence[float], *,
-                mask: np.ndarray | None = None) -> tuple[ResolvedSettings, WindowChoice]:
+                mask: np.ndarray | None = None,
+                room: Callable[[ResolvedSettings], bool] | None = None
+                ) -> tuple[ResolvedSettings, WindowChoice]:
         """Window and spacing in voxels for one volume, and why.
 
         Parameters
@@ -391,6 +427,16 @@ class Settings:
         mask : array_like of bool, shape (nz, ny, nx), optional
             True marks voxels left out (e.g. the cell): subsets touching it are not used
             to predict the error.
+        room : callable, optional
+            ``room(candidate) -> bool``: whether a window and spacing (a `ResolvedSettings`)
+            leave what the caller needs, e.g. room for paths from the cells
+            (`dvcpipe.paths.room_for_paths`). An automatic window without a given
+            `max_window_um` that fails it is capped: ``max_window_um`` is lowered, one
+            finest voxel edge at a time, to the largest edge whose window (of the chosen
+            one's shape, at most it along every axis) passes, and the window is chosen
+            again under that cap (and checked again, lowering the cap further where it
+            still fails). Where no smaller window passes, the first choice stays.
+            ``max_window_um`` of the result is the cap used.
 
         Returns
         -------
@@ -410,23 +456,40 @@ class Settings:
             from scipy.ndimage import gaussian_filter
 
             ref = gaussian_filter(ref, self.presmooth, output=np.float32, mode="nearest")
-        return resolve_for(self, ref, vs, mask=mask)
+        return resolve_for(self, ref, vs, mask=mask, room=room)
 
 
 def _voxel_size(voxel_size: Sequence[float]) -> np.ndarray:
-    vs = np.asarray(voxel_size, dtype=np.float64)
-    if vs.shape != (3,) or not np.all(np.isfinite(vs)) or np.any(vs <= 0):
-        raise InputError(f"voxel_size must be three positive numbers (dz, dy, dx) µm, "
-                         f"got {voxel_size!r}")
-    return vs
+    return np.asarray(check_voxel_size(voxel_size), dtype=np.float64)
 
 
 @dataclass(frozen=True)
 class ResolvedSettings:
-    """Settings for one volume: windows and spacings in voxels per axis (z, y, x)."""
+    """The settings of one correlation: window and spacing resolved in voxels, per axis.
+
+    Every field of `Settings` but ``window_um`` and ``spacing_um``, which are resolved into
+    `window` and `spacing`, plus the `voxel_size` they were resolved with. Made by
+    `Settings.resolve`; `dvcpipe.dvc.correlate` records it as
+    `DisplacementField.settings`.
+
+    Attributes
+    ----------
+    window, spacing : (z, y, x) ints
+        Final subset edge and grid spacing, voxels.
+    voxel_size : (dz, dy, dx) floats
+        µm.
+    max_window_um : float or None
+        The cap the automatic window had (given, or set to leave `room` in
+        `Settings.resolve`); None without one.
+    target_error, passes, ..., preset
+        As in `Settings`.
+    """
 
     window: tuple[int, int, int]
     spacing: tuple[int, int, int]
+    voxel_size: tuple[float, float, float]
+    target_error: float
+    max_window_um: float | None
     passes: tuple[int, ...]
     coarse_iterations: int
     max_iterations: int
@@ -443,9 +506,73 @@ class ResolvedSettings:
     refine: str
     presmooth: tuple[float, float, float]
     predictor_passes: int | None
-    preregister: bool = True
-    capture: float = 20.0
-    min_significance: float = 4.0
+    preregister: bool
+    capture: float
+    min_significance: float
+    preset: str
+
+    @property
+    def window_um(self) -> tuple[float, float, float]:
+        """The window's edges (z, y, x), µm."""
+        return tuple(float(w * d) for w, d in zip(self.window, self.voxel_size, strict=True))
+
+    @property
+    def spacing_um(self) -> tuple[float, float, float]:
+        """The grid spacing (z, y, x), µm."""
+        return tuple(float(s * d) for s, d in zip(self.spacing, self.voxel_size, strict=True))
+
+    @property
+    def clearance_box_um(self) -> tuple[float, float, float]:
+        """Half-edges (z, y, x) µm of the box a sample's measured value depends on.
+
+        A sample between grid points is interpolated from the 8 around it, and each of
+        those is the displacement of a correlation window: the value depends on the image
+        within half a window plus one grid spacing of the sample.
+        """
+        return tuple(float(w) for w in np.asarray(self.window, dtype=np.float64)
+                     * np.asarray(self.voxel_size) / 2.0
+                     + np.asarray(self.spacing, dtype=np.float64) * np.asarray(self.voxel_size))
+
+    def as_settings(self) -> Settings:
+        """These settings as `Settings` with the window and spacing given in voxels.
+
+        Correlating with them lays out the same subsets on a volume of the same shape
+        (e.g. another pair of the same series, or a calibration pair).
+        """
+        knobs = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                 if f.name != "voxel_size"}
+        return Settings(**knobs)
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> ResolvedSettings:
+        """Resolved settings from a mapping of their fields (a store's JSON record).
+
+        Needs ``window``, ``spacing`` and ``voxel_size``; the other fields of `Settings`
+        default to `Settings`' own defaults where the record lacks them (records of
+        older versions); other keys are ignored.
+
+        Raises
+        ------
+        InputError
+            A missing or bad window, spacing or voxel size, or a value out of range.
+        """
+        missing = [k for k in ("window", "spacing", "voxel_size") if record.get(k) is None]
+        if missing:
+            raise InputError(f"a settings record needs {', '.join(missing)}")
+        names = {f.name for f in dataclasses.fields(Settings)} - {"window_um", "spacing_um"}
+        settings = Settings(**{k: v for k, v in record.items() if k in names})
+        return _resolved(settings, settings.window, settings.spacing,
+                         _voxel_size(record["voxel_size"]))
+
+
+def _resolved(settings: Settings, window: Sequence[int], spacing: Sequence[int],
+              vs: np.ndarray) -> ResolvedSettings:
+    """`settings` with `window` and `spacing` (voxels) resolved on voxels of `vs` µm."""
+    knobs = {f.name: getattr(settings, f.name) for f in dataclasses.fields(ResolvedSettings)
+             if f.name not in ("window", "spacing", "voxel_size")}
+    return ResolvedSettings(window=tuple(int(w) for w in window),
+                            spacing=tuple(int(x) for x in spacing),
+                            voxel_size=tuple(float(d) for d in vs), **knobs)
 
 
 @dataclass(frozen=True)
@@ -564,12 +691,21 @@ def _auto_cap(n: int, spacing: int | None) -> int:
     return cap if cap >= min(AUTO_MIN_EDGE, n) else _largest_window(n, spacing)
 
 
+def _fixed_spacing(settings: Settings, vs: np.ndarray) -> tuple[int, int, int] | None:
+    """The spacing in voxels the settings give, or None where it follows the window."""
+    if settings.spacing is not None:
+        return settings.spacing
+    if settings.spacing_um is not None:
+        return tuple(max(1, round(settings.spacing_um / d)) for d in vs)
+    return None
+
+
 def _too_small(axis: int, shape, window, spacing, vs, settings: Settings) -> InputError:
     n, w, s = shape[axis], window[axis], spacing[axis]
     name = "zyx"[axis]
     have = grid_points(n, w, s)
-    fixed_spacing = settings.spacing[axis] if settings.spacing is not None else (
-        max(1, round(settings.spacing_um / vs[axis])) if settings.spacing_um else None)
+    fixed = _fixed_spacing(settings, vs)
+    fixed_spacing = None if fixed is None else fixed[axis]
     best = _largest_window(n, fixed_spacing)
     what = (f"window {w} voxels and spacing {s} leave {have} grid point(s) along {name} of "
             f"a {n} voxel volume (at least {MIN_GRID_POINTS} needed)")
@@ -591,11 +727,13 @@ def _too_small(axis: int, shape, window, spacing, vs, settings: Settings) -> Inp
 
 
 def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
-                mask: np.ndarray | None = None,
-                noise: float | None = None) -> tuple[ResolvedSettings, WindowChoice]:
+                mask: np.ndarray | None = None, noise: float | None = None,
+                room: Callable[[ResolvedSettings], bool] | None = None
+                ) -> tuple[ResolvedSettings, WindowChoice]:
     """`Settings.resolve` on a prepared (float32, presmoothed) reference; for the engine.
 
-    `noise` is ``estimate_noise(ref)`` when the caller already has it.
+    `noise` is ``estimate_noise(ref)`` when the caller already has it; `room` as in
+    `Settings.resolve`.
     """
     shape = tuple(int(n) for n in ref.shape)
     if mask is not None:
@@ -603,11 +741,54 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         if mask.shape != shape:
             raise InputError(f"mask shape {mask.shape} differs from the volumes' {shape}")
     noise = estimate_noise(ref) if noise is None else noise
-    fixed_spacing = None
-    if settings.spacing is not None:
-        fixed_spacing = settings.spacing
-    elif settings.spacing_um is not None:
-        fixed_spacing = tuple(max(1, round(settings.spacing_um / d)) for d in vs)
+    resolved, choice = _choose(settings, ref, vs, mask, noise)
+    if room is None or settings.window is not None or settings.window_um is not None \
+            or settings.max_window_um is not None:
+        return resolved, choice
+    # A capped choice is smaller than the window tested for room along every axis, but
+    # is checked again all the same; each round lowers the cap.
+    fits, limit = _room_limit(room, resolved, settings, vs)
+    while not fits and limit is not None:
+        settings = settings.with_overrides(max_window_um=limit)
+        trial = _choose(settings, ref, vs, mask, noise)
+        fits, lower = _room_limit(room, trial[0], settings, vs)
+        if fits:
+            resolved, choice = trial
+        limit = lower
+    return resolved, choice
+
+
+def _room_limit(room: Callable[[ResolvedSettings], bool], resolved: ResolvedSettings,
+                settings: Settings, vs: np.ndarray) -> tuple[bool, float | None]:
+    """Whether `resolved` passes `room`, and else the largest smaller edge (µm) that does.
+
+    The candidates are the chosen window with every axis cut to the edge (at least
+    `MIN_WINDOW`), the edge lowered by one finest voxel at a time; the edge is None when
+    none passes.
+    """
+    if room(resolved):
+        return True, None
+    fixed = _fixed_spacing(settings, vs)
+    chosen = resolved.window
+    step = float(vs.min())
+    edge = float(np.max(np.asarray(chosen) * vs)) - step
+    while edge >= MIN_WINDOW * step - 1e-9:
+        trial = tuple(min(c, max(MIN_WINDOW, int(edge / d + 1e-9)))
+                      for c, d in zip(chosen, vs, strict=True))
+        if room(dataclasses.replace(resolved, window=trial,
+                                    spacing=fixed if fixed is not None else _half(trial))):
+            return False, edge
+        if all(w == MIN_WINDOW for w in trial):
+            break
+        edge -= step
+    return False, None
+
+
+def _choose(settings: Settings, ref: np.ndarray, vs: np.ndarray, mask: np.ndarray | None,
+            noise: float) -> tuple[ResolvedSettings, WindowChoice]:
+    """The window and spacing of `settings` on `ref`: given, or automatic."""
+    shape = tuple(int(n) for n in ref.shape)
+    fixed_spacing = _fixed_spacing(settings, vs)
 
     def spacing_for(window):
         return fixed_spacing if fixed_spacing is not None else _half(window)
@@ -616,79 +797,84 @@ def resolve_for(settings: Settings, ref: np.ndarray, vs: np.ndarray, *,
         return predicted_error(ref, noise, window, spacing_for(window), mask=mask,
                                texture=settings.texture)
 
-    target = settings.target_error
     if settings.window is not None or settings.window_um is not None:
-        if settings.window is not None:
-            window, source = settings.window, "voxels"
-        else:
-            window = tuple(max(MIN_WINDOW, round(settings.window_um / d)) for d in vs)
-            source = "µm"
-        spacing = spacing_for(window)
-        for a in range(3):
-            if grid_points(shape[a], window[a], spacing[a]) < MIN_GRID_POINTS:
-                raise _too_small(a, shape, window, spacing, vs, settings)
-        err, n_sub = error_of(window)
-        met = bool(err <= target)
-        reason = f"given in {source}"
+        window, source, err, n_sub, reason = _given_window(settings, shape, vs, spacing_for,
+                                                           error_of)
     else:
-        source = "automatic"
-        caps = [_auto_cap(n, None if fixed_spacing is None else fixed_spacing[a])
-                for a, n in enumerate(shape)]
-        coarse = float(np.max(vs))
-        for a in range(3):
-            if caps[a] < min(AUTO_MIN_EDGE, shape[a]) or caps[a] < MIN_WINDOW:
-                raise _too_small(a, shape, (AUTO_MIN_EDGE,) * 3, spacing_for(
-                    (AUTO_MIN_EDGE,) * 3), vs, settings)
-        limit = settings.max_window_um
-        capped = limit is not None and any(
-            int(limit / d + 1e-9) < c for c, d in zip(caps, vs, strict=True))
-        if limit is not None:
-            caps = [min(c, max(MIN_WINDOW, int(limit / d + 1e-9)))
-                    for c, d in zip(caps, vs, strict=True)]
-
-        def window_at(edge_um):
-            return tuple(min(c, max(AUTO_MIN_EDGE, round(edge_um / d)))
-                         for c, d in zip(caps, vs, strict=True))
-
-        start = window_at(AUTO_MIN_EDGE * coarse)
-        # Grow the edge by one voxel of the coarsest axis at a time: the error falls about
-        # as edge^-1.5, so the first window that meets the target is the smallest one.
-        window, edge = start, AUTO_MIN_EDGE * coarse
-        err, n_sub = error_of(window)
-        while not err <= target:
-            edge += coarse
-            nxt = window_at(edge)
-            # The window stays near-cubic: once one axis reaches its cap, the others stop
-            # too (a window long in-plane over a thin volume leaves cells no room for paths).
-            if nxt == window or any(
-                    round(edge / d) > c for c, d in zip(caps, vs, strict=True)):
-                break
-            window = nxt
-            err, n_sub = error_of(window)
-        spacing = spacing_for(window)
-        met = bool(err <= target)
-        if met:
-            reason = "the smallest near-cubic window that meets the target"
-        elif np.isnan(err):
-            reason = "no textured subset: the smallest window"
-        elif capped and any(w >= c for w, c in zip(window, caps, strict=True)):
-            reason = (f"target NOT met: the window is capped at {limit:.3g} µm "
-                      "(max_window_um)")
-        else:
-            reason = (f"target NOT met: the window is capped to leave {AUTO_GRID_POINTS} "
-                      f"grid points per axis (or {MIN_GRID_POINTS} where the volume is "
-                      "smaller)")
+        window, source, err, n_sub, reason = _automatic_window(settings, shape, vs,
+                                                               spacing_for, error_of)
+    spacing = spacing_for(window)
     grid_shape = tuple(grid_points(n, w, s) for n, w, s in zip(shape, window, spacing,
                                                                  strict=True))
     choice = WindowChoice(
         window=tuple(int(w) for w in window), spacing=tuple(int(s) for s in spacing),
         window_um=tuple(float(w * d) for w, d in zip(window, vs, strict=True)),
-        source=source, predicted_error=float(err), target_error=float(target), met=met,
-        volume_shape=shape, grid_shape=grid_shape, noise=float(noise), n_subsets=n_sub,
-        reason=reason)
-    knobs = {f.name: getattr(settings, f.name) for f in dataclasses.fields(ResolvedSettings)
-             if f.name not in ("window", "spacing")}
-    return ResolvedSettings(window=choice.window, spacing=choice.spacing, **knobs), choice
+        source=source, predicted_error=float(err), target_error=float(settings.target_error),
+        met=bool(err <= settings.target_error), volume_shape=shape, grid_shape=grid_shape,
+        noise=float(noise), n_subsets=n_sub, reason=reason)
+    return _resolved(settings, choice.window, choice.spacing, vs), choice
+
+
+def _given_window(settings: Settings, shape, vs: np.ndarray, spacing_for, error_of):
+    """A window given in voxels or µm: (window, source, error, n_subsets, reason)."""
+    if settings.window is not None:
+        window, source = settings.window, "voxels"
+    else:
+        window = tuple(max(MIN_WINDOW, round(settings.window_um / d)) for d in vs)
+        source = "µm"
+    spacing = spacing_for(window)
+    for a in range(3):
+        if grid_points(shape[a], window[a], spacing[a]) < MIN_GRID_POINTS:
+            raise _too_small(a, shape, window, spacing, vs, settings)
+    err, n_sub = error_of(window)
+    return window, source, err, n_sub, f"given in {source}"
+
+
+def _automatic_window(settings: Settings, shape, vs: np.ndarray, spacing_for, error_of):
+    """The smallest near-cubic window meeting the target: (window, source, error, ...)."""
+    fixed_spacing = _fixed_spacing(settings, vs)
+    caps = [_auto_cap(n, None if fixed_spacing is None else fixed_spacing[a])
+            for a, n in enumerate(shape)]
+    coarse = float(np.max(vs))
+    for a in range(3):
+        if caps[a] < min(AUTO_MIN_EDGE, shape[a]) or caps[a] < MIN_WINDOW:
+            raise _too_small(a, shape, (AUTO_MIN_EDGE,) * 3, spacing_for(
+                (AUTO_MIN_EDGE,) * 3), vs, settings)
+    limit = settings.max_window_um
+    capped = limit is not None and any(
+        int(limit / d + 1e-9) < c for c, d in zip(caps, vs, strict=True))
+    if limit is not None:
+        caps = [min(c, max(MIN_WINDOW, int(limit / d + 1e-9)))
+                for c, d in zip(caps, vs, strict=True)]
+
+    def window_at(edge_um):
+        return tuple(min(c, max(AUTO_MIN_EDGE, round(edge_um / d)))
+                     for c, d in zip(caps, vs, strict=True))
+
+    target = settings.target_error
+    # Grow the edge by one voxel of the coarsest axis at a time: the error falls about as
+    # edge^-1.5, so the first window that meets the target is the smallest one.
+    window, edge = window_at(AUTO_MIN_EDGE * coarse), AUTO_MIN_EDGE * coarse
+    err, n_sub = error_of(window)
+    while not err <= target:
+        edge += coarse
+        nxt = window_at(edge)
+        # The window stays near-cubic: once one axis reaches its cap, the others stop too
+        # (a window long in-plane over a thin volume leaves cells no room for paths).
+        if nxt == window or any(round(edge / d) > c for c, d in zip(caps, vs, strict=True)):
+            break
+        window = nxt
+        err, n_sub = error_of(window)
+    if err <= target:
+        reason = "the smallest near-cubic window that meets the target"
+    elif np.isnan(err):
+        reason = "no textured subset: the smallest window"
+    elif capped and any(w >= c for w, c in zip(window, caps, strict=True)):
+        reason = f"target NOT met: the window is capped at {limit:.3g} µm (max_window_um)"
+    else:
+        reason = (f"target NOT met: the window is capped to leave {AUTO_GRID_POINTS} grid "
+                  f"points per axis (or {MIN_GRID_POINTS} where the volume is smaller)")
+    return window, "automatic", err, n_sub, reason
 
 
 def describe_presets() -> str:
@@ -705,26 +891,3 @@ def describe_presets() -> str:
             f"tolerance {p['tolerance']:g} voxel, {p['interpolation']} interpolation, "
             f"{p['subpixel']} sub-voxel, refine {p['refine']}")
     return "\n".join(lines)
-
-
-def settings_from_arguments(settings: Settings | None, preset: str,
-                            arguments: Mapping[str, Any]) -> Settings:
-    """A `Settings` from correlate's arguments: `settings` or `preset`, plus overrides."""
-    given = {k: v for k, v in arguments.items() if v is not None}
-    if settings is None:
-        return Settings.from_preset(preset, **given)
-    if not isinstance(settings, Settings):
-        raise InputError(f"settings must be a dvcpipe.dvc.Settings, got "
-                         f"{type(settings).__name__}")
-    if not given:
-        return settings
-    fields = {f.name for f in dataclasses.fields(Settings)} - {"preset"}
-    unknown = sorted(set(given) - fields)
-    if unknown:
-        raise InputError(f"unknown setting(s) {unknown}; choose from {sorted(fields)}")
-    for vox, um in (("window", "window_um"), ("spacing", "spacing_um")):
-        if vox in given and um not in given:
-            given[um] = None
-        if um in given and vox not in given:
-            given[vox] = None
-    return settings.replace(**given)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.io._volumes import _channel_index, _FileVolumes, _scene_index
 
 __all__ = ["open_with_reader"]
 
@@ -85,8 +86,6 @@ def open_with_reader(path: Path, *, channel: int | str | None = None,
         bioio or the format's plugin missing (naming the ``formats`` extra), unreadable
         file, unknown scene or channel (listing the file's), RGB samples, 2D data.
     """
-    from dvcpipe.io._volumes import _channel_index, _FileVolumes, _scene_index
-
     path = Path(path)
     img = _bioimage(path)
     reader_cls = type(img.reader)

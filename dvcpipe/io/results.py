@@ -31,11 +31,19 @@ package version), ``n_times``, ``stack_index`` (k -> k + 1), ``done`` (finished 
 field's own ``info``, made JSON-safe: non-finite floats become null), ``checksums`` (per
 finished time point, the sha256 of the little-endian bytes of its ``u``, ``valid`` and
 ``quality``, every NaN hashed as the one quiet NaN; under ``"grid"``, those of
-``grid_z/y/x``) and ``geometry`` (per time point, the field's ``voxel_size`` (dz, dy, dx)
-µm and ``volume_shape`` (nz, ny, nx) voxels, or None where the field carried none). Stores
-written before checksums and geometry existed (format ``dvcpipe.displacements/1``) are
-read without them; stores written before the grid was checksummed are read without
-checking it.
+``grid_z/y/x``), ``geometry`` (per time point, the field's ``voxel_size`` (dz, dy, dx)
+µm and ``volume_shape`` (nz, ny, nx) voxels, or None where the field carried none) and
+``resolved_settings`` (per time point, the field's `dvcpipe.dvc.ResolvedSettings` but its
+voxel size, which is the geometry's: window and spacing in voxels and every other setting;
+None where the field carried none). Reading gives each field back its ``voxel_size``,
+``volume_shape`` and ``settings``.
+
+Older stores still read. Format ``dvcpipe.displacements/1`` has no checksums and no
+geometry; ``/1`` and ``/2`` keep the settings only in each field's ``info["settings"]``
+(``window`` and ``spacing`` in voxels, ``voxel_size`` and the other settings, as
+`dvcpipe.dvc.correlate` recorded them): the typed settings are built from that record (the
+spacing from the grid where it is missing), and the record keeps only what they do not
+hold. Stores written before the grid was checksummed are read without checking it.
 
 Safety
 ------
@@ -74,16 +82,19 @@ from typing import Any
 
 import numpy as np
 
+from dvcpipe import __version__
 from dvcpipe.atomic import (
     atomic_dir,
     atomic_path,
     check_outputs_free,
+    json_plain,
     json_safe,
     os_error_reason,
     real_target,
     swap_in,
 )
 from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.dvc.settings import ResolvedSettings
 from dvcpipe.errors import InputError
 from dvcpipe.io.lock import StoreLock
 
@@ -94,10 +105,11 @@ __all__ = [
     "write_displacements",
 ]
 
-_FORMAT = "dvcpipe.displacements/2"
-_OLD_FORMATS = ("dvcpipe.displacements/1",)  # no checksums, no geometry
+_FORMAT = "dvcpipe.displacements/3"
+# /1: no checksums, no geometry; /1 and /2: the settings only in ``info["settings"]``.
+_OLD_FORMATS = ("dvcpipe.displacements/1", "dvcpipe.displacements/2")
 _RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iterations",
-             "time_info", "checksums", "geometry")
+             "time_info", "checksums", "geometry", "resolved_settings")
 _REQUIRED = _RESERVED[:7]  # what every format version has
 _DATA = (("u", "<f4"), ("valid", "|b1"), ("quality", "<f4"))
 _GRID = ("grid_z", "grid_y", "grid_x")
@@ -105,7 +117,7 @@ _GRID = ("grid_z", "grid_y", "grid_x")
 
 def _normalise(attrs: Mapping[str, Any]) -> dict[str, Any]:
     # The JSON round trip makes a fresh run's attributes compare equal to stored ones.
-    return json.loads(json.dumps(json_safe(attrs)))
+    return json_plain(attrs)
 
 
 def _differing_keys(a: Mapping[str, Any], b: Mapping[str, Any], prefix: str = "") -> list[str]:
@@ -225,8 +237,6 @@ class DisplacementStore:
         self.close()
 
     def _check_same_run(self, meta: dict[str, Any]) -> None:
-        from dvcpipe import __version__
-
         old = {k: v for k, v in meta.items() if k not in _RESERVED}
         differ = _differing_keys(old, self.attrs)
         if meta["n_times"] != self.n_times:
@@ -424,8 +434,6 @@ def read_store_attrs(path: str | os.PathLike) -> dict[str, Any]:
 # ----------------------------------------------------------------------------- metadata
 
 def _new_meta(attrs: dict[str, Any], n_times: int, grid) -> dict[str, Any]:
-    from dvcpipe import __version__
-
     return {
         **attrs,
         "dvcpipe": {"format": _FORMAT, "version": __version__},
@@ -437,6 +445,7 @@ def _new_meta(attrs: dict[str, Any], n_times: int, grid) -> dict[str, Any]:
         "time_info": {},
         "checksums": {"grid": _grid_digests(grid)},
         "geometry": [None] * n_times,
+        "resolved_settings": [None] * n_times,
     }
 
 
@@ -485,10 +494,20 @@ def _geometry(field: DisplacementField) -> dict[str, Any] | None:
             "volume_shape": None if shape is None else [int(n) for n in shape]}
 
 
+def _settings_record(field: DisplacementField) -> dict[str, Any] | None:
+    """The field's resolved settings, JSON-safe, without the voxel size (the geometry's)."""
+    settings = getattr(field, "settings", None)
+    if settings is None:
+        return None
+    record = json_safe(settings)
+    del record["voxel_size"]
+    return record
+
+
 def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[str, Any]:
     info = json_safe(field.info)
     iterations = info.get("iterations")
-    meta = json.loads(json.dumps(meta))
+    meta = json.loads(json.dumps(meta))  # a deep copy, as stored
     meta["done"] = sorted(set(meta["done"]) | {k})
     meta["converged"][k] = bool(field.converged)
     meta["iterations"][k] = iterations if isinstance(iterations, int) else None
@@ -496,6 +515,8 @@ def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[s
     meta["checksums"][str(k)] = _digests(
         {"u": field.u, "valid": field.valid, "quality": field.quality})
     meta["geometry"][k] = _geometry(field)
+    # A store of an older format resumed: its earlier time points have no entry.
+    meta.setdefault("resolved_settings", [None] * meta["n_times"])[k] = _settings_record(field)
     return meta
 
 
@@ -543,9 +564,12 @@ def _field_info(meta: dict[str, Any], k: int) -> dict[str, Any]:
 
 
 def _make_field(grid, data: dict[str, np.ndarray], info: dict[str, Any],
-                geometry: dict[str, Any] | None) -> DisplacementField:
+                geometry: dict[str, Any] | None,
+                settings: ResolvedSettings | None) -> DisplacementField:
     extra = {name: tuple(value) for name, value in (geometry or {}).items()
              if name in ("voxel_size", "volume_shape") and value is not None}
+    if settings is not None:
+        extra["settings"] = settings
     declared = {f.name for f in dataclasses.fields(DisplacementField)}
     field = DisplacementField(grid=grid, u=data["u"], quality=data["quality"],
                               valid=data["valid"], info=info,
@@ -555,6 +579,47 @@ def _make_field(grid, data: dict[str, np.ndarray], info: dict[str, Any],
         if name not in declared:
             setattr(field, name, value)
     return field
+
+
+def _stored_settings(meta: dict[str, Any], k: int, info: dict[str, Any], grid,
+                     geometry: dict[str, Any] | None) -> ResolvedSettings | None:
+    """Time point `k`'s resolved settings: stored typed, or from an older store's record."""
+    voxel_size = (geometry or {}).get("voxel_size")
+    record = (meta.get("resolved_settings") or [None] * meta["n_times"])[k]
+    if record is not None:
+        return ResolvedSettings.from_record({**record, "voxel_size": voxel_size})
+    if meta["dvcpipe"]["format"] not in _OLD_FORMATS:
+        return None
+    return _legacy_settings(info, grid, voxel_size)
+
+
+def _legacy_settings(info: dict[str, Any], grid, voxel_size) -> ResolvedSettings | None:
+    """Settings from ``info["settings"]`` of a store of format 1 or 2, which it then trims.
+
+    Such a record has ``window`` (voxels) and ``voxel_size``, and as `dvcpipe.dvc.correlate`
+    wrote it also ``spacing`` and the other settings; a spacing it lacks is the grid's.
+    None where the record has no window or voxel size, or is not valid.
+    """
+    record = info.get("settings")
+    if not isinstance(record, Mapping) or record.get("window") is None:
+        return None
+    voxel_size = voxel_size if voxel_size is not None else record.get("voxel_size")
+    if voxel_size is None:
+        return None
+    spacing = record.get("spacing")
+    if spacing is None:
+        window = np.broadcast_to(np.asarray(record["window"]), (3,))
+        # An axis of one grid point has no step: the automatic spacing, half the window.
+        spacing = [max(1, round((g[1] - g[0]) / d)) if len(g) > 1 else max(1, round(w / 2))
+                   for g, d, w in zip(grid, voxel_size, window, strict=True)]
+    try:
+        settings = ResolvedSettings.from_record({**record, "spacing": spacing,
+                                                 "voxel_size": voxel_size})
+    except (InputError, TypeError, ValueError):
+        return None
+    held = {f.name for f in dataclasses.fields(ResolvedSettings)}
+    info["settings"] = {key: v for key, v in record.items() if key not in held}
+    return settings
 
 
 def _verify(path: Path, k: int, data: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
@@ -596,7 +661,9 @@ def _read_fields(path: Path, fmt: str, ks: list[int], meta: dict[str, Any],
                 raise _damaged(path, k, f"cannot read {name}: {type(exc).__name__}: "
                                f"{str(exc).splitlines()[0] if str(exc) else ''}") from None
         _verify(path, k, data, meta)
-        fields.append(_make_field(grid, data, _field_info(meta, k), geometry[k]))
+        info = _field_info(meta, k)
+        settings = _stored_settings(meta, k, info, grid, geometry[k])
+        fields.append(_make_field(grid, data, info, geometry[k], settings))
     return fields
 
 

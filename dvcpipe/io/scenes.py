@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from dvcpipe.atomic import atomic_path, json_safe, write_json
+from dvcpipe.atomic import atomic_path, json_plain, write_json
 from dvcpipe.errors import InputError
 from dvcpipe.network.scenes.result import SceneResult
 
@@ -95,7 +95,7 @@ class SceneStore:
 
     Notes
     -----
-    Parameters are compared as plain JSON values (`json_safe`), so that a tuple and the list
+    Parameters are compared as plain JSON values (`json_plain`), so that a tuple and the list
     it is stored as are equal, and so are a float and the integer JSON writes for it.
     """
 
@@ -192,4 +192,4 @@ class SceneStore:
 
 
 def _plain(params: Mapping[str, Any]) -> Any:
-    return json.loads(json.dumps(json_safe(params)))
+    return json_plain(params)

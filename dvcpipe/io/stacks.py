@@ -50,9 +50,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tifffile
 
-from dvcpipe.errors import InputError
+from dvcpipe.errors import InputError, check_voxel_size
 from dvcpipe.io._volumes import _channel_index, _FileVolumes, _scene_index
+from dvcpipe.io.formats import open_with_reader
 
 __all__ = ["Stack", "StackData", "parse_channel", "read_mask", "read_stack", "read_stacks",
            "unit_to_um"]
@@ -240,7 +242,7 @@ def read_stacks(paths: Sequence[str | os.PathLike], *, channel: int | str | None
     paths = [Path(p) for p in paths]
     if not paths:
         raise InputError("no input stacks given")
-    user_vs = _check_voxel_size(voxel_size) if voxel_size is not None else None
+    user_vs = check_voxel_size(voxel_size) if voxel_size is not None else None
     parts = [_open_volumes(p, channel=channel, axes=axes, scene=scene) for p in paths]
 
     first = parts[0]
@@ -380,16 +382,6 @@ def _fmt(vs: Sequence[float]) -> str:
     return "(" + ", ".join(f"{v:g}" for v in vs) + ")"
 
 
-def _check_voxel_size(voxel_size: Sequence[float]) -> tuple[float, float, float]:
-    try:
-        vs = tuple(float(v) for v in voxel_size)
-    except (TypeError, ValueError) as exc:
-        raise InputError(f"voxel size must be three numbers (dz, dy, dx) in µm: {exc}") from None
-    if len(vs) != 3 or not all(math.isfinite(v) and v > 0 for v in vs):
-        raise InputError(f"voxel size must be three positive numbers (dz, dy, dx) in µm, "
-                         f"got {voxel_size!r}")
-    return vs
-
 
 def parse_channel(text: str) -> int | str:
     """A ``--channel`` argument: a channel index (``"1"`` -> 1) or a channel name.
@@ -422,13 +414,9 @@ def _uses_reader(path: Path) -> bool:
 
 def _open_volumes(path: Path, *, channel: int | str | None, axes: str | None,
                   scene: int | str | None) -> _FileVolumes:
-    import tifffile
-
     if not path.exists():
         raise InputError(f"{path}: no such file")
     if _uses_reader(path):
-        from dvcpipe.io.formats import open_with_reader
-
         if axes is not None:
             raise InputError(f"{path}: --axes applies to TIFF files only; this format "
                              "states its own axes")
@@ -645,8 +633,7 @@ def _array_source(path: Path, series_shape: tuple[int, ...], series: int = 0):
     A memory map when the data are uncompressed and contiguous, else a zarr view of the TIFF
     opened per read (so no file handle outlives the call).
     """
-    import tifffile
-    import zarr
+    import zarr  # slow to import; only a TIFF that cannot be memory-mapped needs it
 
     try:
         mm = tifffile.memmap(path, series=series, mode="r")

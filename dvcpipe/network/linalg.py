@@ -23,9 +23,9 @@ Backends (installed ones only):
 The Cholesky-type backends (pardiso, cholmod, amg) raise `NotPositiveDefiniteError` when
 the matrix is not positive definite, so the caller can switch to a descent-safe tangent or to
 SuperLU. ``"auto"`` picks the first installed of pardiso, cholmod, superlu — the order in
-which ``benchmarks/network_solver.py`` ranks them on the 2D circle from about 60 000 unknowns
-up — and for 2D systems under 30 000 unknowns, where PARDISO's setup dominates, the order
-cholmod, superlu, pardiso. Three-dimensional networks fill in far more: there PARDISO comes
+which ``benchmarks/network_solver.py`` ranks them on large 2D circles — and for 2D systems
+under 30 000 unknowns, where PARDISO's setup dominates, the order cholmod, superlu,
+pardiso. Three-dimensional networks fill in far more: there PARDISO comes
 first at every size, and ``"auto"`` announces SuperLU with a one-line `SlowSolverWarning`
 when it has to take it for a 3D model. The timings behind this order are in
 docs/network.md, section 10.
@@ -64,6 +64,8 @@ _AUTO_ORDER_SMALL = ("cholmod", "superlu", "pardiso")
 _SMALL = 30_000
 _ALL = ("pardiso", "cholmod", "superlu", "amg")
 _MODULE = {"pardiso": "pypardiso", "cholmod": "scikit-sparse", "superlu": "scipy", "amg": "pyamg"}
+# The backends' packages are optional: each is imported where its backend is made (and by
+# `_installed`, which probes them), so the module imports without any of them.
 _IMPORT = {
     "pardiso": "pypardiso.pardiso_wrapper",
     "cholmod": "sksparse.cholmod",
@@ -205,8 +207,9 @@ class _Cholmod:
 
 @functools.cache
 def _pardiso_template() -> Any:
-    # Constructing a PyPardisoSolver may search sys.prefix for libmkl_rt (seconds); the
-    # package's module-level instance has done it once, so new solvers copy its library handle.
+    # Constructing a PyPardisoSolver may search sys.prefix for libmkl_rt, which is slow
+    # (docs/network.md, section 10); the package's module-level instance has done it once,
+    # so new solvers copy its library handle.
     import pypardiso
 
     return pypardiso.ps
@@ -252,9 +255,9 @@ class _Pardiso:
                 solver.set_phase(11)
                 solver._call_pardiso(A, rhs)
                 # Phase 11 filled iparm with MKL's defaults (iparm[0] = 1 now). Iterative
-                # refinement (iparm(8) = 2 steps) doubles the solve phase and buys nothing for
-                # a Cholesky factor of an SPD matrix (relative residual ~1e-11 either way),
-                # and Newton only needs a modest linear accuracy.
+                # refinement (iparm(8) = 2 steps) costs solve time and buys nothing for a
+                # Cholesky factor of an SPD matrix (docs/network.md, section 10), and Newton
+                # only needs a modest linear accuracy.
                 solver.iparm[7] = 0
                 self._analysed = True
             solver.set_phase(22)

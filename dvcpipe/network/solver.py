@@ -54,12 +54,13 @@ networks, whose reactions are ~1e-7 k, it can be the binding term). A solve that
 does not converge is returned with ``converged=False`` and a `RuntimeWarning`, or raises
 `RuntimeError` when ``strict=True``.
 
-Cost: a rigid network (the C = 8 lattice) converges in about 6 tangent solves. Floppy
+Cost: a rigid network (the C = 8 lattice) converges in a few tangent solves. Floppy
 networks (C below rigidity percolation, 4 in 2D), whose mechanisms are held only by weak
-elements, need tens to about a hundred: a straight Newton step stretches rotating strong
-elements to second order, so mechanism motions converge only as the steps shrink. Started
+elements, need many more: a straight Newton step stretches rotating strong elements to
+second order, so mechanism motions converge only as the steps shrink. Started
 (``initial``) from the equilibrium of the same network with stiffer weak elements, they
-need a few; the scenes use that continuation (`dvcpipe.network.scenes`).
+need a few again; the scenes use that continuation (`dvcpipe.network.scenes`). The
+measured counts are in docs/network.md, section 5.
 """
 
 from __future__ import annotations
@@ -733,6 +734,173 @@ class _Newton:
         return u, st, f, False
 
 
+# --------------------------------------------------------------------------- the load path
+
+
+def _check_options(
+    tol: float,
+    atol: float | None,
+    max_iterations: int,
+    max_total_iterations: int | None,
+    load_steps: int,
+    max_step_cuts: int,
+) -> int:
+    """Validate the numeric options of `solve`; returns the total iteration budget."""
+    if not (np.isfinite(tol) and tol > 0.0):
+        raise InputError(f"tol must be a positive number, got {tol!r}")
+    if atol is not None and not (np.isfinite(atol) and atol >= 0.0):
+        raise InputError(f"atol must be a non-negative number, got {atol!r}")
+    if max_total_iterations is None:
+        max_total_iterations = 10 * int(max_iterations)
+    if (int(max_iterations) < 1 or int(max_total_iterations) < 1 or int(load_steps) < 1
+            or int(max_step_cuts) < 0):
+        raise InputError("max_iterations, max_total_iterations and load_steps must be >= 1, "
+                         "max_step_cuts >= 0")
+    return max_total_iterations
+
+
+def _as_initial(initial: ArrayLike | None, shape: tuple[int, int]) -> NDArray[np.float64] | None:
+    if initial is None:
+        return None
+    U0 = np.asarray(initial, dtype=np.float64)
+    if U0.shape != shape or not np.all(np.isfinite(U0)):
+        raise InputError(f"initial must be a finite array of shape {shape}, "
+                         f"got shape {U0.shape}")
+    return U0
+
+
+def _round_off_atol(truss: _Truss, ubar: NDArray[np.float64]) -> float:
+    """The default ``atol``: the round-off level of the force sums (module docstring)."""
+    # Element vectors are formed as (X_j - X_i) + (u_j - u_i), so round-off in a strain
+    # is ~ε_mach (1 + |u|/L), whatever the size of the coordinates.
+    scale = 1.0 + float(np.abs(ubar).max()) / float(truss.L.min())
+    return 16.0 * np.finfo(np.float64).eps * float(truss.k.max()) * scale
+
+
+@dataclass
+class _LoadPath:
+    """The state reached along the load path λ: 0 → 1, and how it was reached."""
+
+    u: NDArray[np.float64]
+    st: dict[str, NDArray[np.float64]]
+    f: NDArray[np.float64]
+    lam: float = 0.0
+    converged: bool = False
+    accepted: int = 0
+    total_cuts: int = 0
+    message: str = "converged"
+    initial_used: str = "none"
+
+    def accept(self, u: NDArray[np.float64], st: dict[str, NDArray[np.float64]],
+               f: NDArray[np.float64], lam: float) -> None:
+        """Take the equilibrium (u, st, f) of a converged step at load factor `lam`."""
+        self.u, self.st, self.f, self.lam = u, st, f, lam
+        self.accepted += 1
+
+
+def _start(truss: _Truss, ubar: NDArray[np.float64]) -> _LoadPath:
+    """The unloaded state; with no free DOF, the prescribed state itself (converged)."""
+    u = np.zeros(truss.n * truss.d)
+    st = truss.state(u)
+    assert st is not None
+    path = _LoadPath(u, st, truss.internal_force(st))
+    if truss.n_free == 0:
+        path.converged, path.lam = True, 1.0
+        path.u = ubar.copy()
+        st = truss.state(path.u)
+        if st is None:
+            raise InputError("the prescribed displacements collapse or overstretch an element")
+        path.st, path.f = st, truss.internal_force(st)
+    return path
+
+
+def _start_from_initial(newton: _Newton, path: _LoadPath, u0: NDArray[np.float64]) -> None:
+    """Newton at full load from `u0`; on failure the path stays at zero load."""
+    path.initial_used = "rejected"
+    if newton.truss.state(u0) is None:
+        return
+    u, st, f, ok = newton.step(u0, np.zeros_like(u0))
+    if ok:
+        path.accept(u, st, f, 1.0)
+        path.converged, path.initial_used = True, "used"
+    else:
+        newton.failure, newton.fatal = "", False
+
+
+def _step_load(newton: _Newton, path: _LoadPath, ubar: NDArray[np.float64], load_steps: int,
+               max_step_cuts: int) -> None:
+    """Adaptive load stepping to λ = 1: halve a failing step, regrow after an easy one."""
+    dlam = 1.0 / load_steps
+    cuts = 0
+    while not path.converged:
+        target = min(1.0, path.lam + dlam)
+        before = newton.count.iterations
+        u, st, f, ok = newton.step(path.u, (target - path.lam) * ubar)
+        if ok:
+            path.accept(u, st, f, target)
+            cuts = 0
+            if path.lam >= 1.0:
+                path.converged = True
+                break
+            if newton.count.iterations - before <= 12:
+                dlam = min(2.0 * dlam, 1.0 - path.lam)
+            else:
+                dlam = min(dlam, 1.0 - path.lam)
+        else:
+            cuts += 1
+            path.total_cuts += 1
+            if cuts > max_step_cuts or newton.fatal:
+                path.u, path.st, path.f = u, st, f
+                path.message = (
+                    f"no convergence at load factor {path.lam:.4g} (step {dlam:.3g}, "
+                    f"{cuts - 1} cuts): {newton.failure}"
+                )
+                break
+            dlam *= 0.5
+
+
+def _solution(newton: _Newton, path: _LoadPath, solver: SparseSolver, t_start: float
+              ) -> NetworkSolution:
+    """The result object of a finished load path, with its convergence report."""
+    truss = newton.truss
+    res, ref = newton.norms(path.f)
+    relative = res / ref if ref > 0 else (0.0 if res == 0 else float("inf"))
+    reaction = np.zeros(truss.n * truss.d)
+    reaction[truss.fixed_dofs] = path.f[truss.fixed_dofs]
+    U = path.u.reshape(truss.n, truss.d)
+    info = {
+        "message": path.message,
+        "load_steps": path.accepted,
+        "step_cuts": path.total_cuts,
+        "load_factor": path.lam,
+        "linear_solver": solver.name,
+        "fallbacks": newton.count.fallbacks,
+        "initial": path.initial_used,
+        "residual_abs": res,
+        "reference_force": ref,
+        "atol": float(newton.atol),
+        "tol": float(newton.tol),
+        "n_dof": truss.n * truss.d,
+        "n_free": truss.n_free,
+        "history": list(newton.count.history),
+        "timings": {
+            "assembly": newton.count.assembly,
+            "linear": newton.count.linear,
+            "total": time.perf_counter() - t_start,
+        },
+    }
+    return NetworkSolution(
+        u=U.copy(),
+        strain=path.st["eps"].copy(),
+        force=path.st["N"].copy(),
+        converged=path.converged,
+        iterations=newton.count.iterations,
+        residual=relative,
+        info=info,
+        reaction=reaction.reshape(truss.n, truss.d),
+    )
+
+
 def solve(
     nodes: ArrayLike,
     elements: ArrayLike,
@@ -832,129 +1000,27 @@ def solve(
     k = _as_stiffness(stiffness, E.shape[0])
     law = _check_law(law)
     P = _as_prescribed(prescribed, X.shape)
-    if not (np.isfinite(tol) and tol > 0.0):
-        raise InputError(f"tol must be a positive number, got {tol!r}")
-    if atol is not None and not (np.isfinite(atol) and atol >= 0.0):
-        raise InputError(f"atol must be a non-negative number, got {atol!r}")
-    if max_total_iterations is None:
-        max_total_iterations = 10 * int(max_iterations)
-    if (int(max_iterations) < 1 or int(max_total_iterations) < 1 or int(load_steps) < 1
-            or int(max_step_cuts) < 0):
-        raise InputError("max_iterations, max_total_iterations and load_steps must be >= 1, "
-                         "max_step_cuts >= 0")
+    max_total_iterations = _check_options(tol, atol, max_iterations, max_total_iterations,
+                                          load_steps, max_step_cuts)
     fixed = ~np.isnan(P)
     _check_supported(E, fixed, X.shape[0])
-    U0 = None
-    if initial is not None:
-        U0 = np.asarray(initial, dtype=np.float64)
-        if U0.shape != X.shape or not np.all(np.isfinite(U0)):
-            raise InputError(f"initial must be a finite array of shape {X.shape}, "
-                             f"got shape {U0.shape}")
+    U0 = _as_initial(initial, X.shape)
     truss = _Truss(X, E, k, law, ~fixed, bool(geometric))
     solver = make_solver(linear_solver, truss.n_free, truss.d)
 
     ubar = np.where(fixed, P, 0.0).reshape(-1)
     if atol is None:
-        # Element vectors are formed as (X_j - X_i) + (u_j - u_i), so round-off in a strain
-        # is ~ε_mach (1 + |u|/L), whatever the size of the coordinates.
-        scale = 1.0 + float(np.abs(ubar).max()) / float(truss.L.min())
-        atol = 16.0 * np.finfo(np.float64).eps * float(k.max()) * scale
+        atol = _round_off_atol(truss, ubar)
     newton = _Newton(truss, solver, float(tol), float(atol), int(max_iterations),
                      int(max_total_iterations))
-
-    u = np.zeros(truss.n * truss.d)
-    lam, dlam = 0.0, 1.0 / int(load_steps)
-    cuts = accepted = total_cuts = 0
-    message = "converged"
-    converged = False
-    st = truss.state(u)
-    assert st is not None
-    f = truss.internal_force(st)
-    if truss.n_free == 0:
-        converged, lam = True, 1.0
-        u = ubar.copy()
-        st = truss.state(u)
-        if st is None:
-            raise InputError("the prescribed displacements collapse or overstretch an element")
-        f = truss.internal_force(st)
-    initial_used = "none"
-    if U0 is not None and not converged:
-        u0 = np.where(fixed, P, U0).reshape(-1)
-        initial_used = "rejected"
-        if truss.state(u0) is not None:
-            u_new, st_new, f_new, ok = newton.step(u0, np.zeros_like(u0))
-            if ok:
-                u, st, f, lam, converged = u_new, st_new, f_new, 1.0, True
-                accepted, initial_used = 1, "used"
-            else:
-                newton.failure, newton.fatal = "", False
-    while not converged:
-        target = min(1.0, lam + dlam)
-        before = newton.count.iterations
-        u_new, st_new, f_new, ok = newton.step(u, (target - lam) * ubar)
-        if ok:
-            u, st, f, lam = u_new, st_new, f_new, target
-            accepted += 1
-            cuts = 0
-            if lam >= 1.0:
-                converged = True
-                break
-            if newton.count.iterations - before <= 12:
-                dlam = min(2.0 * dlam, 1.0 - lam)
-            else:
-                dlam = min(dlam, 1.0 - lam)
-        else:
-            cuts += 1
-            total_cuts += 1
-            if cuts > int(max_step_cuts) or newton.fatal:
-                u, st, f = u_new, st_new, f_new
-                message = (
-                    f"no convergence at load factor {lam:.4g} (step {dlam:.3g}, "
-                    f"{cuts - 1} cuts): {newton.failure}"
-                )
-                break
-            dlam *= 0.5
-
-    res, ref = newton.norms(f)
-    relative = res / ref if ref > 0 else (0.0 if res == 0 else float("inf"))
-    if converged:
-        message = "converged"
-    reaction = np.zeros(truss.n * truss.d)
-    reaction[truss.fixed_dofs] = f[truss.fixed_dofs]
-    U = u.reshape(truss.n, truss.d)
-    info = {
-        "message": message,
-        "load_steps": accepted,
-        "step_cuts": total_cuts,
-        "load_factor": lam,
-        "linear_solver": solver.name,
-        "fallbacks": newton.count.fallbacks,
-        "initial": initial_used,
-        "residual_abs": res,
-        "reference_force": ref,
-        "atol": float(atol),
-        "tol": float(tol),
-        "n_dof": truss.n * truss.d,
-        "n_free": truss.n_free,
-        "history": list(newton.count.history),
-        "timings": {
-            "assembly": newton.count.assembly,
-            "linear": newton.count.linear,
-            "total": time.perf_counter() - t_start,
-        },
-    }
-    sol = NetworkSolution(
-        u=U.copy(),
-        strain=st["eps"].copy(),
-        force=st["N"].copy(),
-        converged=converged,
-        iterations=newton.count.iterations,
-        residual=relative,
-        info=info,
-        reaction=reaction.reshape(truss.n, truss.d),
-    )
-    if not converged:
-        text = f"network solve did not converge ({message}; relative residual {relative:.2e})"
+    path = _start(truss, ubar)
+    if U0 is not None and not path.converged:
+        _start_from_initial(newton, path, np.where(fixed, P, U0).reshape(-1))
+    _step_load(newton, path, ubar, int(load_steps), int(max_step_cuts))
+    sol = _solution(newton, path, solver, t_start)
+    if not sol.converged:
+        text = (f"network solve did not converge ({sol.info['message']}; relative residual "
+                f"{sol.residual:.2e})")
         if strict:
             raise RuntimeError(text)
         warnings.warn(text, RuntimeWarning, stacklevel=2)

@@ -5,28 +5,34 @@ Public surface
 CellBody, centre_from_coordinates, centre_from_channel, centre_from_mask, channel_bodies
     Where the cell is: given (µm or voxels), segmented from the cell channel, or from a mask
     array (mask files are read by `dvcpipe.io.read_mask`; `dvcpipe.workflow.locate_cells`
-    does both).
+    does both; `dvcpipe.paths.centre`).
 PathSpec
     How paths are placed (number or directions, start, length, step, time points): the one
-    validated specification shared by the API, the CLI and pipeline files.
-RadialPaths, RadialProfile, make_paths, choose_directions, fibonacci_directions,
-sample_paths, radial_profile, path_scales, balanced
+    validated specification shared by the API, the CLI and pipeline files
+    (`dvcpipe.paths.spec`).
+RadialPaths, RadialProfile, TABLE_COLUMNS, make_paths, sample_paths, radial_profile,
+path_scales, balanced
     Straight paths from the centre, |u| along them, averaged into a u(r) table with columns
     ``cell, r_um, u_um, u_sd, n_samples[, model_valid]``, each radius rescaled for the
-    amplitudes of the paths that reach it.
+    amplitudes of the paths that reach it (`dvcpipe.paths.sample`).
+choose_directions, fibonacci_directions
+    Automatic directions through well-correlated matrix, spread apart, clear of other cells
+    (`dvcpipe.paths.directions`), from nearly uniform candidates on the sphere
+    (`dvcpipe.paths.geometry`).
 window_extent_um, clearance_box_um, clear_of_cell
-    Where a sample's correlation windows miss the cell (its value is the local one).
+    Where a sample's correlation windows miss the cell (its value is the local one;
+    `dvcpipe.paths.clearance`, as are the next two rows).
 near_other_cells, body_radius_um
     Which paths pass near another cell (within two radii plus a window of its centre).
+room_for_paths
+    How many directions have room for a path on the grid resolved settings would leave
+    (before any correlation: the automatic window is chosen small enough for the paths).
 window_shape
     The instrument model of window averaging and grid interpolation along the paths (the
-    ``shapes`` hook of `dvcpipe.fit.fit_cells`).
-room_for_paths
-    How many directions have room for a path on the grid a window would leave (before any
-    correlation: the automatic window is chosen small enough for the paths).
+    ``shapes`` hook of `dvcpipe.fit.fit_cells`; `dvcpipe.paths.instrument`).
 field_noise, roughness_noise, profile_noise, signal_reach
     The noise of a field, of several away from the cells, of an averaged table; how far a
-    profile stays above it.
+    profile stays above it (`dvcpipe.paths.noise`).
 """
 
 from dvcpipe.paths.centre import (
@@ -36,6 +42,16 @@ from dvcpipe.paths.centre import (
     centre_from_mask,
     channel_bodies,
 )
+from dvcpipe.paths.clearance import (
+    body_radius_um,
+    clear_of_cell,
+    clearance_box_um,
+    near_other_cells,
+    room_for_paths,
+    window_extent_um,
+)
+from dvcpipe.paths.directions import choose_directions
+from dvcpipe.paths.geometry import fibonacci_directions
 from dvcpipe.paths.instrument import window_shape
 from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
 from dvcpipe.paths.sample import (
@@ -43,18 +59,10 @@ from dvcpipe.paths.sample import (
     RadialPaths,
     RadialProfile,
     balanced,
-    body_radius_um,
-    choose_directions,
-    clear_of_cell,
-    clearance_box_um,
-    fibonacci_directions,
     make_paths,
-    near_other_cells,
     path_scales,
     radial_profile,
-    room_for_paths,
     sample_paths,
-    window_extent_um,
 )
 from dvcpipe.paths.spec import PathSpec
 

@@ -24,7 +24,7 @@ from typing import Literal
 
 import numpy as np
 
-from dvcpipe.errors import InputError
+from dvcpipe.errors import InputError, check_voxel_size
 
 __all__ = [
     "CellBody",
@@ -68,11 +68,7 @@ class CellBody:
 
 
 def _voxel_size(voxel_size) -> np.ndarray:
-    vs = np.asarray(voxel_size, dtype=np.float64)
-    if vs.shape != (3,) or not np.all(np.isfinite(vs)) or np.any(vs <= 0):
-        raise InputError(f"voxel size must be three positive numbers (dz, dy, dx) µm, "
-                         f"got {voxel_size!r}")
-    return vs
+    return np.asarray(check_voxel_size(voxel_size), dtype=np.float64)
 
 
 def _check_inside(centre_um: np.ndarray, voxel_size: np.ndarray, shape) -> None:

@@ -27,14 +27,9 @@ import numpy as np
 
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.paths.centre import CellBody
-from dvcpipe.paths.sample import (
-    RadialPaths,
-    _grid_geometry,
-    _path_means,
-    balanced,
-    sample_paths,
-    window_extent_um,
-)
+from dvcpipe.paths.clearance import window_extent_um
+from dvcpipe.paths.geometry import _grid_geometry
+from dvcpipe.paths.sample import RadialPaths, _path_means, balanced, sample_paths
 
 __all__ = ["window_shape"]
 
@@ -96,8 +91,8 @@ def window_shape(
     Parameters
     ----------
     field : DisplacementField
-        Its grid, validity and window record (``info["settings"]``, `window_extent_um`;
-        without one the grid points are point values and only the interpolation counts).
+        Its grid, validity and window (``field.settings``, `window_extent_um`; without
+        them the grid points are point values and only the interpolation counts).
     paths : RadialPaths
         The paths the profile was sampled along (`dvcpipe.paths.RadialProfile.paths`).
     body : CellBody, optional

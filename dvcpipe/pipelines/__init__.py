@@ -10,13 +10,18 @@ load_pipeline(path) -> (module, config)
     Only read and validate a file.
 pipeline_module(config) -> module
     The kind's module of a validated ``Config``.
+RunDirectory(path)
+    A run's output directory: free for these outputs? finished for this configuration?
+    (`dvcpipe.pipelines.rundir`).
 
 A file's top-level ``kind = "<name>"`` selects the module ``dvcpipe.pipelines.<name>``,
 which exposes a dataclass schema ``Config`` and ``run(config, out_dir, *, overwrite,
 scheduler, workers, progress) -> dict``; a new kind needs only its module. Relative paths
 inside the file are resolved against the file's directory. The resolved configuration
 (absolute paths, every default filled in) is written beside the outputs as
-``config.resolved.json`` by `run_pipeline` once the run has succeeded; kinds do not write it.
+``config.resolved.json`` by `run_pipeline` once the run has succeeded; kinds do not write it
+(a kind that runs another, as the experiment runs the decay fit, does it through
+`run_pipeline`).
 ``workers`` is the number of local worker processes (each run of a sweep, cell or time point
 is one task).
 A kind with a ``resolve(config, summary) -> Config`` records there what the run decided
@@ -34,21 +39,20 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from dvcpipe.atomic import write_json
 from dvcpipe.errors import InputError
 from dvcpipe.pipelines.config import from_mapping, read_toml
+from dvcpipe.pipelines.rundir import RESOLVED_CONFIG, RunDirectory
 
-__all__ = ["RESOLVED_CONFIG", "known_kinds", "load_pipeline", "pipeline_module", "run_pipeline"]
+__all__ = ["RESOLVED_CONFIG", "RunDirectory", "known_kinds", "load_pipeline", "pipeline_module",
+           "run_pipeline"]
 
-RESOLVED_CONFIG = "config.resolved.json"
-_NOT_KINDS = {"config"}
+# Modules of this package that are not kinds.
+_NOT_KINDS = {"config", "rundir", "experiment_config", "experiment_inputs"}
 
 
 def known_kinds() -> list[str]:
     """Names of the pipeline kinds installed (modules of this package with a `Config`)."""
-    import dvcpipe.pipelines as pkg
-
-    names = [m.name for m in pkgutil.iter_modules(pkg.__path__)
+    names = [m.name for m in pkgutil.iter_modules(__path__)
              if not m.name.startswith("_") and m.name not in _NOT_KINDS]
     return sorted(names)
 
@@ -175,14 +179,12 @@ def run_pipeline(
         module, config = load_pipeline(source)
     else:
         module, config = pipeline_module(source), source
-    out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"output {out_dir} exists and is not a directory")
-    summary = module.run(config, out_dir, overwrite=overwrite, scheduler=scheduler,
+    run_dir = RunDirectory(out_dir)
+    run_dir.check_free()
+    summary = module.run(config, run_dir.path, overwrite=overwrite, scheduler=scheduler,
                          workers=workers, progress=progress, **kind_options)
     # Written last, after the run succeeded: it describes the outputs now in out_dir, and a
-    # collection takes it as the mark of a finished member.
+    # collection or study takes it as the mark of a finished member.
     resolve = getattr(module, "resolve", None)
-    write_json(out_dir / RESOLVED_CONFIG,
-               resolve(config, summary) if resolve is not None else config)
+    run_dir.write_resolved(resolve(config, summary) if resolve is not None else config)
     return summary

@@ -10,7 +10,8 @@ Each member is validated first, then runs (its validated configuration) through
 one after the other, and fans its own work out (its runs, cells, time points) with the
 collection's ``scheduler`` / ``workers``: locally on processes, or on a dask.distributed
 cluster. A rerun resumes: a member whose ``config.resolved.json`` (written only after it
-succeeded) matches its current configuration is skipped, and an unfinished member keeps its
+succeeded) matches its current configuration is skipped
+(`dvcpipe.pipelines.rundir.RunDirectory.finished`), and an unfinished member keeps its
 finished runs (the kinds ``simulate`` and ``compare`` store each run as it completes), so
 only what is missing is computed. A member that fails does not stop the others; the failures are
 raised together (`dvcpipe.batch.BatchError`) after ``collection.csv`` is written.
@@ -28,7 +29,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import pandas as pd
+
+from dvcpipe.atomic import atomic_path
+from dvcpipe.batch import BatchError
 from dvcpipe.errors import InputError
+from dvcpipe.pipelines import load_pipeline, run_pipeline
+from dvcpipe.pipelines.rundir import RunDirectory
 
 __all__ = ["Config", "run"]
 
@@ -77,12 +84,6 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
     BatchError
         After all members ran, if any failed.
     """
-    import pandas as pd
-
-    from dvcpipe.atomic import atomic_path
-    from dvcpipe.batch import BatchError
-    from dvcpipe.pipelines import load_pipeline, run_pipeline
-
     out_dir = Path(out_dir)
     kinds = {}
     for path in config.pipelines:
@@ -97,7 +98,8 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         target = out_dir / path.stem
         t0 = time.perf_counter()
         error, status = "", "ok"
-        if not overwrite and _finished(target, _resolved_now(module, member, target)):
+        if not overwrite and RunDirectory(target).finished(
+                member, getattr(module, "resolve", None)):
             status = "done before"
         else:
             try:
@@ -118,42 +120,4 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
             "failed": len(failures),
             "done_before": sum(r["status"] == "done before" for r in rows),
             "seconds": time.perf_counter() - t_all, "table": str(table_path)}
-
-
-def _resolved_now(module, member, target: Path) -> dict | None:
-    """What `run_pipeline` would record for `member` given the summary in `target`.
-
-    A kind with a ``resolve`` (the experiment: the paths placed, the noise measured) records
-    more than its file says, so the file alone never matches a finished run's record.
-    """
-    import json
-
-    from dvcpipe.atomic import json_safe
-
-    resolve = getattr(module, "resolve", None)
-    if resolve is None:
-        return json_safe(member)
-    try:
-        summary = json.loads((target / "summary.json").read_text())
-        return json_safe(resolve(member, summary))
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-
-
-def _finished(target: Path, expected: dict | None) -> bool:
-    """Whether a member's outputs are complete for this very configuration.
-
-    ``config.resolved.json`` is written by `run_pipeline` only after the member succeeded,
-    so its presence with the expected content marks a finished member.
-    """
-    import json
-
-    from dvcpipe.pipelines import RESOLVED_CONFIG
-
-    if expected is None:
-        return False
-    try:
-        return json.loads((target / RESOLVED_CONFIG).read_text()) == expected
-    except (OSError, ValueError):
-        return False
 

@@ -48,9 +48,19 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import pandas as pd
 
+from dvcpipe.atomic import atomic_path, json_safe
+from dvcpipe.batch import Task, run_tasks
 from dvcpipe.errors import InputError
+from dvcpipe.fit import fit_cells
 from dvcpipe.fit.options import FitOptions
+from dvcpipe.io import read_decay_table
+from dvcpipe.io.scenes import SceneStore
+from dvcpipe.network.scenes import sphere
+from dvcpipe.pipelines.config import from_mapping
+from dvcpipe.plots.decay import save_figure
+from dvcpipe.plots.scenes import plot_model_vs_data
 
 __all__ = ["Config", "ModelConfig", "run"]
 
@@ -121,10 +131,6 @@ class Config:
 
 def model_runs(config: Config) -> list[tuple[str, dict]]:
     """``[(key, plain sphere params), ...]``, validated against the sphere's ``Params``."""
-    from dvcpipe.atomic import json_safe
-    from dvcpipe.network.scenes import sphere
-    from dvcpipe.pipelines.config import from_mapping
-
     out = []
     m = config.models
     for rho in m.rho:
@@ -149,16 +155,6 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         and the paths
         ``table``, ``profiles``, ``figure``.
     """
-    import pandas as pd
-
-    from dvcpipe.atomic import atomic_path
-    from dvcpipe.batch import Task, run_tasks
-    from dvcpipe.fit import fit_cells
-    from dvcpipe.io import read_decay_table
-    from dvcpipe.io.scenes import SceneStore
-    from dvcpipe.plots.decay import save_figure
-    from dvcpipe.plots.scenes import plot_model_vs_data
-
     table = read_decay_table(config.data)
     decay = fit_cells(table, config.fit)
     a, r_ref = config.cell_radius_um, config.r_ref
@@ -249,7 +245,4 @@ def _normalised_band(curves: list[tuple[np.ndarray, np.ndarray]], r_ref: float):
 
 def _sphere_task(params: dict):
     """Worker: one sphere run from plain parameters, without its in-memory network."""
-    from dvcpipe.network.scenes import sphere
-    from dvcpipe.pipelines.config import from_mapping
-
     return sphere.simulate(from_mapping(sphere.Params, params)).stripped()

@@ -6,21 +6,29 @@ options.
 
 from __future__ import annotations
 
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
 import pandas as pd
+from scipy.stats import norm
 
-from dvcpipe.atomic import atomic_path, check_outputs_free, write_json
-from dvcpipe.errors import InputError
-from dvcpipe.fit import DecayResult
+from dvcpipe.atomic import atomic_path, write_json
+from dvcpipe.fit import DecayResult, fit_cells
 from dvcpipe.fit.options import FitOptions
+from dvcpipe.io.tables import read_decay_table
+from dvcpipe.pipelines import run_pipeline
+from dvcpipe.pipelines.rundir import RESOLVED_CONFIG, SUMMARY, RunDirectory
+from dvcpipe.plots.decay import plot_decay, save_figure
 
 __all__ = ["OUTPUTS", "Config", "fit_into", "format_table", "run", "with_cells_info"]
 
-OUTPUTS = ("fits.csv", "summary.json", "decay.png", "config.resolved.json")
+# config.resolved.json is written by `run_pipeline` once `run` has returned.
+OUTPUTS = ("fits.csv", SUMMARY, "decay.png", RESOLVED_CONFIG)
 
 
 @dataclass(frozen=True)
@@ -51,6 +59,9 @@ def run(
     shapes: dict | None = None,
 ) -> dict[str, Any]:
     """Fit the table named by `config` and write the outputs into `out_dir`.
+
+    Run through `dvcpipe.pipelines.run_pipeline`, which then writes ``config.resolved.json``;
+    called alone, `run` writes the other `OUTPUTS`.
 
     Parameters
     ----------
@@ -85,14 +96,8 @@ def run(
     dict
         The summary written to summary.json.
     """
-    from dvcpipe.fit import fit_cells
-    from dvcpipe.io.tables import read_decay_table
-    from dvcpipe.plots.decay import plot_decay, save_figure
-
     out_dir = Path(out_dir)
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"--out {out_dir} exists and is not a directory")
-    check_outputs_free([out_dir / name for name in OUTPUTS], overwrite)
+    RunDirectory(out_dir).check_free(OUTPUTS, overwrite)
     if table is None:
         table = read_decay_table(config.input)
     result = fit_cells(table, config.fit, samples=samples, shapes=shapes)
@@ -106,8 +111,7 @@ def run(
 
     with atomic_path(out_dir / "fits.csv") as tmp:
         result.fits.to_csv(tmp, index=False, float_format="%.6g")
-    write_json(out_dir / "summary.json", summary)
-    write_json(out_dir / "config.resolved.json", config)
+    write_json(out_dir / SUMMARY, summary)
     save_figure(fig, out_dir / "decay.png")
     for label, cell_fig in own.items():
         save_figure(cell_fig, Path(cells_dir) / str(label) / "decay.png")
@@ -125,8 +129,6 @@ def with_cells_info(result: DecayResult, info: pd.DataFrame) -> DecayResult:
     the interval, at its distance h from n, becomes sqrt(h² + (z σ)²), z the normal quantile
     of the interval's confidence.
     """
-    from scipy.stats import norm
-
     extra = info.copy()
     extra["cell"] = extra["cell"].astype(str)
     fits = result.fits.assign(cell=result.fits["cell"].astype(str))
@@ -159,13 +161,10 @@ def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
 
     ``subdir`` names a directory of its own (replaced whole), or is ``"."`` for `out_dir`
     itself, where the caller's summary stands for the fits' (no ``summary.json`` goes
-    there). `cells_dir`, `cells_info` and `shapes` are passed to `run`. Returns the fits
+    there). `cells_dir`, `cells_info` and `shapes` are passed to `run`, through
+    `run_pipeline` (which records `config` in ``config.resolved.json``). Returns the fits
     table and the summary.
     """
-    import os
-    import shutil
-    import tempfile
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     if Path(config.input).is_relative_to(out_dir):
@@ -174,8 +173,9 @@ def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
         config = replace(config, input=Path(config.input).relative_to(out_dir))
     tmp = Path(tempfile.mkdtemp(prefix=".decay.", dir=out_dir))
     try:
-        summary = run(config, tmp, overwrite=True, table=table, samples=samples, echo=False,
-                      cells_dir=cells_dir, cells_info=cells_info, shapes=shapes)
+        summary = run_pipeline(config, tmp, overwrite=True, table=table, samples=samples,
+                               echo=False, cells_dir=cells_dir, cells_info=cells_info,
+                               shapes=shapes)
         fits = pd.read_csv(tmp / "fits.csv")
         target = out_dir / subdir
         if target.resolve() != out_dir.resolve():
@@ -184,7 +184,7 @@ def fit_into(out_dir: Path, subdir: str, config: Config, *, table: pd.DataFrame,
             os.replace(tmp, target)
         else:
             for item in tmp.iterdir():
-                if item.name != "summary.json":
+                if item.name != SUMMARY:
                     os.replace(item, target / item.name)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

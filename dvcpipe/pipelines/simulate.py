@@ -75,11 +75,17 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import pandas as pd
 
 from dvcpipe.atomic import atomic_path, json_safe
+from dvcpipe.batch import Task, run_tasks
 from dvcpipe.errors import InputError
 from dvcpipe.io.scenes import SceneStore
+from dvcpipe.network.scenes import get_scene
 from dvcpipe.pipelines.config import from_mapping
+from dvcpipe.plots.decay import save_figure
+from dvcpipe.plots.network import plot_sweep
+from dvcpipe.plots.scenes import scene_figures
 
 __all__ = ["Config", "PlotConfig", "format_summary", "run", "runs"]
 
@@ -124,8 +130,6 @@ class Config:
     plot: PlotConfig = field(default_factory=PlotConfig)
 
     def __post_init__(self) -> None:
-        from dvcpipe.network.scenes import get_scene
-
         fields = {f.name for f in dataclasses.fields(get_scene(self.scene).Params)}
         grids = _grids(self)
         if not grids:
@@ -170,8 +174,6 @@ def runs(config: Config) -> list[tuple[str, Any]]:
     The grids' products in file order; a combination that an earlier grid already gave is
     not repeated.
     """
-    from dvcpipe.network.scenes import get_scene
-
     params_cls = get_scene(config.scene).Params
     out: dict[str, Any] = {}
     for grid in _grids(config):
@@ -205,8 +207,6 @@ def run(config: Config, out_dir: Path, *, overwrite: bool = False,
         copied: ``reused`` of them), ``unconverged``, and the output paths ``runs_csv``,
         ``summary_csv``, ``figure``.
     """
-    from dvcpipe.batch import Task, run_tasks
-
     out_dir = Path(out_dir)
     store = SceneStore(out_dir / "runs")
     todo = runs(config)
@@ -242,8 +242,6 @@ def format_summary(summary: dict[str, Any]) -> str:
     summary : dict
         What `run` returns (it names ``summary.csv``).
     """
-    import pandas as pd
-
     table = pd.read_csv(summary["summary_csv"])
     cols = [c for c in table.columns if not c.endswith(("_mean", "_sd", "_se"))]
     view = table[cols].copy()
@@ -276,10 +274,6 @@ def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, P
     The decay-power figure (scenes with a u(r) profile) and the scene's own figures
     (`dvcpipe.plots.scenes.scene_figures`).
     """
-    from dvcpipe.plots.decay import save_figure
-    from dvcpipe.plots.network import plot_sweep
-    from dvcpipe.plots.scenes import scene_figures
-
     figures = {}
     profiles = {k: (r.arrays["r"], r.arrays["u"]) for k, r in results.items()
                 if "r" in r.arrays and "u" in r.arrays}
@@ -296,15 +290,11 @@ def _figures(config: Config, table, results: dict, out_dir: Path) -> dict[str, P
 
 def _simulate_task(scene: str, params: dict):
     """Worker: build the scene's Params from plain values, simulate, strip in-memory parts."""
-    from dvcpipe.network.scenes import get_scene
-
     module = get_scene(scene)
     return module.simulate(from_mapping(module.Params, params)).stripped()
 
 
 def _runs_table(results: dict, swept: list[str]):
-    import pandas as pd
-
     rows = []
     for key, res in results.items():
         row = {"key": key}
@@ -316,14 +306,10 @@ def _runs_table(results: dict, swept: list[str]):
 
 def _summarised(scene: str) -> tuple[str, ...]:
     """The scalars aggregated over seeds: the exponents and the scene's own (``SUMMARY``)."""
-    from dvcpipe.network.scenes import get_scene
-
     return _EXPONENTS + tuple(getattr(get_scene(scene), "SUMMARY", ()))
 
 
 def _summary_table(table, swept: list[str], names: tuple[str, ...] = _EXPONENTS):
-    import pandas as pd
-
     groups = [k for k in swept if k != "seed"]
     ok = table[table["converged"].astype(bool)]
     rows = []

@@ -79,11 +79,29 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
+import pandas as pd
 
+from dvcpipe.atomic import atomic_path, json_safe, write_json
+from dvcpipe.batch import (
+    BatchError,
+    Task,
+    default_workers,
+    run_tasks,
+    thread_limit,
+    threads_per_worker,
+)
 from dvcpipe.errors import InputError
-from dvcpipe.fit import FitOptions
+from dvcpipe.fit import (
+    FITS_COLUMNS,
+    CellDecay,
+    DecayResult,
+    FiniteDomainFit,
+    FitOptions,
+    PowerInterval,
+    PowerLawFit,
+)
 from dvcpipe.paths import PathSpec
-from dvcpipe.pipelines import experiment
+from dvcpipe.pipelines import experiment, run_pipeline
 from dvcpipe.pipelines.experiment import (
     CellPaths,
     DriftConfig,
@@ -93,12 +111,14 @@ from dvcpipe.pipelines.experiment import (
     NoiseConfig,
     TransferConfig,
 )
+from dvcpipe.pipelines.rundir import RESOLVED_CONFIG, SUMMARY, RunDirectory
+from dvcpipe.plots.decay import plot_decay, save_figure
 from dvcpipe.workflow import CellSpec
 
 __all__ = ["OUTPUTS", "Config", "Series", "resolve", "run", "series_config"]
 
 OUTPUTS = ("fits.csv", "overview.png", "summary.json")
-_RESERVED = {*OUTPUTS, "config.resolved.json"}
+_RESERVED = {*OUTPUTS, RESOLVED_CONFIG}
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
 
 
@@ -193,8 +213,6 @@ def run(
     BatchError
         After the pooled outputs of the finished series are written, if any series failed.
     """
-    from dvcpipe.batch import BatchError, Task, default_workers, run_tasks, threads_per_worker
-
     out_dir = Path(out_dir)
     _check_outputs(out_dir, overwrite)
     configs = {s.name: series_config(config, s) for s in config.series}
@@ -245,9 +263,6 @@ def _run_series(config: experiment.Config, out_dir: str, overwrite: bool,
                 scheduler: str | None, workers: int | None, threads: int | None,
                 progress: bool) -> float:
     """Run one series (a `dvcpipe.batch` task); returns its wall time in seconds."""
-    from dvcpipe.batch import BatchError, thread_limit
-    from dvcpipe.pipelines import run_pipeline
-
     t0 = time.perf_counter()
     try:
         with thread_limit(threads):
@@ -261,55 +276,47 @@ def _run_series(config: experiment.Config, out_dir: str, overwrite: bool,
 
 def _check_outputs(out_dir: Path, overwrite: bool) -> None:
     """Refuse to replace pooled outputs unless they are a study's (rebuilt on each run)."""
-    from dvcpipe.atomic import check_outputs_free
-
-    if out_dir.exists() and not out_dir.is_dir():
-        raise InputError(f"output {out_dir} exists and is not a directory")
+    run_dir = RunDirectory(out_dir)
+    run_dir.check_free()
     try:
-        ours = json.loads((out_dir / "summary.json").read_text()).get("kind") == "study"
+        ours = json.loads((out_dir / SUMMARY).read_text()).get("kind") == "study"
     except (OSError, ValueError, AttributeError):
         ours = False
     if not ours:
-        check_outputs_free([out_dir / n for n in OUTPUTS], overwrite)
+        run_dir.check_free(OUTPUTS, overwrite)
 
 
 def _finished(config: experiment.Config, target: Path) -> bool:
     """Whether ``target`` holds the finished outputs of this very experiment.
 
     Its ``config.resolved.json`` must be what `config` resolves to with the recorded
-    summary, and what `resolve` replaces must agree too: the noise (the same method, or the
-    very noise measured) and the paths of any cell `config` places. The files the pooled
-    outputs read must be there.
+    summary (`RunDirectory.finished`), what `resolve` replaces must agree too
+    (`_agrees`), and the files the pooled outputs read must be there.
     """
-    from dvcpipe.atomic import json_safe
-    from dvcpipe.pipelines import RESOLVED_CONFIG
+    return RunDirectory(target).finished(
+        config, experiment.resolve, agrees=_agrees,
+        needs=("profiles.csv", f"{config.decay_dir}/fits.csv"))
 
-    if not all((target / name).is_file() for name in
-               ("profiles.csv", f"{config.decay_dir}/fits.csv")):
-        return False
-    try:
-        recorded = json.loads((target / RESOLVED_CONFIG).read_text())
-        summary = json.loads((target / "summary.json").read_text())
-        again = experiment.resolve(config, summary)
-        method = summary["noise"]["method"]
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
+
+def _agrees(config: experiment.Config, again: experiment.Config,
+            summary: dict[str, Any]) -> bool:
+    """Whether the recorded noise and paths are what `config` asks for.
+
+    The noise: the very noise measured, or the same method to measure it; the paths: those
+    of every cell `config` places. (`experiment.resolve` puts the recorded ones in `again`,
+    so the record alone matches any noise method and any placed paths.)
+    """
+    method = summary["noise"]["method"]
     noise_same = config.noise == again.noise or (config.noise.method != "given"
                                                  and config.noise.method == method)
     placed = {p.label: json_safe(p.paths) for p in again.placed}
     placed_same = all(placed.get(p.label) == json_safe(p.paths) for p in config.placed)
-    return noise_same and placed_same and recorded == json_safe(again)
+    return noise_same and placed_same
 
 
 def _pool(config: Config, out_dir: Path, status: dict[str, str], seconds: dict[str, float],
           failures: dict[str, BaseException]) -> dict[str, Any]:
     """Write the pooled fits, overview figure and summary of the finished series."""
-    import pandas as pd
-
-    from dvcpipe.atomic import atomic_path, write_json
-    from dvcpipe.fit import FITS_COLUMNS, DecayResult
-    from dvcpipe.plots.decay import plot_decay, save_figure
-
     frames, cells, per_series = [], {}, {}
     for s in config.series:
         entry: dict[str, Any] = {"status": status[s.name],
@@ -320,7 +327,7 @@ def _pool(config: Config, out_dir: Path, status: dict[str, str], seconds: dict[s
             entry["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0]
             continue
         target = out_dir / s.name
-        own = json.loads((target / "summary.json").read_text())
+        own = json.loads((target / SUMMARY).read_text())
         fits = pd.read_csv(target / series_config(config, s).decay_dir / "fits.csv",
                            dtype={"cell": str})
         profiles = pd.read_csv(target / "profiles.csv", dtype={"cell": str, "path": str})
@@ -356,7 +363,7 @@ def _pool(config: Config, out_dir: Path, status: dict[str, str], seconds: dict[s
         save_figure(figure, out_dir / "overview.png")
     else:  # no series finished: an earlier run's figure would mislead
         (out_dir / "overview.png").unlink(missing_ok=True)
-    write_json(out_dir / "summary.json", pooled)
+    write_json(out_dir / SUMMARY, pooled)
     return pooled
 
 
@@ -366,8 +373,6 @@ def _recorded_cell(row: Any, profiles: Any, fit: dict[str, Any]) -> Any:
     The points are the averaged u(r) the fit used (``path = mean``, ``used``, inside the
     fit's r range) with error bars u_sd / sqrt(n_samples), as in the series' own figure.
     """
-    from dvcpipe.fit import CellDecay, FiniteDomainFit, PowerInterval, PowerLawFit
-
     nan = float("nan")
     pts = profiles[(profiles["cell"] == row.cell) & (profiles["path"] == "mean")
                    & profiles["used"].astype(bool)]

@@ -12,6 +12,7 @@ plot_strain_map(nodes, elements, strain, *, limit=None, length_unit="a") -> Figu
 from __future__ import annotations
 
 import numpy as np
+from matplotlib import colormaps
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.ticker import NullFormatter
@@ -175,6 +176,4 @@ def _cycle():
 
 
 def _viridis():
-    from matplotlib import colormaps
-
     return colormaps["viridis"]

@@ -18,6 +18,9 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
+from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+from dvcpipe.network.scenes import get_scene
 
 __all__ = ["plot_curves", "plot_model_vs_data", "plot_profiles", "plot_two_cells",
            "scene_figures"]
@@ -34,8 +37,6 @@ def scene_figures(scene: str, results: dict) -> dict[str, Figure]:
     results : dict
         ``key -> SceneResult``.
     """
-    from dvcpipe.network.scenes import get_scene
-
     ok = {k: r for k, r in results.items() if r.scalars.get("converged")}
     figures = {}
     for name, spec in get_scene(scene).figures().items():
@@ -122,8 +123,6 @@ def plot_profiles(results: dict) -> Figure:
 
 def _plain_ticks(ax) -> None:
     """Radius ticks 1, 2, 5, 10, ... as plain numbers on a log axis (no crowded minors)."""
-    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
-
     ax.xaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
     ax.xaxis.set_major_formatter(ScalarFormatter())
     ax.xaxis.set_minor_formatter(NullFormatter())

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.io import read_displacements, read_stack, read_store_attrs
 
 __all__ = ["napari_get_reader", "show_store", "store_layers"]
 
@@ -64,8 +65,6 @@ def _candidates(entry: Any, store: Path) -> tuple[list[Path], int | None]:
 
 def _reference_layer(store: Path, attrs: Mapping[str, Any]) -> tuple[LayerData | None, str]:
     """The reference volume (stack 0), or None and why not."""
-    from dvcpipe.io import read_stack
-
     inputs = attrs.get("inputs")
     if not isinstance(inputs, list) or not inputs:
         return None, "the store's attributes name no input files"
@@ -122,8 +121,6 @@ def store_layers(path: str | os.PathLike, *, vector_scale: float | None = None,
     InputError
         Not a dvcpipe store, or a damaged one; a non-positive `vector_scale`.
     """
-    from dvcpipe.io import read_displacements, read_store_attrs
-
     path = Path(path)
     attrs = read_store_attrs(path)
     fields = read_displacements(path, partial=True)
@@ -194,8 +191,6 @@ def store_layers(path: str | os.PathLike, *, vector_scale: float | None = None,
 def _is_store(path: Path) -> bool:
     if path.suffix.lower() not in (".zarr", ".npz"):
         return False
-    from dvcpipe.io import read_store_attrs
-
     try:
         read_store_attrs(path)
     except InputError:
@@ -230,6 +225,7 @@ def show_store(path: str | os.PathLike, *, vector_scale: float | None = None,
         napari not installed (naming the ``napari`` extra), or as `store_layers`.
     """
     if viewer is None:
+        # napari is an optional extra (and slow to import): only a new viewer needs it.
         try:
             import napari
         except ImportError:

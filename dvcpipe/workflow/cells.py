@@ -37,6 +37,7 @@ from dvcpipe.paths import (
     centre_from_channel,
     centre_from_coordinates,
     centre_from_mask,
+    channel_bodies,
 )
 
 __all__ = ["CellSpec", "FieldOfView", "cells_mask", "cells_table", "field_of_view",
@@ -207,8 +208,6 @@ def field_of_view(
         As `locate_cells`; more than one spec without centre or mask; no cell channel for
         one; a channel without a body.
     """
-    from dvcpipe.paths import channel_bodies
-
     unplaced = [c for c in specs if c.centre is None and c.mask is None]
     if len(unplaced) > 1:
         raise InputError(

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from dvcpipe import __version__, dvc
 from dvcpipe.atomic import check_inputs_untouched, check_writable
 from dvcpipe.batch import (
     BatchError,
@@ -40,10 +41,14 @@ from dvcpipe.batch import (
     thread_limit,
     threads_per_worker,
 )
+from dvcpipe.dvc import DisplacementField, ResolvedSettings, Settings
+from dvcpipe.dvc.engine import _warm_up
 from dvcpipe.errors import InputError
-from dvcpipe.io.stacks import implausible_voxel_size
+from dvcpipe.io import DisplacementStore
+from dvcpipe.io.stacks import implausible_voxel_size, read_stacks
+from dvcpipe.paths import room_for_paths
 
-__all__ = ["SeriesSource", "as_settings", "correlate_pair", "correlate_to_store", "file_id"]
+__all__ = ["SeriesSource", "correlate_pair", "correlate_to_store", "file_id"]
 
 MODES = ("cumulative", "incremental")
 _DIGEST_BYTES = 1 << 20
@@ -75,8 +80,6 @@ class SeriesSource:
 
     def open(self, channel: int | str | bool | None = False):
         """The lazy `dvcpipe.io.Stack`; `channel` other than False reads another channel."""
-        from dvcpipe.io.stacks import read_stacks
-
         return read_stacks(list(self.files),
                            channel=self.channel if channel is False else channel,
                            voxel_size=self.voxel_size, axes=self.axes, scene=self.scene)
@@ -96,7 +99,7 @@ def file_id(path: str | Path) -> dict[str, Any]:
 
 
 def correlate_pair(source: SeriesSource, i: int, j: int, mask: np.ndarray | None,
-                   settings, threads: int | None = None):
+                   settings: Settings, threads: int | None = None) -> DisplacementField:
     """Correlate time point `j` against time point `i` of `source` (a batch task).
 
     Parameters
@@ -111,11 +114,10 @@ def correlate_pair(source: SeriesSource, i: int, j: int, mask: np.ndarray | None
         Compute threads of this task, numba and scipy.fft (local workers share the
         machine's cores).
     """
-    from dvcpipe.dvc import correlate
-
     stack = source.open()
-    return correlate(stack.data[i], stack.data[j], voxel_size=stack.voxel_size, mask=mask,
-                     settings=settings, workers=threads)
+    # Looked up at call time, so that a patched `dvcpipe.dvc.correlate` is the one called.
+    return dvc.correlate(stack.data[i], stack.data[j], voxel_size=stack.voxel_size,
+                         mask=mask, settings=settings, workers=threads)
 
 
 def _run(tasks, **kwargs) -> dict[str, Any]:
@@ -131,21 +133,11 @@ def _run(tasks, **kwargs) -> dict[str, Any]:
         raise
 
 
-def as_settings(settings) -> Any:
-    """A `dvcpipe.dvc.Settings` from one, or from a mapping of a preset and overrides."""
-    from dvcpipe.dvc import Settings
-
-    if settings is None or isinstance(settings, Settings):
-        return settings or Settings.from_preset("balanced")
-    options = {k: v for k, v in dict(settings).items() if v is not None}
-    return Settings.from_preset(options.pop("preset", "balanced"), **options)
-
-
 def correlate_to_store(
     source: SeriesSource,
     out: str | Path,
     *,
-    settings=None,
+    settings: Settings | None = None,
     mode: str = "cumulative",
     mask: np.ndarray | None = None,
     cells: Sequence | None = None,
@@ -167,9 +159,9 @@ def correlate_to_store(
     out : path-like
         A ``.zarr`` directory or ``.npz`` file (`dvcpipe.io.DisplacementStore`). A store of
         the same inputs and settings is resumed; another is refused unless `overwrite`.
-    settings : dvcpipe.dvc.Settings or mapping, optional
-        The correlation settings, or a preset name and overrides (``{"preset": "fast",
-        "window_um": 8.0}``); default the "balanced" preset with an automatic window.
+    settings : dvcpipe.dvc.Settings, optional
+        The correlation settings (``Settings.from_preset("fast", window_um=8.0)``); default
+        the "balanced" preset with an automatic window.
     mode : {"cumulative", "incremental"}
         "cumulative": every stack against the first; the time points are independent tasks,
         run in parallel (local processes or dask) and resumable in any order.
@@ -179,10 +171,10 @@ def correlate_to_store(
         Reference voxels left out of every subset (the cells).
     cells : sequence of dvcpipe.paths.CellBody, optional
         The cells whose decay will be measured. An automatic window is then capped (the
-        setting ``max_window_um``) where needed so that `n_paths` directions from every
-        cell have room for a path (`dvcpipe.paths.room_for_paths`); where even the
-        smallest window leaves none, the window stays as chosen and placing the paths
-        later says why.
+        setting ``max_window_um``, by `dvcpipe.dvc.Settings.resolve`) where needed so that
+        `n_paths` directions from every cell have room for a path
+        (`dvcpipe.paths.room_for_paths`); where even the smallest window leaves none, the
+        window stays as chosen and placing the paths later says why.
     n_paths : int
         Paths per cell the window must leave room for.
     provenance : mapping, optional
@@ -212,9 +204,6 @@ def correlate_to_store(
         Unreadable stacks, fewer than two time points, non-finite voxels, a bad setting, or
         a store of another run.
     """
-    from dvcpipe import __version__
-    from dvcpipe.io import DisplacementStore
-
     if log is None:
         def log(text: str) -> None:
             print(text, file=sys.stderr)
@@ -224,7 +213,11 @@ def correlate_to_store(
     # An overwritten store is replaced whole: it may not be, hold or lie in an input.
     check_inputs_untouched([out], source.files)
     check_writable(out)
-    settings = as_settings(settings)
+    if settings is None:
+        settings = Settings.from_preset()
+    elif not isinstance(settings, Settings):
+        raise InputError(f"settings must be a dvcpipe.dvc.Settings, got "
+                         f"{type(settings).__name__}")
     stack = source.open()
     if len(stack) < 2:
         raise InputError(f"{stack.source}: {len(stack)} time point; correlation needs a "
@@ -242,26 +235,15 @@ def correlate_to_store(
                          f"{tuple(stack.shape[1:])}")
     n_times = len(stack) - 1
     # The window is chosen once, from the reference, and every time point uses it.
-    resolved, choice = settings.resolve(stack.data[0], stack.voxel_size, mask=mask)
+    room = _paths_room(cells, n_paths, stack) if cells else None
+    resolved, choice = settings.resolve(stack.data[0], stack.voxel_size, mask=mask, room=room)
     room_note = None
-    if cells and settings.window is None and settings.window_um is None \
-            and settings.max_window_um is None:
-        room, limit = _room_limit(cells, n_paths, resolved.window, stack, settings)
-        capped = settings
-        # A capped choice is smaller than the window tested for room along every axis but
-        # checked again all the same; each round lowers the cap.
-        while not room and limit is not None:
-            capped = capped.replace(max_window_um=limit)
-            trial = capped.resolve(stack.data[0], stack.voxel_size, mask=mask)
-            room, lower = _room_limit(cells, n_paths, trial[0].window, stack, capped)
-            if room:
-                settings, (resolved, choice) = capped, trial
-                room_note = (f"window capped at {limit:.3g} µm so that {n_paths} paths "
-                             "from each cell reach twice the radius where their windows "
-                             "clear it")
-            limit = lower
-    fixed = settings.replace(window=resolved.window, spacing=resolved.spacing, window_um=None,
-                             spacing_um=None)
+    if settings.max_window_um is None and resolved.max_window_um is not None:
+        settings = settings.with_overrides(max_window_um=resolved.max_window_um)
+        room_note = (f"window capped at {resolved.max_window_um:.3g} µm so that {n_paths} "
+                     "paths from each cell reach twice the radius where their windows clear "
+                     "it")
+    fixed = settings.with_overrides(window=resolved.window, spacing=resolved.spacing)
     attrs = {
         "dvcpipe_version": __version__,
         "voxel_size": [float(v) for v in stack.voxel_size],
@@ -315,51 +297,23 @@ def _check_intensity_ranges(stack, log: Callable[[str], None]) -> None:
             return
 
 
-def _room_limit(cells, n_paths: int, window, stack, settings) -> tuple[bool, float | None]:
-    """Whether `window` leaves paths room, and else the largest smaller edge (µm) that does.
+def _paths_room(cells, n_paths: int, stack) -> Callable[[ResolvedSettings], bool]:
+    """``room(candidate)``: whether `n_paths` directions from every cell have room for a path.
 
-    The edge is None when no smaller window leaves `n_paths` directions room from every
-    cell.
+    On the grid a candidate's window and spacing lay out on the stack's volume
+    (`dvcpipe.paths.room_for_paths`).
     """
-    from dvcpipe.dvc.settings import MIN_WINDOW
-    from dvcpipe.paths import room_for_paths
-
-    vs = np.asarray(stack.voxel_size, dtype=np.float64)
     shape = tuple(int(n) for n in stack.shape[1:])
-    fixed_spacing = None
-    if settings.spacing is not None:
-        fixed_spacing = tuple(settings.spacing)
-    elif settings.spacing_um is not None:
-        fixed_spacing = tuple(max(1, round(settings.spacing_um / d)) for d in vs)
 
-    def room(w) -> bool:
-        # The automatic spacing is half the window (`dvcpipe.dvc.Settings`).
-        spacing = fixed_spacing or tuple(max(1, round(x / 2)) for x in w)
-        return all(room_for_paths(c, volume_shape=shape, voxel_size=vs, window=w,
-                                  spacing=spacing) >= n_paths for c in cells)
+    def room(candidate: ResolvedSettings) -> bool:
+        return all(room_for_paths(c, candidate, volume_shape=shape) >= n_paths for c in cells)
 
-    chosen = tuple(int(w) for w in window)
-    if room(chosen):
-        return True, None
-    step = float(vs.min())
-    edge = float(np.max(np.asarray(chosen) * vs)) - step
-    while edge >= MIN_WINDOW * step - 1e-9:
-        trial = tuple(min(c, max(MIN_WINDOW, int(edge / d + 1e-9)))
-                      for c, d in zip(chosen, vs, strict=True))
-        if room(trial):
-            return False, edge
-        if all(w == MIN_WINDOW for w in trial):
-            break
-        edge -= step
-    return False, None
+    return room
 
 
 def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, scheduler,
           progress, out, log, note=None) -> list:
     """Run the time points the store lacks and read the whole series back."""
-    from dvcpipe import __version__
-    from dvcpipe.dvc import correlate_series
-
     n_times = len(stack) - 1
     log(f"dvcpipe {__version__} correlate: {n_times} time point(s) from {stack.source}; "
         f"volume {tuple(stack.shape[1:])} voxels of {tuple(stack.voxel_size)} µm "
@@ -379,8 +333,6 @@ def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, 
             if scheduler is None and todo > 1 and (workers or default_workers()) > 1:
                 # Compiled (or loaded) here once, so the workers load numba's disk cache
                 # instead of each compiling and printing the compile notice.
-                from dvcpipe.dvc.engine import _warm_up
-
                 _warm_up()
             tasks = [Task(f"time point {k + 1}", correlate_pair,
                           (source, 0, k + 1, mask, fixed,
@@ -393,7 +345,7 @@ def _fill(store, source, stack, fixed, choice, *, mode, mask, workers, threads, 
                  desc="time points")
         else:
             with thread_limit(threads):
-                correlate_series(stack.data, mode=mode, done=done, on_result=store.write,
+                dvc.correlate_series(stack.data, mode=mode, done=done, on_result=store.write,
                                  progress=progress, voxel_size=stack.voxel_size, mask=mask,
                                  settings=fixed)
     fields = [store.read(k) for k in range(n_times)]

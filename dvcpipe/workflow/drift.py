@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from dvcpipe.paths import clear_of_cell, clearance_box_um, window_extent_um
+
 __all__ = ["Drift", "estimate_drift", "remove_drift", "resample_drift", "without_neighbours"]
 
 #: Powers scanned for the model the drift is fitted with.
@@ -90,8 +92,6 @@ class Drift:
 
 def _clear_points(field, bodies) -> tuple[np.ndarray, np.ndarray]:
     """Positions (N, 3) µm and displacements (N, 3) µm of valid points clear of the cells."""
-    from dvcpipe.paths import clear_of_cell, clearance_box_um
-
     pts = np.stack(np.meshgrid(*field.grid, indexing="ij"), axis=-1)
     u = np.moveaxis(np.asarray(field.u, dtype=np.float64), 0, -1)
     keep = np.asarray(field.valid, dtype=bool) & np.all(np.isfinite(u), axis=-1)
@@ -153,7 +153,7 @@ def _fit(pts, u, centres, start=None):
     scan's step around it, and the powers are refined to 1e-4 (a replicate's spread is
     measured in hundredths) instead of 1e-6.
     """
-    from scipy.optimize import minimize
+    from scipy.optimize import minimize  # slow to import; only the fit needs it
 
     k = len(centres)
     geo = _Geometry.of(pts, u, centres)
@@ -257,8 +257,6 @@ def resample_drift(field, bodies: Sequence, *, n: int, seed: int = 0) -> list[Dr
     list of Drift
         Empty where `estimate_drift` would estimate nothing (too few points).
     """
-    from dvcpipe.paths import window_extent_um
-
     pts, u = _clear_points(field, bodies)
     if len(pts) < MIN_POINTS or not bodies:
         return []
@@ -340,8 +338,6 @@ def without_neighbours(field, bodies: Sequence, drift: Drift, keep: int, *,
     ValueError
         `drift` holds no fitted fields (too few points) or not one per body.
     """
-    from dvcpipe.paths import clear_of_cell, clearance_box_um
-
     if len(drift.amplitudes) != len(bodies) or len(drift.powers) != len(bodies):
         raise ValueError(f"the drift fit holds {len(drift.amplitudes)} cell fields for "
                          f"{len(bodies)} cells")

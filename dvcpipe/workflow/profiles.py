@@ -33,6 +33,7 @@ from dvcpipe.paths import (
     PathSpec,
     RadialProfile,
     field_noise,
+    path_scales,
     radial_profile,
     roughness_noise,
     signal_reach,
@@ -233,8 +234,6 @@ def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
     (1-based) with its mean over time points as measured, the SD over them, their number and
     the path's amplitude factor (`dvcpipe.paths.path_scales`).
     """
-    from dvcpipe.paths import path_scales
-
     rows = []
     for cp in profiles:
         t = cp.profile.table.copy()

@@ -29,6 +29,10 @@ Transfer
     The record of a calibration: rounds, the powers per round, convergence, time.
 calibrate(profiles, reference, models_of, rescale, *, settings, mask, voxel_size, ...)
     -> (profiles, Transfer)
+calibrate_profiles(profiles, reference, fields, *, fit, point_sd, snr, ...)
+    -> (profiles, Transfer): `calibrate` with the models the profiles' own fits give
+run_settings(field) -> Settings : the settings a stored field was correlated with
+field_signs(field, bodies) -> list of ±1 : whether each cell's field points at it
 """
 
 from __future__ import annotations
@@ -40,12 +44,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import pandas as pd
 from numba import njit, prange
 
+from dvcpipe.dvc import Settings, correlate
+from dvcpipe.dvc.warp import prefilter, warp
 from dvcpipe.errors import InputError
+from dvcpipe.fit import fit_cells
+from dvcpipe.paths import profile_noise, sample_paths
+from dvcpipe.workflow.profiles import rescaled
 
-__all__ = ["CellModel", "Transfer", "calibrate", "calibration_pair", "model_displacement",
-           "move_volume", "sample_gain"]
+__all__ = ["CellModel", "Transfer", "calibrate", "calibrate_profiles", "calibration_pair",
+           "field_signs", "model_displacement", "move_volume", "run_settings", "sample_gain"]
 
 #: Gains outside this range mean the calibration did not see the model field: the point is
 #: left out rather than scaled.
@@ -200,8 +210,6 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
     InputError
         The inversion does not converge: the field folds the volume (|∇u| ≥ 1).
     """
-    from dvcpipe.dvc import warp as _warp
-
     vol = np.asarray(volume, dtype=np.float32)
     offset = np.empty((3, *vol.shape), dtype=np.float32)
     per_plane = np.zeros(vol.shape[0], dtype=np.int64)
@@ -213,8 +221,8 @@ def move_volume(volume: np.ndarray, models: Sequence[CellModel],
         raise InputError("the fitted cell field folds the volume (its gradient reaches "
                          "1): no calibration of the correlation is possible")
     if coefficients is None:
-        coefficients = _warp.prefilter(vol, 5)
-    moved = _warp.warp(coefficients, offset, 1.0, interpolation="quintic")
+        coefficients = prefilter(vol, 5)
+    moved = warp(coefficients, offset, 1.0, interpolation="quintic")
     return np.where(np.isfinite(moved), moved, vol).astype(np.float32), it
 
 
@@ -248,9 +256,7 @@ def calibration_pair(reference: np.ndarray, models: Sequence[CellModel],
         return [dataclasses.replace(m, A=0.5 * m.A, sign=sign * m.sign) for m in models]
 
     if coefficients is None:
-        from dvcpipe.dvc import warp as _warp
-
-        coefficients = _warp.prefilter(np.asarray(reference, dtype=np.float32), 5)
+        coefficients = prefilter(np.asarray(reference, dtype=np.float32), 5)
     first, _ = move_volume(reference, half(-1.0), voxel_size, coefficients=coefficients)
     second, _ = move_volume(reference, half(1.0), voxel_size, coefficients=coefficients)
     return first, second
@@ -279,8 +285,6 @@ def sample_gain(calibration, paths, models: Sequence[CellModel],
         Fades to 1 where the model is below `MIN_AMPLITUDE_VOX`; NaN where the calibration
         has no sample or its gain is outside `GAIN_RANGE` (the sample is then dropped).
     """
-    from dvcpipe.paths import sample_paths
-
     measured = sample_paths(calibration, paths)
     # The pair's first image holds at a path point the content of the reference position
     # half a displacement further on; the displacement measured there is the model's at it.
@@ -390,9 +394,6 @@ def calibrate(
     corrected : list of CellProfile
     transfer : Transfer
     """
-    from dvcpipe.dvc import correlate
-    from dvcpipe.dvc import warp as _warp
-
     t0 = time.perf_counter()
     out = Transfer(tolerance=tolerance)
     coefficients = None
@@ -403,7 +404,7 @@ def calibrate(
         if not models:
             break
         if coefficients is None:
-            coefficients = _warp.prefilter(np.asarray(reference, dtype=np.float32), 5)
+            coefficients = prefilter(np.asarray(reference, dtype=np.float32), 5)
         first, second = calibration_pair(reference, list(models.values()), voxel_size,
                                          coefficients=coefficients)
         cal = correlate(first, second, voxel_size=voxel_size, settings=settings,
@@ -437,3 +438,84 @@ def calibrate(
             break
     out.seconds = time.perf_counter() - t0
     return corrected, out
+
+
+def calibrate_profiles(profiles: Sequence, reference: np.ndarray, fields: Sequence, *,
+                       fit: Any, point_sd: float, snr: float, mask: np.ndarray | None,
+                       voxel_size: Sequence[float], tolerance: float, max_rounds: int,
+                       workers: int | None = None,
+                       log: Callable[[str], None] | None = None) -> tuple[list, Transfer]:
+    """`calibrate` the cells' profiles with the models their own fits give.
+
+    Each round fits every cell's profile (``fit``, a `dvcpipe.fit.FitOptions`, with 10
+    resamples: only A and n are used) into a `CellModel` whose sign is that of the cell's
+    field in the last time point (`field_signs`), and rescales the profiles by the gain
+    (`dvcpipe.workflow.rescaled`, ending each where |u| meets `snr` noise SDs). The
+    correlation uses the settings the first stored field was correlated with.
+
+    Parameters
+    ----------
+    profiles : sequence of CellProfile
+    reference : ndarray, shape (nz, ny, nx)
+        The reference stack's matrix channel.
+    fields : sequence of DisplacementField
+        The run's fields (time point k + 1 at index k).
+    fit : FitOptions
+    point_sd : float
+        Noise SD of one component at one grid point, µm.
+    snr : float
+    mask : ndarray of bool, optional
+        The cells left out of the subsets, as in the run.
+    voxel_size : (dz, dy, dx)
+        µm.
+    tolerance, max_rounds, workers, log
+        As `calibrate`.
+
+    Returns
+    -------
+    (list of CellProfile, Transfer)
+    """
+    signs = dict(zip([p.label for p in profiles],
+                     field_signs(fields[-1], [p.body for p in profiles]), strict=True))
+
+    def models_of(profs) -> dict:
+        profs = [p for p in profs if len(p.table)]
+        if not profs:
+            return {}
+        table = pd.concat([p.table for p in profs], ignore_index=True)
+        opts = dataclasses.replace(fit, n_boot=10, noise_sd=profile_noise(point_sd, table))
+        fits = fit_cells(table, opts).fits.set_index("cell")
+        out = {}
+        for p in profs:
+            A, n = float(fits.loc[p.label, "A"]), float(fits.loc[p.label, "n"])
+            radius = p.body.radius_um or 0.5 * float(p.profile.paths.r_um[0])
+            if np.isfinite(A) and np.isfinite(n) and A > 0:
+                out[p.label] = CellModel(tuple(map(float, p.body.centre_um)), radius, A, n,
+                                         signs[p.label])
+        return out
+
+    return calibrate(
+        profiles, reference, models_of,
+        lambda cp, gain: rescaled(cp, gain, point_sd=point_sd, snr=snr),
+        settings=run_settings(fields[0]), mask=mask, voxel_size=voxel_size,
+        tolerance=tolerance, max_rounds=max_rounds, workers=workers, log=log)
+
+
+def run_settings(fld) -> Settings:
+    """The settings a stored field was correlated with, its window and spacing fixed."""
+    return Settings.from_preset() if fld.settings is None else fld.settings.as_settings()
+
+
+def field_signs(fld, bodies: Sequence) -> list[float]:
+    """-1 where a cell's field points at it (contraction), +1 where it points away."""
+    grid = np.stack(np.meshgrid(*fld.grid, indexing="ij"))
+    u = np.asarray(fld.u, dtype=np.float64)
+    out = []
+    for body in bodies:
+        d = grid - np.asarray(body.centre_um, dtype=np.float64).reshape(3, 1, 1, 1)
+        r = np.sqrt(np.sum(d ** 2, axis=0))
+        radial = np.sum(u * d, axis=0) / np.maximum(r, 1e-9)
+        near = np.asarray(fld.valid, dtype=bool) & (r > 0)
+        out.append(-1.0 if float(np.sum(radial[near] / np.maximum(r[near], 1e-9))) < 0
+                   else 1.0)
+    return out

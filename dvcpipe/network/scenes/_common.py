@@ -27,11 +27,12 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import asdict, dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 from dvcpipe.errors import InputError
+from dvcpipe.fit import fit_finite_domain, fit_power_law
 from dvcpipe.network.analysis import RingProfile, strain_summary
 from dvcpipe.network.lattice import Network, jitter, remove_elements, select_nodes
 from dvcpipe.network.laws import make_law
@@ -115,6 +116,33 @@ def check_continuation(value: float, weak: float) -> None:
     if not (value == 0.0 or weak <= value < 1.0):
         raise InputError(f"continuation must be 0 (off) or a weak-element rigidity in "
                          f"[weak, 1) = [{weak:g}, 1), got {value!r}")
+
+
+def check_fit_ranges(params: Any, upper: float, upper_name: str, *, lower: float = 1.0,
+                     lower_name: str | None = None, open_below: bool = False) -> None:
+    """Check ``params.fit_range`` and ``params.finite_fit_range`` of a decay scene.
+
+    Each must be a pair (lo, hi) of radii in units of a with ``lower <= lo < hi <= upper``
+    (``lower < lo`` with `open_below`); `upper_name` and `lower_name` (if the lower bound is
+    not a plain number) name in the message what sets each bound, e.g. ``"outer_ratio"``.
+
+    Raises
+    ------
+    InputError
+        Naming the range that fails and the bounds it must satisfy.
+    """
+    low = f"{lower:g}" if lower_name is None else f"{lower_name} ({lower:g})"
+    rule = f"{low} {'<' if open_below else '<='} lo < hi <= {upper_name} ({upper:g})"
+    for name in ("fit_range", "finite_fit_range"):
+        value = getattr(params, name)
+        try:
+            lo, hi = value
+            ok = (lower < lo if open_below else lower <= lo) and lo < hi <= upper
+        except (TypeError, ValueError):
+            raise InputError(f"{name} must be a pair (lo, hi) of radii in units of a, "
+                             f"got {value!r}") from None
+        if not ok:
+            raise InputError(f"{name} must satisfy {rule} in units of a, got ({lo}, {hi})")
 
 
 def plain(params) -> dict:
@@ -339,8 +367,6 @@ def fit_profile(profile: RingProfile, fit_range: tuple[float, float],
     positive throughout. Returns NaN fits when `valid` is false (an unconverged solve is not
     fitted), and raises `InputError` when a range holds fewer than 4 rings.
     """
-    from dvcpipe.fit import fit_finite_domain, fit_power_law
-
     keys = ("n_power", "n_power_stderr", "A_power", "rms_power",
             "n_finite", "n_finite_stderr", "A_finite", "B_finite", "rms_finite", "n_radial")
     if not valid:

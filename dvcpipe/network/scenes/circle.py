@@ -78,6 +78,7 @@ from dvcpipe.network.scenes import FigureSpec, SceneResult
 from dvcpipe.network.scenes._common import (
     BaseParams,
     base_scalars,
+    check_fit_ranges,
     field_arrays,
     fit_profile,
     plain,
@@ -134,13 +135,7 @@ class Params(BaseParams):
                              f"got {self.contraction}")
         if self.frame not in ("far-field", "cell"):
             raise InputError(f"frame must be 'far-field' or 'cell', got {self.frame!r}")
-        for name in ("fit_range", "finite_fit_range"):
-            lo, hi = getattr(self, name)
-            if not 1.0 <= lo < hi <= self.outer_ratio:
-                raise InputError(
-                    f"{name} must satisfy 1 <= r_min < r_max <= outer_ratio "
-                    f"({self.outer_ratio}) in units of a, got ({lo}, {hi})"
-                )
+        check_fit_ranges(self, self.outer_ratio, "outer_ratio")
 
 
 @dataclass(frozen=True)

@@ -50,6 +50,7 @@ from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
+    check_fit_ranges,
     cut_cell,
     field_arrays,
     fit_profile,
@@ -105,12 +106,8 @@ class Params(BaseParams):
             )
         if not 0.0 < self.contraction < 1.0:
             raise InputError(f"contraction must be in (0, 1), got {self.contraction}")
-        a1 = math.sqrt(self.aspect)
-        for name in ("fit_range", "finite_fit_range"):
-            lo, hi = getattr(self, name)
-            if not a1 < lo < hi <= self.outer_ratio:
-                raise InputError(f"{name} must satisfy a1/a ({a1:g}) < lo < hi <= "
-                                 f"outer_ratio ({self.outer_ratio}), got ({lo}, {hi})")
+        check_fit_ranges(self, self.outer_ratio, "outer_ratio", lower=math.sqrt(self.aspect),
+                         lower_name="a1/a", open_below=True)
 
 
 @dataclass(frozen=True)

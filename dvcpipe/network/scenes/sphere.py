@@ -61,6 +61,7 @@ from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
+    check_fit_ranges,
     cut_cell,
     field_arrays,
     fit_profile,
@@ -93,7 +94,7 @@ class Params(BaseParams):
     contraction : float
         Inward displacement of the cell nodes over a, in (0, 1).
     fit_range, finite_fit_range : (float, float)
-        In-plane r / a ranges of the fits, within (1, box_ratio / 2].
+        In-plane r / a ranges of the fits, within [1, box_ratio / 2].
     symmetry : {"quarter", "full"}
         Model x, y >= 0 with mirror planes, or the whole cube.
     """
@@ -119,11 +120,7 @@ class Params(BaseParams):
         if not h < 1.0:
             raise InputError(f"spacing box_ratio/(nodes-1) = {h:g} a must be below the cell "
                              "radius; add nodes")
-        for name in ("fit_range", "finite_fit_range"):
-            lo, hi = getattr(self, name)
-            if not 1.0 <= lo < hi <= self.box_ratio / 2:
-                raise InputError(f"{name} must satisfy 1 <= lo < hi <= box_ratio/2 "
-                                 f"({self.box_ratio / 2:g}), got ({lo}, {hi})")
+        check_fit_ranges(self, self.box_ratio / 2, "box_ratio/2")
 
 
 @dataclass(frozen=True)

@@ -88,6 +88,7 @@ from dvcpipe.network.scenes._common import (
     BaseParams,
     Plane,
     base_scalars,
+    check_fit_ranges,
     cut_cell,
     field_arrays,
     fit_profile,
@@ -152,11 +153,7 @@ class Params(BaseParams):
                              "1 < height, 2*height <= size, height + 1 < size/2")
         if not 0.0 < self.contraction < 1.0:
             raise InputError(f"contraction must be in (0, 1), got {self.contraction}")
-        for name in ("fit_range", "finite_fit_range"):
-            lo, hi = getattr(self, name)
-            if not 1.0 <= lo < hi <= self.size / 2:
-                raise InputError(f"{name} must satisfy 1 <= lo < hi <= size/2 "
-                                 f"({self.size / 2:g}), got ({lo}, {hi})")
+        check_fit_ranges(self, self.size / 2, "size/2")
 
 
 @dataclass(frozen=True)
