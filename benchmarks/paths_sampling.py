@@ -55,25 +55,25 @@ def bench_interpolation() -> pd.DataFrame:
 def bench_averaging(demo: Path) -> pd.DataFrame | None:
     from dvcpipe.fit import FitOptions, fit_cells
     from dvcpipe.io import read_displacements
-    from dvcpipe.paths import radial_profile
-    from dvcpipe.pipelines.experiment import store_names
+    from dvcpipe.paths import PathSpec, radial_profile
+    from dvcpipe.pipelines.experiment import STORE
 
-    store = demo / "results" / store_names()[0]
-    if not store.exists():
+    store = demo / "results" / STORE
+    truths = sorted(demo.rglob("truth.json"))
+    if not store.exists() or not truths:
         return None
-    truth = json.loads((demo / "truth.json").read_text())
-    info = json.loads((demo / "results" / "paths.json").read_text())
-    centre = np.array(next(iter(info.values()))["centre_um"])
+    truth = json.loads(truths[0].read_text())
+    centre = np.array(truth["centre_um"])
     fields = read_displacements(store)
     a, n_true, u0 = truth["cell_radius_um"], truth["n"], np.array(truth["u0_um"])
-    vs = truth["voxel_size_um"]
     rows = []
     for times in ([len(fields) - 1], list(range(len(fields) - 2, len(fields))),
                   list(range(len(fields)))):
         for n_paths in (1, 3, 6, 10):
-            prof = radial_profile(fields, centre, n_paths=n_paths, length_um=54.0,
-                                  r_min_um=24.0, times=times, voxel_size=vs)
-            t = prof.table
+            # Paths from 24 to 54 µm from the centre; time points are numbered from 1.
+            spec = PathSpec(n_paths=n_paths, start_um=24.0, length_um=54.0,
+                            times=[t + 1 for t in times])
+            t = radial_profile(fields, centre, spec).table
             expect = u0[times].mean() * (a / t["r_um"]) ** n_true
             fit = fit_cells(t, FitOptions(method="log", n_boot=10)).fits.iloc[0]
             rows.append({"time_points": len(times), "paths": n_paths,

@@ -21,7 +21,7 @@ from dvcpipe.paths import (
     radial_profile,
 )
 from dvcpipe.paths.sample import _table
-from dvcpipe.workflow.profiles import paths_record, sample_cells
+from dvcpipe.workflow.profiles import paths_record, sample_cells, with_voxel_size
 
 H = 4.0                          # grid spacing, µm
 SHAPE = (31, 41, 41)             # 120 x 160 x 160 µm
@@ -96,8 +96,7 @@ def test_body_radius_from_mask_or_none():
 
 
 def _first_chosen(field, spec):
-    return choose_directions(field, CENTRE, spec, body=_body(CENTRE),
-                             voxel_size=(1.0, 1.0, 1.0))
+    return choose_directions(field, CENTRE, spec, body=_body(CENTRE))
 
 
 def test_auto_directions_keep_clear_of_a_neighbour():
@@ -107,13 +106,13 @@ def test_auto_directions_keep_clear_of_a_neighbour():
     # A neighbour of radius 5 µm 30 µm out along the best free direction: that path runs
     # through it. Limit 2 * 5 + 8 = 18 µm from its centre.
     other = _body(CENTRE + 30.0 * free[0], 5.0)
-    p = make_paths(f, _body(CENTRE), spec, voxel_size=(1, 1, 1), avoid=[other])
+    p = make_paths(f, _body(CENTRE), spec, avoid=[other])
     assert len(p.directions) == 8 and p.notes == ()
     starts = p.starts_um
     for d, s, e in zip(p.directions, starts, p.lengths_um, strict=True):
         assert _closest(CENTRE, d, s, e, other.centre_um) >= 18.0 - 1e-3
     # Without `avoid` the first path passes through the neighbour's centre.
-    p0 = make_paths(f, _body(CENTRE), spec, voxel_size=(1, 1, 1))
+    p0 = make_paths(f, _body(CENTRE), spec)
     assert _closest(CENTRE, p0.directions[0], p0.starts_um[0], p0.lengths_um[0],
                     other.centre_um) < 1.0
 
@@ -127,7 +126,7 @@ def test_fewer_paths_when_neighbours_leave_too_few_and_none_raises():
     out = [(1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)]
     crowd = [_body(CENTRE + 40.0 * np.array(v, float), 11.0) for v in out]
     with pytest.warns(UserWarning, match="instead of 32"):
-        p = make_paths(f, _body(CENTRE), PathSpec(n_paths=32), voxel_size=(1, 1, 1),
+        p = make_paths(f, _body(CENTRE), PathSpec(n_paths=32),
                        avoid=crowd)
     assert 0 < len(p.directions) < 32
     assert "instead of 32" in p.notes[0]
@@ -141,11 +140,11 @@ def test_fewer_paths_when_neighbours_leave_too_few_and_none_raises():
     crowd = [_body(c.centre_um, 12.0) for c in crowd]
     with pytest.raises(InputError, match=r"another cell \(at \(100\.0, 80\.0, 80\.0\) µm, "
                                          r"\(20\.0, 80\.0, 80\.0\) µm"):
-        make_paths(f, _body(CENTRE), PathSpec(n_paths=8), voxel_size=(1, 1, 1), avoid=crowd)
+        make_paths(f, _body(CENTRE), PathSpec(n_paths=8), avoid=crowd)
     # A neighbour 10 µm away with a radius of 20 µm: every path passes within 48 µm.
     wall = _body(CENTRE + np.array([0.0, 0.0, 10.0]), 20.0)
     with pytest.raises(InputError, match=r"at \(60\.0, 80\.0, 90\.0\) µm"):
-        make_paths(f, _body(CENTRE), PathSpec(n_paths=8), voxel_size=(1, 1, 1),
+        make_paths(f, _body(CENTRE), PathSpec(n_paths=8),
                    avoid=[wall])
 
 
@@ -154,7 +153,7 @@ def test_given_directions_are_kept_with_a_warning():
     other = _body(CENTRE + np.array([0.0, 0.0, 40.0]), 5.0)
     spec = PathSpec(directions=[[0, 0, 1], [0, 1, 0]])
     with pytest.warns(UserWarning, match=r"given path 1 .*\(at \(60\.0, 80\.0, 120\.0\) µm"):
-        p = make_paths(f, _body(CENTRE), spec, voxel_size=(1, 1, 1), avoid=[other])
+        p = make_paths(f, _body(CENTRE), spec, avoid=[other])
     assert len(p.directions) == 2
     assert len(p.notes) == 1 and p.notes[0].startswith("given path 1 ")
 
@@ -168,7 +167,7 @@ def test_sample_cells_each_cell_avoids_the_others():
     with warnings.catch_warnings():
         warnings.simplefilter("error")            # no given directions: nothing to warn
         cells = sample_cells(fields, [_body(a), _body(b)], ["a", "b"], PathSpec(n_paths=6),
-                             voxel_size=(1, 1, 1), others=[extra])
+                             others=[extra])
     for cp, others in ((cells[0], [_body(b), extra]), (cells[1], [_body(a), extra])):
         paths = cp.profile.paths
         assert len(paths.directions) == 6
@@ -215,8 +214,7 @@ def test_a_given_start_inside_the_overlap_of_a_masked_cell_warns():
     mask = (zz - 60) ** 2 + (yy - 80) ** 2 + (xx - 80) ** 2 <= R_CELL ** 2
     body = CellBody(centre_um=CENTRE, radius_um=R_CELL, mask=mask, method="mask")
     with pytest.warns(UserWarning, match=r"on 1 of 1 paths \(they clear it from 15\.0 µm\)"):
-        make_paths(f, body, PathSpec(directions=[[0, 0, 1]], start_um=9.0),
-                   voxel_size=(1.0, 1.0, 1.0))
+        make_paths(f, body, PathSpec(directions=[[0, 0, 1]], start_um=9.0))
 
 
 def test_automatic_start_without_a_window_record_is_noted():
@@ -259,7 +257,7 @@ def test_profile_with_time_varying_invalid_points_passes_the_fit_check():
     r = np.sqrt((z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2)
     fields = [_field(invalid=(np.abs(r - 20.0) < 4.0) & (rng.random(r.shape) < 0.9)
                      & (x > CENTRE[2] + 8.0 * k)) for k in range(3)]
-    cp = sample_cells(fields, [_body(CENTRE)], ["1"], PathSpec(), voxel_size=(1, 1, 1))[0]
+    cp = sample_cells(fields, [_body(CENTRE)], ["1"], PathSpec())[0]
     units = cp.units()
     assert (cp.profile.samples.shape[0] * len(cp.profile.paths.directions)
             * len(cp.table) > cp.table.n_samples.sum())      # some samples are missing
@@ -275,8 +273,23 @@ def test_profile_with_time_varying_invalid_points_passes_the_fit_check():
 def test_radial_profile_passes_avoid_through():
     f = _field()
     other = _body(CENTRE + np.array([0.0, 0.0, 40.0]), 5.0)
-    prof = radial_profile(f, _body(CENTRE), PathSpec(n_paths=6), voxel_size=(1, 1, 1),
+    prof = radial_profile(f, _body(CENTRE), PathSpec(n_paths=6),
                           avoid=[other])
     for d, s, e in zip(prof.paths.directions, prof.paths.starts_um, prof.paths.lengths_um,
                        strict=True):
         assert _closest(CENTRE, d, s, e, other.centre_um) >= 18.0 - 1e-3
+
+
+def test_fields_are_given_the_stacks_voxel_size_once():
+    # A field without a voxel size (a store that did not record it) is given the stacks';
+    # one that carries another (an override of a store's) is refused, not silently chosen.
+    bare = _field(window=None)
+    given = with_voxel_size([bare], (2.0, 1.0, 1.0))[0]
+    assert given.voxel_size == (2.0, 1.0, 1.0) and bare.voxel_size is None
+    own = _field()
+    assert with_voxel_size([own], (1, 1, 1))[0] is own
+    with pytest.raises(InputError, match=r"field 1 was measured with voxel size"):
+        with_voxel_size([own], (2.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match="differs from the settings"):
+        DisplacementField(grid=own.grid, u=own.u, quality=own.quality, valid=own.valid,
+                          voxel_size=(2.0, 1.0, 1.0), settings=own.settings)

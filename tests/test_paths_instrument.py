@@ -91,7 +91,7 @@ def test_n2_on_anisotropic_window_recovered_by_the_model():
     body = CellBody(centre_um=centre, radius_um=a, mask=None, method="coordinates")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cp = sample_cells([f], [body], ["1"], PathSpec(), voxel_size=VS)[0]
+        cp = sample_cells([f], [body], ["1"], PathSpec())[0]
     opts = FitOptions(n_boot=50)
     plain = fit_cells(cp.table, opts, samples=cp.units()).fits.iloc[0]["n"]
     sh = window_shape(f, cp.profile.paths, body=body)

@@ -260,14 +260,12 @@ def test_auto_directions_avoid_bad_matrix():
 
 
 def test_auto_directions_avoid_cell_mask():
-    f = contracting_field()
-    vs = (1.0, 1.0, 1.0)
+    f = dataclasses.replace(contracting_field(), voxel_size=(1.0, 1.0, 1.0))
     mask = np.zeros((161, 201, 201), bool)
     # A long protrusion of the cell along +x: paths through it would sample the cell.
     mask[70:91, 90:111, 100:180] = True
     body = CellBody(centre_um=CENTRE, radius_um=A, mask=mask, method="mask")
-    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60), body=body,
-                          voxel_size=vs)
+    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60), body=body)
     assert np.all(d[:, 2] < 0.9), d
 
 
@@ -317,16 +315,27 @@ def test_profile_noise():
     assert profile_noise(0.06, prof.table) == pytest.approx(0.06 / np.sqrt(12))
 
 
+def test_paths_read_one_voxel_size_from_the_fields():
+    # The paths take the voxel size from the fields, so fields of different ones (time
+    # points of different series) cannot be sampled together.
+    f = contracting_field()
+    coarse = dataclasses.replace(f, voxel_size=(3.0, 1.0, 1.0))
+    with pytest.raises(InputError, match="different voxel sizes"):
+        make_paths([coarse, f], CENTRE, PathSpec(directions=[[0, 0, 1]], length_um=40))
+    with pytest.raises(InputError, match="different voxel sizes"):
+        choose_directions([coarse, f], CENTRE, PathSpec(n_paths=3, length_um=60))
+
+
 def test_auto_directions_prefer_fine_axes():
     f = contracting_field()
     # Uniform matrix: only the voxel anisotropy (z 3x coarser) distinguishes directions.
     # The weight min(vs)/|vs * d| is 1 in the x-y plane and 1/3 along z, so the three
     # picks must lie close to the plane: |d_z| below 0.3 costs at most 20% of the weight.
-    d = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60),
-                          voxel_size=(3.0, 1.0, 1.0))
+    d = choose_directions(dataclasses.replace(f, voxel_size=(3.0, 1.0, 1.0)), CENTRE,
+                          PathSpec(n_paths=3, length_um=60))
     assert np.all(np.abs(d[:, 0]) < 0.3), d
-    d_iso = choose_directions(f, CENTRE, PathSpec(n_paths=3, length_um=60),
-                              voxel_size=(1, 1, 1))
+    d_iso = choose_directions(dataclasses.replace(f, voxel_size=(1, 1, 1)), CENTRE,
+                              PathSpec(n_paths=3, length_um=60))
     assert np.abs(d_iso[:, 0]).max() > 0.3  # without anisotropy z is not avoided
 
 
@@ -367,8 +376,7 @@ def test_default_start_from_a_mask():
     mask[(zz - 80) ** 2 + (yy - 100) ** 2 + (xx - 100) ** 2 <= A ** 2] = True
     body = CellBody(centre_um=CENTRE, radius_um=A, mask=mask, method="mask")
     # Box half-edge 4 + 4 = 8 µm; the mask's last voxel along +x is at 110 µm.
-    p = make_paths(f, body, PathSpec(directions=[[0, 0, 1]], length_um=60, step_um=1.0),
-                   voxel_size=(1.0, 1.0, 1.0))
+    p = make_paths(f, body, PathSpec(directions=[[0, 0, 1]], length_um=60, step_um=1.0))
     assert p.r_um[0] == pytest.approx(19.0, abs=0.26)
 
 
@@ -490,9 +498,8 @@ def test_room_for_paths_counts_what_path_placement_finds(window):
     # The placement of the decay step: more paths than there is room for is refused with
     # the same count; as many as there is room for are placed.
     with pytest.raises(InputError, match=rf"only {room} of 256 directions reach twice"):
-        choose_directions(f, centre, PathSpec(n_paths=room + 1), body=body, voxel_size=vs)
+        choose_directions(f, centre, PathSpec(n_paths=room + 1), body=body)
     if room:
-        dirs = choose_directions(f, centre, PathSpec(n_paths=min(room, 8)), body=body,
-                                 voxel_size=vs)
+        dirs = choose_directions(f, centre, PathSpec(n_paths=min(room, 8)), body=body)
         assert len(dirs) == min(room, 8)
     assert (room == 0) == (window[0] > 4)

@@ -106,7 +106,7 @@ def measured():
     fld = correlate(ref, dfm, voxel_size=VS, settings=settings, mask=mask)
     body = CellBody(np.array(CENTRE), A_CELL, mask, "mask")
     spec = PathSpec(directions=DIRECTIONS, start_um=15.0, length_um=30.0, step_um=3.0)
-    prof = sample_cells([fld], [body], ["1"], spec, voxel_size=VS)[0]
+    prof = sample_cells([fld], [body], ["1"], spec)[0]
     return ref, mask, settings, prof
 
 

@@ -64,15 +64,12 @@ def clearance_box_um(field: DisplacementField) -> np.ndarray | None:
 
     A sample is interpolated from the 8 grid points around it, and each of those is the
     displacement of a correlation window: the value depends on the image within half a
-    window plus one grid spacing of the sample. The window is the field's resolved one
-    (`window_extent_um`), the spacing its grid's step (``field.settings.spacing_um`` up to
-    rounding). None without resolved settings.
+    window plus one grid spacing of the sample: ``field.settings.clearance_box_um``
+    (`dvcpipe.dvc.ResolvedSettings`). None without resolved settings.
     """
-    window = window_extent_um(field)
-    if window is None:
+    if field.settings is None:
         return None
-    spacing = np.array([np.diff(g).mean() if len(g) > 1 else 0.0 for g in field.grid])
-    return window / 2.0 + spacing
+    return np.asarray(field.settings.clearance_box_um, dtype=np.float64)
 
 
 def clear_of_cell(points_um: np.ndarray, body: CellBody | None, centre_um: np.ndarray,
@@ -292,36 +289,40 @@ def _cropped(body: CellBody | None, centre: np.ndarray, half: np.ndarray,
                     mask=body.mask[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]), shifted)
 
 
-def _starts(field, centre, dirs, body, spec: PathSpec, voxel_size, reach: float,
+def _starts(field, centre, dirs, body, spec: PathSpec, reach: float,
             step: float) -> np.ndarray:
-    """Where paths along `dirs` start: given, clear of the cell, or the body's radius."""
+    """Where paths along `dirs` start: given, clear of the cell, or the body's radius.
+
+    The body's mask is placed with the field's voxel size (without one, as for a body
+    without a mask).
+    """
     half = clearance_box_um(field)
     if spec.start_um is not None:
         return np.full(len(dirs), float(spec.start_um))
     if half is not None:
-        local, shifted = _cropped(body, centre, half, voxel_size)
-        return first_clear_radius(shifted, dirs, local, half, voxel_size, reach_um=reach,
-                                  resolution_um=step / 4.0)
+        local, shifted = _cropped(body, centre, half, field.voxel_size)
+        return first_clear_radius(shifted, dirs, local, half, field.voxel_size,
+                                  reach_um=reach, resolution_um=step / 4.0)
     return np.full(len(dirs), body.radius_um if body is not None and body.radius_um
                    else step)
 
 
 def _clear_along(field: DisplacementField, centre: np.ndarray, dirs: np.ndarray,
-                 r: np.ndarray, body: CellBody | None, voxel_size) -> np.ndarray | None:
+                 r: np.ndarray, body: CellBody | None) -> np.ndarray | None:
     """Whether each sample of the paths along `dirs` at radii `r` is clear of the cell.
 
-    Bool, shape (n_paths, n_r) (`clear_of_cell` with `clearance_box_um`); None for a field
-    without a window record.
+    Bool, shape (n_paths, n_r) (`clear_of_cell` with `clearance_box_um` and the field's
+    voxel size); None for a field without a window record.
     """
     half = clearance_box_um(field)
     if half is None:
         return None
-    local, shifted = _cropped(body, centre, half, voxel_size)
+    local, shifted = _cropped(body, centre, half, field.voxel_size)
     pts = shifted[None, None, :] + r[None, :, None] * dirs[:, None, :]
-    return clear_of_cell(pts, local, shifted, half, voxel_size)
+    return clear_of_cell(pts, local, shifted, half, field.voxel_size)
 
 
-def _start_notes(field, centre, dirs, body, spec: PathSpec, voxel_size, starts, lengths,
+def _start_notes(field, centre, dirs, body, spec: PathSpec, starts, lengths,
                  step: float, *, unknown: bool = False) -> list[str]:
     """Why the paths' first samples may not be the local displacement, if they may not.
 
@@ -340,8 +341,8 @@ def _start_notes(field, centre, dirs, body, spec: PathSpec, voxel_size, starts, 
     if spec.start_um is None:
         return []
     # A start the user fixed is kept; say where the windows first clear the cell.
-    local, shifted = _cropped(body, centre, half, voxel_size)
-    clear = first_clear_radius(shifted, dirs, local, half, voxel_size,
+    local, shifted = _cropped(body, centre, half, field.voxel_size)
+    clear = first_clear_radius(shifted, dirs, local, half, field.voxel_size,
                                reach_um=float(lengths.max()), resolution_um=step / 4.0)
     inside = np.flatnonzero(starts < clear - 1e-9)
     if not len(inside):

@@ -2,8 +2,8 @@
 
 Public surface
 --------------
-choose_directions(fields, centre_um, spec, *, body, voxel_size, n_candidates, min_angle_deg,
-avoid) -> ndarray (n_paths, 3)
+choose_directions(fields, centre_um, spec, *, body, n_candidates, min_angle_deg, avoid)
+-> ndarray (n_paths, 3)
     Fibonacci-sphere candidates (`fibonacci_directions`) scored by the validity and quality
     of the matrix they cross and by the resolution along them, taken greedily at least
     `min_angle_deg` apart, none passing near a cell of `avoid`.
@@ -25,6 +25,7 @@ from dvcpipe.paths.geometry import (
     _exit_radius,
     _grid_geometry,
     _radii,
+    _voxel_size,
     fibonacci_directions,
 )
 from dvcpipe.paths.spec import PathSpec
@@ -61,7 +62,6 @@ def choose_directions(
     spec: PathSpec | None = None,
     *,
     body: CellBody | None = None,
-    voxel_size=None,
     n_candidates: int = 256,
     min_angle_deg: float = 60.0,
     avoid: Sequence[CellBody] = (),
@@ -70,27 +70,26 @@ def choose_directions(
 
     Each of `n_candidates` Fibonacci-sphere directions is scored by the mean, over its
     samples and over `fields`, of ``valid * quality`` at the nearest grid point (0 inside
-    the cell body when `body` has a mask). With `voxel_size` the score is also multiplied
-    by ``min(voxel_size) / |voxel_size * d|``, the resolution along the direction relative
-    to the finest, so paths along a coarse (z) axis are taken only where the in-plane matrix
-    is poor. Directions are then taken greedily by score, skipping any closer than
-    `min_angle_deg` to one already taken; if fewer than `n_paths` remain the angle is
-    relaxed by steps of 0.8.
+    the cell body when `body` has a mask). With the fields' voxel size (``voxel_size``)
+    the score is also multiplied by ``min(voxel_size) / |voxel_size * d|``, the resolution
+    along the direction relative to the finest, so paths along a coarse (z) axis are taken
+    only where the in-plane matrix is poor. Directions are then taken greedily by score,
+    skipping any closer than `min_angle_deg` to one already taken; if fewer than `n_paths`
+    remain the angle is relaxed by steps of 0.8.
 
     Parameters
     ----------
     fields : DisplacementField or sequence of them
-        Same grid for all (e.g. the time points to be averaged).
+        Same grid and voxel size for all (e.g. the time points to be averaged). Their
+        ``voxel_size`` (dz, dy, dx) µm weights directions by resolution and places the
+        body's mask; fields without one (built by hand) get neither.
     centre_um : sequence of 3 floats
         Path origin (z, y, x), µm.
     spec : PathSpec, optional
         Number, start, length and step of the paths (its directions are ignored). Without
         a length, a longer path through valid matrix scores higher.
     body : CellBody, optional
-        Its mask (if any) marks samples that lie in the cell.
-    voxel_size : sequence of 3 floats, optional
-        (dz, dy, dx) µm of the imaged volume: weights directions by resolution, and
-        places the body mask (needed with a mask).
+        Its mask (if any, with the fields' voxel size) marks samples that lie in the cell.
     n_candidates : int
         Number of candidate directions.
     min_angle_deg : float
@@ -110,29 +109,29 @@ def choose_directions(
     InputError
         Fewer than `n_paths` candidates fit a path of ``spec.length_um`` inside the grid
         (without ``spec.truncate``), too few meet any valid matrix, or every one that does
-        passes near a cell of `avoid` (the message names those cells).
+        passes near a cell of `avoid` (the message names those cells), or the fields
+        carry different voxel sizes.
     """
-    dirs, notes = _choose(fields, centre_um, spec, body=body, voxel_size=voxel_size,
-                          n_candidates=n_candidates, min_angle_deg=min_angle_deg,
-                          avoid=avoid)
+    dirs, notes = _choose(fields, centre_um, spec, body=body, n_candidates=n_candidates,
+                          min_angle_deg=min_angle_deg, avoid=avoid)
     for note in notes:
         warnings.warn(note, UserWarning, stacklevel=2)
     return dirs
 
 
-def _choose(fields, centre_um, spec: PathSpec | None, *, body: CellBody | None, voxel_size,
+def _choose(fields, centre_um, spec: PathSpec | None, *, body: CellBody | None,
             n_candidates: int, min_angle_deg: float,
             avoid: Sequence[CellBody]) -> tuple[np.ndarray, list[str]]:
     """`choose_directions`, with its notes returned instead of warned."""
     spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
+    voxel_size = _voxel_size(fields)
     centre = np.asarray(centre_um, dtype=np.float64)
     origin, spacing, last = _grid_geometry(fields[0])
     step = float(spacing.min()) if spec.step_um is None else float(spec.step_um)
     cand = fibonacci_directions(n_candidates)
     exits = np.array([_exit_radius(centre, d, origin, last) for d in cand])
-    starts = _starts(fields[0], centre, cand, body, spec, voxel_size, float(exits.max()),
-                     step)
+    starts = _starts(fields[0], centre, cand, body, spec, float(exits.max()), step)
     r0 = float(np.min(starts))
     if spec.length_um is None:
         lengths = exits
@@ -206,22 +205,22 @@ def _choose(fields, centre_um, spec: PathSpec | None, *, body: CellBody | None, 
 
 
 def _path_directions(fields: list[DisplacementField], centre: np.ndarray, spec: PathSpec, *,
-                     body: CellBody | None, voxel_size,
+                     body: CellBody | None,
                      avoid: Sequence[CellBody]) -> tuple[np.ndarray, list[str]]:
     """The paths' unit directions: ``spec.directions`` normalised, else chosen (`_choose`)."""
     if spec.directions is None:
-        return _choose(fields, centre, spec, body=body, voxel_size=voxel_size,
-                       n_candidates=256, min_angle_deg=60.0, avoid=avoid)
+        return _choose(fields, centre, spec, body=body, n_candidates=256, min_angle_deg=60.0,
+                       avoid=avoid)
     dirs = np.asarray(spec.directions, dtype=np.float64)
     return dirs / np.linalg.norm(dirs, axis=1)[:, None], []
 
 
 def _given_notes(field: DisplacementField, centre: np.ndarray, dirs: np.ndarray,
-                 starts: np.ndarray, lengths: np.ndarray, avoid: Sequence[CellBody],
-                 voxel_size) -> list[str]:
+                 starts: np.ndarray, lengths: np.ndarray,
+                 avoid: Sequence[CellBody]) -> list[str]:
     """Given directions that pass near a cell of `avoid` (they are kept), and bodies skipped."""
     near, notes = near_other_cells(centre, dirs, starts, lengths, avoid,
-                                   _window_margin_um(field), voxel_size)
+                                   _window_margin_um(field), field.voxel_size)
     for i in np.flatnonzero(near.any(axis=1)):
         cells = ", ".join(_where(b) for b, hit in zip(avoid, near[i], strict=True) if hit)
         notes.append("given path {} (direction z, y, x = {:.2f}, {:.2f}, {:.2f}) passes "

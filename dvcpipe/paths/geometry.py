@@ -7,7 +7,8 @@ fibonacci_directions(n)
     `dvcpipe.paths.choose_directions` and `dvcpipe.paths.room_for_paths`.
 
 The private helpers (the grid's origin and spacing, where a ray from the centre leaves it,
-the radii a path samples, fields as a list) are shared by the other modules of the package.
+the radii a path samples, fields as a list and their voxel size) are shared by the other
+modules of the package.
 """
 
 from __future__ import annotations
@@ -71,3 +72,16 @@ def _as_fields(fields) -> list[DisplacementField]:
     if not fields:
         raise InputError("no displacement fields to sample")
     return fields
+
+
+def _voxel_size(fields: list[DisplacementField]) -> tuple[float, float, float] | None:
+    """The voxel size (dz, dy, dx) µm the fields carry; None for fields built without one.
+
+    Raises `InputError` where the fields carry different ones: the paths of one cell place
+    its mask and weigh their directions with one voxel size.
+    """
+    sizes = {f.voxel_size for f in fields}
+    if len(sizes) > 1:
+        raise InputError(f"the displacement fields carry different voxel sizes "
+                         f"{sorted(sizes, key=str)}; the paths need one")
+    return fields[0].voxel_size

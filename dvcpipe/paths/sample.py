@@ -5,14 +5,14 @@ Public surface
 RadialPaths
     Centre, unit directions, radii, per-path lengths and whether each sample is clear of
     the cell; ``.points()`` gives positions.
-make_paths(fields, centre, spec, *, voxel_size, avoid)
+make_paths(fields, centre, spec, *, avoid)
     Validated paths from a `PathSpec`: given or automatic directions, start, length, step.
 sample_paths(field, paths, *, radial, component)
     |u · d| (or |u|) along each path, shape (n_paths, n_r).
 path_scales(samples), balanced(samples) -> ndarray
     Each path's amplitude factor; the samples rescaled at radii only some paths reach, so
     that every radius of the average keeps the amplitude of the whole set of paths.
-RadialProfile, radial_profile(fields, centre, spec, *, voxel_size, cell, paths, avoid)
+RadialProfile, radial_profile(fields, centre, spec, *, cell, paths, avoid)
     The averaged u(r) table (``cell, r_um, u_um, u_sd, n_samples[, model_valid]``) of one
     cell, with its per-path samples.
 
@@ -39,7 +39,7 @@ from dvcpipe.errors import InputError
 from dvcpipe.paths.centre import CellBody
 from dvcpipe.paths.clearance import _clear_along, _start_notes, _starts
 from dvcpipe.paths.directions import _given_notes, _path_directions
-from dvcpipe.paths.geometry import _as_fields, _exit_radius, _grid_geometry, _radii
+from dvcpipe.paths.geometry import _as_fields, _exit_radius, _grid_geometry, _radii, _voxel_size
 from dvcpipe.paths.spec import PathSpec
 
 __all__ = [
@@ -247,7 +247,6 @@ def make_paths(
     centre,
     spec: PathSpec | None = None,
     *,
-    voxel_size=None,
     avoid: Sequence[CellBody] = (),
 ) -> RadialPaths:
     """Radial paths from a cell centre, checked against the displacement grid.
@@ -255,7 +254,10 @@ def make_paths(
     Parameters
     ----------
     fields : DisplacementField or sequence of them
-        The grid (and, for automatic directions, the validity and quality) of these.
+        The grid (and, for automatic directions, the validity and quality) of these, and
+        their ``voxel_size`` (dz, dy, dx) µm, which places a body's mask and, for
+        automatic directions, weighs them by resolution; fields without one (built by
+        hand) get neither.
     centre : CellBody or sequence of 3 floats
         Path origin (z, y, x), µm.
     spec : PathSpec, optional
@@ -265,9 +267,6 @@ def make_paths(
         shared by all paths; for fields without a window record at the body's radius (one
         step for a bare centre). Without ``spec.length_um`` each path runs to the grid's
         edge.
-    voxel_size : sequence of 3 floats, optional
-        (dz, dy, dx) µm of the imaged volume (automatic directions: resolution weighting;
-        needed to place a body mask).
     avoid : sequence of CellBody
         Other cells. Automatic directions whose paths pass within two of a body's radii
         plus the correlation window's extent (its largest edge, µm) of its centre are not
@@ -286,31 +285,31 @@ def make_paths(
     ------
     InputError
         Centre outside the grid, a path leaving the grid before its given length without
-        ``spec.truncate``, a path that ends before it clears the cell, or no automatic
-        direction clear of the cells of `avoid`.
+        ``spec.truncate``, a path that ends before it clears the cell, no automatic
+        direction clear of the cells of `avoid`, or fields of different voxel sizes.
     """
     spec = PathSpec() if spec is None else spec
     fields = _as_fields(fields)
+    # Every helper below reads the first field's voxel size: the others must share it.
+    _voxel_size(fields)
     c, body = _centre_of(centre)
     origin, spacing, last = _grid_geometry(fields[0])
     _check_inside(c, origin, last)
     step = float(spacing.min()) if spec.step_um is None else float(spec.step_um)
-    dirs, notes = _path_directions(fields, c, spec, body=body, voxel_size=voxel_size,
-                                   avoid=avoid)
+    dirs, notes = _path_directions(fields, c, spec, body=body, avoid=avoid)
     lengths = _lengths(c, dirs, origin, last, spec)
-    starts = _starts(fields[0], c, dirs, body, spec, voxel_size, float(lengths.max()), step)
+    starts = _starts(fields[0], c, dirs, body, spec, float(lengths.max()), step)
     _check_cleared(dirs, starts, lengths)
     r = _radii(float(starts.min()), float(lengths.max()), step)
-    clear = _clear_along(fields[0], c, dirs, r, body, voxel_size)
+    clear = _clear_along(fields[0], c, dirs, r, body)
     if spec.directions is not None and len(avoid):
-        notes += _given_notes(fields[0], c, dirs, starts, lengths, avoid, voxel_size)
-    notes += _start_notes(fields[0], c, dirs, body, spec, voxel_size, starts, lengths, step)
+        notes += _given_notes(fields[0], c, dirs, starts, lengths, avoid)
+    notes += _start_notes(fields[0], c, dirs, body, spec, starts, lengths, step)
     for note in notes:
         warnings.warn(note, UserWarning, stacklevel=2)
     # Fields built without a correlation record (tests, models) start at the body: noted
     # with the paths, not warned, as such fields carry no window to clear.
-    notes += _start_notes(fields[0], c, dirs, body, spec, voxel_size, starts, lengths, step,
-                          unknown=True)
+    notes += _start_notes(fields[0], c, dirs, body, spec, starts, lengths, step, unknown=True)
     auto = spec.start_um is None and clear is not None
     return RadialPaths(centre_um=c, directions=dirs, r_um=r, lengths_um=lengths, clear=clear,
                        starts_um=starts if auto else None, notes=tuple(notes))
@@ -499,7 +498,6 @@ def radial_profile(
     centre,
     spec: PathSpec | None = None,
     *,
-    voxel_size=None,
     cell=1,
     paths: RadialPaths | None = None,
     avoid: Sequence[CellBody] = (),
@@ -509,15 +507,14 @@ def radial_profile(
     Parameters
     ----------
     fields : DisplacementField or sequence of them
-        One field per time point, all on the same grid; field k is stack time point k + 1.
+        One field per time point, all on the same grid and of the same voxel size (as in
+        `make_paths`); field k is stack time point k + 1.
     centre : CellBody or sequence of 3 floats
         Cell centre (z, y, x), µm.
     spec : PathSpec, optional
         The paths and the time points averaged (``spec.times``, stack numbering).
         Automatic directions are chosen once, from the chosen time points together, and
         used for all of them.
-    voxel_size : sequence of 3 floats, optional
-        As in `make_paths`.
     cell : int or str
         Label written in the table's ``cell`` column.
     paths : RadialPaths, optional
@@ -545,7 +542,7 @@ def radial_profile(
             raise InputError(f"displacement field of time point {t + 1} is on a different "
                              f"grid from the first")
     if paths is None:
-        paths = make_paths(sel, centre, spec, voxel_size=voxel_size, avoid=avoid)
+        paths = make_paths(sel, centre, spec, avoid=avoid)
     pairs = [sample_paths(f, paths, radial=True) for f in sel]
     samples = np.stack([m for m, _ in pairs])
     radial = np.stack([f for _, f in pairs])

@@ -58,6 +58,7 @@ from dvcpipe.workflow import (
 )
 from dvcpipe.workflow import neighbours as _neighbours
 from dvcpipe.workflow.drift import estimate_drift, remove_drift
+from dvcpipe.workflow.profiles import with_voxel_size
 from dvcpipe.workflow.transfer import calibrate_profiles
 
 __all__ = ["OUTPUTS", "STORE", "CellPaths", "Config", "DVCConfig", "DriftConfig",
@@ -83,6 +84,7 @@ def _correlate(config: Config, plan: Plan, out_dir: Path, *, overwrite, schedule
                                 cells=plan.bodies if automatic else None,
                                 n_paths=config.paths.n_paths, workers=workers,
                                 scheduler=scheduler, progress=progress, overwrite=overwrite)
+    fields = with_voxel_size(fields, plan.voxel_size)  # later stages read it from the fields
     if config.noise.method != "repeat":
         return fields, None
     repeat_path = out_dir / REPEAT
@@ -173,11 +175,10 @@ def run(
 
 def _outputs(config: Config, out_dir: Path) -> list[Path]:
     """The paths `run` writes (besides the resumable stores)."""
-    decay_dir = out_dir / config.decay_dir
     outputs = [out_dir / n for n in OUTPUTS if n != "decay"]
-    if decay_dir == out_dir:
+    if out_dir / config.decay_dir == out_dir:
         return outputs + [out_dir / n for n in decay.OUTPUTS if n != "summary.json"]
-    return [*outputs, decay_dir]
+    return [*outputs, out_dir / config.decay_dir]
 
 
 def _remove_drift(config: Config, plan: Plan, fields, echo: bool):
@@ -210,7 +211,7 @@ def _profiles(config: Config, plan: Plan, fields, joint, repeat):
     own, flags = _neighbours.own_fields(fields, plan.model_bodies, plan.labels,
                                         joint if subtract else None)
     sample = functools.partial(_neighbours.sample_each, own, plan.bodies, plan.model_bodies,
-                               plan.labels, voxel_size=plan.voxel_size)
+                               plan.labels)
     # Noise first (it ends the profiles), from the fields outside the cells' near field.
     first = sample(specs)
     noise = point_noise(config.noise.method, [fields[t - 1] for t in first[0].profile.times],
@@ -221,8 +222,8 @@ def _profiles(config: Config, plan: Plan, fields, joint, repeat):
     neighbours: dict[str, Any] = {"method": config.neighbours.method if crowded else "none"}
     if subtract:
         neighbours["cells"] = _neighbours.neighbour_uncertainty(
-            fields, joint, profiles, plan.model_bodies, flags, voxel_size=plan.voxel_size,
-            point_sd=noise["point_sd_um"], snr=config.noise.snr, fit=config.fit,
+            fields, joint, profiles, plan.model_bodies, flags, point_sd=noise["point_sd_um"],
+            snr=config.noise.snr, fit=config.fit,
             replicates=config.neighbours.replicates,
             share_limit=config.neighbours.share_limit,
             drift_removed=config.drift.method == "fit")

@@ -27,6 +27,7 @@ from dvcpipe.errors import InputError
 from dvcpipe.io.results import read_displacements
 from dvcpipe.pipelines.experiment_config import Config
 from dvcpipe.workflow import SeriesSource, cells_mask, field_of_view
+from dvcpipe.workflow.profiles import with_voxel_size
 
 __all__ = ["Plan", "cells_text", "prepare", "reference_volume"]
 
@@ -76,6 +77,8 @@ def prepare(config: Config) -> Plan:
     else:
         fields = read_displacements(inp.store)
         vs, shape = _store_geometry(fields[0], inp)
+        # Fields that recorded no voxel size take it; one that differs is an error.
+        fields = with_voxel_size(fields, vs)
 
     # Read once: the cell is segmented from it, and its other bodies are listed from it.
     @functools.cache

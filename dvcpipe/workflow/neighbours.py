@@ -13,7 +13,7 @@ Public surface
 --------------
 BUCKLING_SHARE : the share up to which subtraction held in the buckling network model
 own_fields(fields, model_bodies, labels, joint) -> (fields per cell, flags)
-sample_each(own, bodies, model_bodies, labels, specs, *, voxel_size, notes, ...) -> profiles
+sample_each(own, bodies, model_bodies, labels, specs, *, notes, ...) -> profiles
 neighbour_uncertainty(fields, joint, profiles, model_bodies, flags, *, ...) -> by cell
 unsubtracted(profiles, fields, joint, model_bodies, flags, *, limit) -> by cell
 neighbour_share(profile, model_bodies, keep, fields, joint) -> float
@@ -77,8 +77,7 @@ def own_fields(fields: Sequence, model_bodies: Sequence[CellBody], labels: Seque
 
 def sample_each(own: Sequence, bodies: Sequence[CellBody], model_bodies: Sequence[CellBody],
                 labels: Sequence[str], specs: Sequence[PathSpec], *,
-                voxel_size: Sequence[float], notes: Sequence[tuple] | None = None,
-                **kwargs: Any) -> list[CellProfile]:
+                notes: Sequence[tuple] | None = None, **kwargs: Any) -> list[CellProfile]:
     """`sample_cells`, each cell on its own fields (`own_fields`), clear of the others.
 
     `notes` (one tuple per cell) are kept with the paths: those of the pass that chose the
@@ -89,7 +88,7 @@ def sample_each(own: Sequence, bodies: Sequence[CellBody], model_bodies: Sequenc
     for k in range(len(labels)):
         others = [b for j, b in enumerate(model_bodies) if j != k]
         cp = sample_cells(own[k], [bodies[k]], [labels[k]], [specs[k]],
-                          voxel_size=voxel_size, others=others, **kwargs)[0]
+                          others=others, **kwargs)[0]
         if notes is not None:
             kept = tuple(dict.fromkeys((*notes[k], *cp.notes)))
             paths = dataclasses.replace(cp.profile.paths, notes=kept)
@@ -100,7 +99,7 @@ def sample_each(own: Sequence, bodies: Sequence[CellBody], model_bodies: Sequenc
 
 def neighbour_uncertainty(fields: Sequence, joint: Sequence, profiles: Sequence[CellProfile],
                           model_bodies: Sequence[CellBody], flags: dict[str, str], *,
-                          voxel_size: Sequence[float], point_sd: float, snr: float,
+                          point_sd: float, snr: float,
                           fit: FitOptions, replicates: int, share_limit: float,
                           drift_removed: bool) -> dict[str, dict]:
     """What the other cells' fitted fields do to each cell's n.
@@ -136,7 +135,7 @@ def neighbour_uncertainty(fields: Sequence, joint: Sequence, profiles: Sequence[
                    for f, d, reps in zip(fields, joint, resampled, strict=True)]
             try:
                 prof = sample_cells(own, [cp.body], [cp.label], [cp.spec],
-                                    voxel_size=voxel_size, point_sd=point_sd, snr=snr)[0]
+                                    point_sd=point_sd, snr=snr)[0]
                 opts = dataclasses.replace(fit, n_boot=10,
                                            noise_sd=profile_noise(point_sd, prof.table))
                 ns.append(float(fit_cells(prof.table, opts).fits["n"].iloc[0]))

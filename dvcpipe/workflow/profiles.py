@@ -4,7 +4,10 @@ Public surface
 --------------
 CellProfile
     One cell's body, sampled profile, the table the fit uses and how far the signal reaches.
-sample_cells(fields, bodies, labels, spec, *, voxel_size, point_sd, snr, others)
+with_voxel_size(fields, voxel_size) -> list
+    The fields carrying the voxel size of the stacks they were measured on, which the paths
+    read (a field that carries another is an error).
+sample_cells(fields, bodies, labels, spec, *, point_sd, snr, others)
     Radial paths from each cell (`dvcpipe.paths.radial_profile`), clear of the other cells,
     the profile ended where |u| falls to `snr` noise SDs (`dvcpipe.paths.signal_reach`).
 point_noise(method, fields, bodies, *, repeat, given) -> dict
@@ -27,7 +30,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from dvcpipe.errors import InputError
+from dvcpipe.dvc.field import DisplacementField
+from dvcpipe.errors import InputError, check_voxel_size
 from dvcpipe.paths import (
     CellBody,
     PathSpec,
@@ -40,7 +44,7 @@ from dvcpipe.paths import (
 )
 
 __all__ = ["CellProfile", "paths_record", "point_noise", "profiles_table", "rescaled",
-           "sample_cells"]
+           "sample_cells", "with_voxel_size"]
 
 
 @dataclass(frozen=True)
@@ -91,13 +95,42 @@ def _placed(spec: PathSpec, prof: RadialProfile) -> PathSpec:
                    truncate=True, times=list(prof.times))
 
 
+def with_voxel_size(fields: Sequence[DisplacementField],
+                    voxel_size: Sequence[float]) -> list[DisplacementField]:
+    """The fields, each carrying `voxel_size`: the one source the paths read it from.
+
+    A field that carries none (from a store that did not record it, or built elsewhere)
+    is given it; one that carries it is kept as it is.
+
+    Parameters
+    ----------
+    fields : sequence of DisplacementField
+    voxel_size : (dz, dy, dx)
+        µm of the stacks the fields were measured on.
+
+    Raises
+    ------
+    InputError
+        A field carries a different voxel size (e.g. ``input.voxel_size`` overriding a
+        store's): its grid and window are in the µm of its own.
+    """
+    vs = check_voxel_size(voxel_size)
+    out = []
+    for k, f in enumerate(fields):
+        if f.voxel_size is not None and not np.allclose(f.voxel_size, vs, rtol=1e-9, atol=0):
+            raise InputError(f"displacement field {k + 1} was measured with voxel size "
+                             f"{f.voxel_size} µm, not {vs} µm: its grid and window are in "
+                             f"µm of its own; leave the voxel size out or correlate again")
+        out.append(f if f.voxel_size is not None else replace(f, voxel_size=vs))
+    return out
+
+
 def sample_cells(
     fields: Sequence,
     bodies: Sequence[CellBody],
     labels: Sequence[str],
     spec: PathSpec | Sequence[PathSpec],
     *,
-    voxel_size: Sequence[float],
     point_sd: float | None = None,
     snr: float = 5.0,
     others: Sequence[CellBody] = (),
@@ -113,12 +146,11 @@ def sample_cells(
     Parameters
     ----------
     fields : sequence of DisplacementField
-        Field k is stack time point k + 1 against the reference.
+        Field k is stack time point k + 1 against the reference; their ``voxel_size``
+        places the cells' masks (`dvcpipe.paths.make_paths`).
     bodies, labels : sequences
         The cells (`dvcpipe.workflow.locate_cells`) and their labels.
     spec : PathSpec, or one per cell
-    voxel_size : (dz, dy, dx)
-        µm of the stacks.
     point_sd : float, optional
         Noise SD of one component at one grid point (`point_noise`); without it the
         profiles are not ended early.
@@ -139,8 +171,7 @@ def sample_cells(
     for k, (body, label, sp) in enumerate(zip(bodies, labels, specs, strict=True)):
         avoid = [b for j, b in enumerate(bodies) if j != k] + list(others)
         try:
-            prof = radial_profile(fields, body, sp, voxel_size=voxel_size, cell=label,
-                                  avoid=avoid)
+            prof = radial_profile(fields, body, sp, cell=label, avoid=avoid)
         except InputError as exc:
             raise InputError(f"cell {label}: {exc}") from None
         out.append(_ended(label, body, prof, _placed(sp, prof), point_sd, snr))
