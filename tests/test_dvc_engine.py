@@ -303,3 +303,38 @@ def test_remaining_error_follows_the_contraction():
     cap = _MAX_CONTRACTION / (1 - _MAX_CONTRACTION)
     assert _remaining_error(0.01, 0.01) == pytest.approx(0.01 * cap)
     assert _remaining_error(0.02, 0.01) == pytest.approx(0.02 * cap)
+
+
+def test_predicted_sd_per_point(fibres, reference):
+    shift = (0.4, -0.7, 0.25)
+    res = correlate(reference, _deformed(fibres, sy.translation(shift)), voxel_size=VS, **KW)
+    assert res.sd.dtype == np.float32 and res.sd.shape == (3, *res.shape)
+    np.testing.assert_array_equal(np.isnan(res.sd), np.broadcast_to(~res.valid, res.sd.shape))
+    assert np.all(res.sd[:, res.valid] > 0) and np.all(np.isfinite(res.sd[:, res.valid]))
+    assert "sd_s" in res.info["timings"]
+    # The scatter of the errors is of the predicted size (the calibration itself is
+    # benchmarks/dvc_uncertainty.py).
+    ratio = _errors(res, shift) / (res.sd[:, res.valid] / np.asarray(VS)[:, None])
+    assert 0.4 < np.std(ratio) < 2.5
+
+
+def test_predicted_sd_follows_the_noise(fibres):
+    # Same texture, Gaussian noise of sd 8 and 16 (fibre peaks about 50): the bound, and so
+    # the predicted SD, doubles. The noise must dominate the texture's own second
+    # differences, which `estimate_noise` reads as noise (about 2 here; 1.84 times, not 2,
+    # is what that and the noise's share of the squared gradients leave).
+    shift = (0.3, -0.6, 0.45)
+    clean_ref = 50.0 * sy.render(fibres, SHAPE, VS, psf_sigma_um=PSF, photons=None)
+    clean_dfm = 50.0 * sy.render(fibres, SHAPE, VS, psf_sigma_um=PSF, photons=None,
+                                 displacement=sy.translation(shift))
+    rng = np.random.default_rng(5)
+    sds = []
+    for sigma in (8.0, 16.0):
+        res = correlate(clean_ref + rng.normal(scale=sigma, size=SHAPE),
+                        clean_dfm + rng.normal(scale=sigma, size=SHAPE), voxel_size=VS,
+                        window=16, spacing=4)
+        sds.append(res.sd)
+    both = ~np.isnan(sds[0][0]) & ~np.isnan(sds[1][0])
+    assert both.sum() > 20
+    ratio = np.median(sds[1][:, both] / sds[0][:, both], axis=1)
+    np.testing.assert_allclose(ratio, 2.0, rtol=0.1)

@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from dvcpipe.dvc import cramer_rao_bound, estimate_noise
-from dvcpipe.dvc.noise import subset_moments
+from dvcpipe.dvc.noise import point_sd, subset_moments
 
 
 def test_noise_estimate_ignores_a_smooth_signal():
@@ -100,3 +100,27 @@ def test_noise_estimate_of_a_large_volume_uses_a_sample():
     vol = rng.normal(100.0, 2.0, size=(64, 128, 128)).astype(np.float32)
     assert estimate_noise(vol) == pytest.approx(2.0, rel=0.01)
     assert estimate_noise(vol, max_samples=2 ** 30) == pytest.approx(2.0, rel=0.01)
+
+
+def test_point_sd_of_a_ramp_is_analytic_and_skips_the_mask():
+    g, sigma = 3.0, 0.5
+    vol = np.broadcast_to(g * np.arange(20, dtype=np.float64), (12, 12, 20)).copy()
+    starts = np.array([[2, 2, 4]])
+    window = (8, 8, 8)
+    n = 8 ** 3
+    sd = point_sd(vol, sigma, starts, window, factor=1.0)
+    # Central differences of the ramp are g along x, 0 along z and y (no information).
+    expect = np.sqrt(2 * sigma ** 2 / (n * g ** 2 - n * sigma ** 2 / 2))
+    np.testing.assert_allclose(sd[0, 2], expect, rtol=1e-12)
+    assert np.all(np.isinf(sd[0, :2]))
+    # Two noise values: their variances add; the factor scales.
+    np.testing.assert_allclose(point_sd(vol, (sigma, 2 * sigma), starts, window,
+                                        factor=1.5)[0, 2],
+                               1.5 * expect * np.sqrt(5 / 2), rtol=1e-12)
+    # Half of the subset masked: half the voxels, sqrt(2) times the SD.
+    mask = np.zeros(vol.shape, dtype=bool)
+    mask[:6] = True
+    np.testing.assert_allclose(point_sd(vol, sigma, starts, window, mask=mask,
+                                        factor=1.0)[0, 2], expect * np.sqrt(2), rtol=1e-12)
+    assert point_sd(vol, sigma, starts, window).dtype == np.float64
+    np.testing.assert_array_equal(point_sd(vol, 0.0, starts, window)[0, 2], 0.0)

@@ -43,6 +43,10 @@ def test_modes_recover_the_history(series, mode):
         # incremental errors add over two steps: within 0.05 voxel everywhere.
         assert np.abs(err).max() < 0.05
         assert f.converged
+        np.testing.assert_array_equal(np.isnan(f.sd), np.broadcast_to(~f.valid, f.sd.shape))
+    if mode == "incremental":  # two increments' variances add
+        ratio = np.nanmedian(fields[1].sd / fields[0].sd)
+        assert 1.2 < ratio < 1.6
 
 
 def test_done_entries_are_skipped_and_used(series):

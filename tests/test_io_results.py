@@ -262,3 +262,103 @@ def test_vtk_refuses_irregular_grid(tmp_path):
     with pytest.raises(ValueError, match="uniform"):
         write_vtk(tmp_path, [f])
     assert not any(tmp_path.iterdir())  # nothing written
+
+
+# ------------------------------------------------------------------ per-point uncertainty
+
+def with_sd(field: DisplacementField, seed: int = 0) -> DisplacementField:
+    sd = np.random.default_rng(100 + seed).random(field.u.shape).astype(np.float32)
+    sd[:, ~field.valid] = np.nan
+    return dataclasses.replace(field, sd=sd)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_sd_round_trip_and_fields_without_it(tmp_path, fmt):
+    fields = [with_sd(make_field(0)), make_field(1), with_sd(make_field(2), 2)]
+    back = read_displacements(write_displacements(tmp_path / f"r.{fmt}", fields))
+    np.testing.assert_array_equal(back[0].sd, fields[0].sd)
+    assert back[0].sd.dtype == np.float32
+    assert back[1].sd is None
+    np.testing.assert_array_equal(back[2].sd, fields[2].sd)
+    # Incrementally, as a run writes them.
+    path = tmp_path / f"s.{fmt}"
+    with DisplacementStore(path, 2) as store:
+        store.write(1, fields[2])
+        np.testing.assert_array_equal(store.read(1).sd, fields[2].sd)
+        store.write(0, fields[1])
+    back = read_displacements(path)
+    assert back[0].sd is None
+    np.testing.assert_array_equal(back[1].sd, fields[2].sd)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_sd_is_checksummed(tmp_path, fmt):
+    f = with_sd(make_field(0))
+    path = write_displacements(tmp_path / f"r.{fmt}", [f])
+    if fmt == "zarr":
+        import zarr
+
+        group = zarr.open_group(path, mode="r+")
+        group["sd"][0, 0, 0, 0, 0] = 123.0
+    else:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+        arrays["sd"][0, 0, 0, 0, 0] = 123.0
+        np.savez_compressed(path, **arrays)
+    with pytest.raises(InputError, match=r"time point 0 \(sd differs"):
+        read_displacements(path)
+
+
+@pytest.mark.parametrize("fmt", FORMATS)
+def test_store_without_sd_still_reads_and_resumes(tmp_path, fmt):
+    # A store of format 3: no sd array, no sd checksums.
+    fields = [with_sd(make_field(0)), with_sd(make_field(1), 1)]
+    path = tmp_path / f"old.{fmt}"
+    with DisplacementStore(path, 2) as store:
+        store.write(0, fields[0])
+    if fmt == "zarr":
+        import shutil
+
+        shutil.rmtree(path / "sd")
+    else:
+        with np.load(path, allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files if name != "sd"}
+        np.savez_compressed(path, **arrays)
+
+    def older(meta):
+        meta["dvcpipe"]["format"] = "dvcpipe.displacements/3"
+        del meta["checksums"]["0"]["sd"]
+
+    _rewrite_meta(path, fmt, older)
+    (got,) = read_displacements(path, partial=True)
+    assert_same(got, fields[0])
+    assert got.sd is None
+    with DisplacementStore(path, 2) as store:  # resuming keeps it without sd
+        store.write(1, fields[1])
+    back = read_displacements(path)
+    assert [f.sd for f in back] == [None, None]
+    assert_same(back[1], fields[1])
+
+
+def test_vtk_has_sd_as_a_vector(tmp_path):
+    f = with_sd(make_field(0))
+    pvd = write_vtk(tmp_path / "vtk", [f, make_field(1)])
+    nz, ny, nx = f.shape
+    names = []
+    for k, ds in enumerate(ET.parse(pvd).getroot().findall("./Collection/DataSet")):
+        image = ET.parse(pvd.parent / ds.get("file")).getroot().find("ImageData")
+        arrays = {el.get("Name"): (el, parse_array(el)) for el in image.iter("DataArray")}
+        names.append(set(arrays))
+        if k == 0:
+            el, data = arrays["sd_um"]
+            assert el.get("NumberOfComponents") == "3"
+            sd = data.reshape(nz, ny, nx, 3)
+            for comp, axis in ((0, 2), (1, 1), (2, 0)):
+                np.testing.assert_array_equal(sd[..., comp], f.sd[axis])
+    assert "sd_um" in names[0] and "sd_um" not in names[1]
+
+
+def test_sd_shape_is_checked():
+    f = make_field(0)
+    with pytest.raises(ValueError, match="sd has shape"):
+        dataclasses.replace(f, sd=np.zeros((3, 1, 1, 1)))

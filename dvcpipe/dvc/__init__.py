@@ -26,13 +26,16 @@ MIN_WINDOW, MIN_GRID_POINTS
     The smallest window (voxels per axis) and the fewest grid points per axis accepted.
 DisplacementField
     The result: grid (µm), u (3, nz, ny, nx) µm, quality, valid, info, voxel_size,
-    volume_shape, settings (its `ResolvedSettings`).
+    volume_shape, settings (its `ResolvedSettings`), sd (3, nz, ny, nx) µm (the predicted
+    standard deviation of u per point; None for fields built elsewhere).
 sample_field(field, points_um) -> displacement at arbitrary points (trilinear, NaN outside).
 interpolate_field, interpolate_field_reference, NAN_POLICIES
     Trilinear interpolation of a gridded field at arbitrary points, invalid grid points
     skipped or propagated (numba kernel and numpy twin); see `dvcpipe.dvc.interp`.
 estimate_noise(volume), cramer_rao_bound(volume, noise_sd, starts, window)
     The image noise and the noise floor of subset correlation.
+point_sd(reference, noise_sd, starts, window, *, mask, factor) -> (nb, 3) voxels
+    The predicted standard deviation of each subset's displacement (`DisplacementField.sd`).
 preregister(reference, deformed) -> Preregistration
     The dominant translation of two volumes (phase correlation) and whether it stands out
     of the noise; `correlate` starts from it. See `dvcpipe.dvc.register`.
@@ -41,7 +44,7 @@ preregister(reference, deformed) -> Preregistration
 from dvcpipe.dvc.engine import correlate
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.interp import NAN_POLICIES, interpolate_field, interpolate_field_reference
-from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise
+from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise, point_sd
 from dvcpipe.dvc.register import Preregistration, preregister
 from dvcpipe.dvc.series import correlate_series, sample_field
 from dvcpipe.dvc.settings import (
@@ -71,6 +74,7 @@ __all__ = [
     "estimate_noise",
     "interpolate_field",
     "interpolate_field_reference",
+    "point_sd",
     "preregister",
     "sample_field",
 ]

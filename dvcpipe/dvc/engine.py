@@ -262,6 +262,7 @@ def _warm_up() -> float:
     _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
     _fft.zncc_local(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
     _noise.subset_moments(z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
+    _noise.point_sd(z3, 0.0, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
     _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
     _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
     return time.perf_counter() - t0
@@ -563,7 +564,9 @@ def correlate(
     DisplacementField
         `grid` in µm (grid_z = iz * dz, subset centres), `u` (3, nz, ny, nx) in µm (position
         in `deformed` minus position in `reference`; NaN where invalid), `quality` (ZNCC
-        peak), `valid`, `voxel_size`, `volume_shape`, `settings` (the `ResolvedSettings`:
+        peak), `valid`, `sd` (3, nz, ny, nx) in µm (predicted standard deviation of each
+        component, `dvcpipe.dvc.noise.point_sd` over the final window of the reference;
+        NaN where invalid), `voxel_size`, `volume_shape`, `settings` (the `ResolvedSettings`:
         window and spacing in voxels, every other setting used), and `info` with
         "converged", "iterations", "history" (one dict per iteration, with the increment
         "method" it used and the "min_peak" it accepted), "settings" (how the window was
@@ -571,8 +574,8 @@ def correlate(
         asked for, "passes_windows" the windows of the passes, "initial", "masked",
         "workers"), "preregistration" ("used"; when it ran, "shift_vox" (z, y, x) voxels,
         "significance", "confident", "factor" the block size, "threshold"), "noise",
-        "timings" (seconds; "compile_s" is numba's load or compile time, kept apart from
-        "total_s").
+        "timings" (seconds; "sd_s" the predicted SD's; "compile_s" is numba's load or
+        compile time, kept apart from "total_s").
 
     Raises
     ------
@@ -633,7 +636,10 @@ def correlate(
         timings["choose_s"] = t_choose - t_choose0
         notes: dict[str, Any] = {}
         result = _iterate(vols, resolved, initial, vs, progress, n_threads, pre, notes)
-    grid, u, valid, quality, converged, history, grids, loop_timings = result
+        grid, u, valid, quality, converged, history, grids, loop_timings = result
+        t_sd = time.perf_counter()
+        sd_um = _point_sd(vols, grid, valid, vs, mask_bool)
+        timings["sd_s"] = time.perf_counter() - t_sd
     for key, value in loop_timings.items():
         timings[key] += value
 
@@ -660,7 +666,21 @@ def correlate(
                     "wall_s": time.perf_counter() - t_start},
     }
     return DisplacementField(grid=grid_um, u=u_um, quality=quality, valid=valid, info=info,
-                             volume_shape=tuple(int(n) for n in ref.shape), settings=resolved)
+                             volume_shape=tuple(int(n) for n in ref.shape), settings=resolved,
+                             sd=sd_um)
+
+
+def _point_sd(vols: _Volumes, grid: Grid, valid: np.ndarray, vs: np.ndarray,
+              mask: np.ndarray | None) -> np.ndarray:
+    """Predicted SD of every grid point's displacement, (3, *grid.shape) µm, float32.
+
+    From the reference's texture over the final window (`dvcpipe.dvc.noise.point_sd`);
+    NaN where the point is invalid.
+    """
+    sd = _noise.point_sd(vols.ref, vols.noise, grid.all_starts(), grid.window, mask=mask)
+    sd_um = (sd.T.reshape(3, *grid.shape) * vs[:, None, None, None]).astype(np.float32)
+    sd_um[:, ~valid] = np.nan
+    return sd_um
 
 
 def _checked_volumes(reference, deformed, voxel_size, workers

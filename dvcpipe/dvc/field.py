@@ -43,6 +43,10 @@ class DisplacementField:
         The settings the field was measured with: window and spacing in voxels, with
         their extents in µm (``window_um``, ``spacing_um``) and the box a sample depends
         on (``clearance_box_um``). None for fields built elsewhere.
+    sd : ndarray, float32, shape (3, nz, ny, nx), optional
+        Predicted standard deviation of (uz, uy, ux) at each grid point in µm, from the
+        subset's own texture and the image noise (`dvcpipe.dvc.noise.point_sd`); NaN where
+        `valid` is false. None for fields built elsewhere.
     """
 
     grid: tuple[np.ndarray, np.ndarray, np.ndarray]
@@ -53,6 +57,7 @@ class DisplacementField:
     voxel_size: tuple[float, float, float] | None = None
     volume_shape: tuple[int, int, int] | None = None
     settings: ResolvedSettings | None = None
+    sd: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.voxel_size is not None:
@@ -85,6 +90,10 @@ class DisplacementField:
             if getattr(self, name).shape != shape:
                 raise ValueError(f"{name} has shape {getattr(self, name).shape}, "
                                  f"expected {shape}")
+        if self.sd is not None:
+            self.sd = np.asarray(self.sd, dtype=np.float32)
+            if self.sd.shape != self.u.shape:
+                raise ValueError(f"sd has shape {self.sd.shape}, expected {self.u.shape}")
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -9,6 +9,9 @@ subset_moments(volume, starts, window, *, variance, mask, gradients) -> per-subs
     variance, mean squared gradient per axis, mean noise variance, whether the mask touches
     it, and the mean Fisher information per voxel along each axis
 bound_from_moments(moments, window, *, noisy) -> `cramer_rao_bound` from those moments
+point_sd(reference, noise_sd, starts, window, *, mask, factor) -> (nb, 3) predicted
+    standard deviation of each subset's measured displacement, in voxels
+SD_FACTOR : the measured ratio of `correlate`'s random error to that bound
 """
 
 from __future__ import annotations
@@ -18,7 +21,18 @@ from collections.abc import Sequence
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["bound_from_moments", "cramer_rao_bound", "estimate_noise", "subset_moments"]
+__all__ = ["SD_FACTOR", "bound_from_moments", "cramer_rao_bound", "estimate_noise", "point_sd",
+           "subset_moments"]
+
+#: Random error of `correlate` (FFT increments, per axis and grid point, over repeated
+#: noise) over the per-subset Cramér–Rao bound that `point_sd` computes from the reference
+#: and the global noise estimate. It is not one number: on the synthetic fibre volumes of
+#: ``benchmarks/dvc_uncertainty.py`` it runs from about 1.6 (50 photons) to 3.2 (1000
+#: photons, 24-voxel windows), because Poisson noise is larger on the fibres than in the
+#: background `estimate_noise` reads and a part of the error does not scale with the
+#: noise; 2.4 is the midpoint, which keeps the prediction within about 35 % there
+#: (docs/dvc.md, section "Per-point uncertainty").
+SD_FACTOR = 2.4
 
 
 def estimate_noise(volume: np.ndarray, max_samples: int = 2 ** 18) -> float:
@@ -315,3 +329,91 @@ def bound_from_moments(moments: np.ndarray, window: Sequence[int], *,
     info = n * (moments[:, 7:10] - (0.5 if noisy else 0.0))
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where(info > 0, np.sqrt(2.0 / np.where(info > 0, info, 1.0)), np.inf)
+
+
+@njit(cache=True, parallel=True)
+def _gradient_sums(v, mask, starts, window):  # pragma: no cover - compiled
+    # Per subset: the sum over its voxels outside the mask of the squared central
+    # differences along z, y and x (`numpy.gradient`'s, one-sided at the volume's faces),
+    # and the number of those voxels.
+    nb = starts.shape[0]
+    nz, ny, nx = v.shape
+    use_mask = mask.size > 1
+    out = np.zeros((nb, 4))
+    for k in prange(nb):
+        z0, y0, x0 = max(starts[k, 0], 0), max(starts[k, 1], 0), max(starts[k, 2], 0)
+        z1 = min(starts[k, 0] + window[0], nz)
+        y1 = min(starts[k, 1] + window[1], ny)
+        x1 = min(starts[k, 2] + window[2], nx)
+        gz = 0.0
+        gy = 0.0
+        gx = 0.0
+        n = 0
+        for z in range(z0, z1):
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    if use_mask and mask[z, y, x]:
+                        continue
+                    n += 1
+                    gz += _central(v, z, y, x, 0) ** 2
+                    gy += _central(v, z, y, x, 1) ** 2
+                    gx += _central(v, z, y, x, 2) ** 2
+        out[k, 0] = gz
+        out[k, 1] = gy
+        out[k, 2] = gx
+        out[k, 3] = n
+    return out
+
+
+def point_sd(reference: np.ndarray, noise_sd: float | Sequence[float], starts: np.ndarray,
+             window: Sequence[int], *, mask: np.ndarray | None = None,
+             factor: float = SD_FACTOR) -> np.ndarray:
+    """Predicted standard deviation of each subset's displacement, per axis, in voxels.
+
+    `factor` times the Cramér–Rao bound of the subset's translation for uniform noise in
+    both volumes, from the reference's own texture over the subset's voxels outside the
+    mask::
+
+        sd = factor * sqrt((sigma_ref^2 + sigma_def^2) / (sum_i g_i^2 - n sigma_ref^2 / 2))
+
+    with g_i the central difference of the reference at voxel i along the axis and n the
+    voxels summed; n sigma_ref^2 / 2 is the noise's own share of the squared differences
+    (`cramer_rao_bound` with ``noisy=True``, for two volumes of equal noise).
+
+    Parameters
+    ----------
+    reference : ndarray, shape (nz, ny, nx)
+        The reference volume, carrying its noise.
+    noise_sd : float or (sigma_ref, sigma_def)
+        Noise standard deviation of the volumes (`estimate_noise`), same units as
+        `reference`; one value for both.
+    starts : ndarray, int, shape (nb, 3)
+        First voxel (z, y, x) of each subset; the part outside the volume is left out.
+    window : (wz, wy, wx)
+        Subset shape, voxels.
+    mask : ndarray of bool, shape (nz, ny, nx), optional
+        Voxels left out (True), e.g. the cell.
+    factor : float
+        The correlation's random error over the bound (`SD_FACTOR`, measured for
+        `dvcpipe.dvc.correlate`'s FFT increments).
+
+    Returns
+    -------
+    ndarray, float64, shape (nb, 3)
+        Standard deviation per subset and axis (z, y, x), voxels; inf where the subset has
+        no gradient above the noise (or no voxel outside the mask), 0 for noise-free
+        volumes.
+    """
+    sig = np.broadcast_to(np.asarray(noise_sd, dtype=np.float64), (2,))
+    v = np.ascontiguousarray(reference)
+    if v.dtype not in (np.float32, np.float64):
+        v = v.astype(np.float64)
+    m = (np.zeros((1, 1, 1), dtype=bool) if mask is None
+         else np.ascontiguousarray(mask, dtype=bool))
+    sums = _gradient_sums(v, m, np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
+                          np.asarray(window, dtype=np.int64))
+    signal = sums[:, :3] - 0.5 * sig[0] ** 2 * sums[:, 3:]
+    var = float(sig[0] ** 2 + sig[1] ** 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sd = np.where(signal > 0, np.sqrt(var / np.where(signal > 0, signal, 1.0)), np.inf)
+    return float(factor) * sd

@@ -76,12 +76,19 @@ def _compose(total: DisplacementField, increment: DisplacementField) -> Displace
     valid = total.valid & np.all(np.isfinite(u), axis=0)
     u[:, ~valid] = np.nan
     quality = np.fmin(total.quality, q_inc.reshape(total.shape))
+    sd = None
+    if total.sd is not None and increment.sd is not None:
+        # The increments' noise is taken as independent: their variances add.
+        sd_inc = np.full_like(here, np.nan)
+        sd_inc[finite] = _sample(increment.sd, increment.valid, increment.grid, here[finite])
+        sd = np.sqrt(total.sd.astype(np.float64) ** 2 + sd_inc.T.reshape(u.shape) ** 2)
+        sd[:, ~valid] = np.nan
     info = {**increment.info,
             "converged": total.converged and increment.converged,
             "increment_n_valid": int(increment.valid.sum())}
     return DisplacementField(grid=total.grid, u=u, quality=quality, valid=valid, info=info,
                              voxel_size=total.voxel_size, volume_shape=total.volume_shape,
-                             settings=increment.settings)
+                             settings=increment.settings, sd=sd)
 
 
 def correlate_series(
@@ -104,7 +111,8 @@ def correlate_series(
         (robust to drift, needs the gel to stay similar to its first image).
         "incremental": stack k against stack k+1, the increments summed along material
         trajectories, u_k(X) = u_{k-1}(X) + du_k(X + u_{k-1}(X)) (tolerates large total
-        deformation; errors accumulate).
+        deformation; errors accumulate: the predicted ``sd`` of the increments add in
+        quadrature).
     done : mapping {k: DisplacementField}, optional
         Entries already finished: not recomputed, still used to continue.
     on_result : callable, optional

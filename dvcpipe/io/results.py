@@ -22,6 +22,8 @@ u              (T, 3, Z, Y, X) f4      (uz, uy, ux) in µm; NaN where invalid/no
 grid_z/y/x     (Z,) (Y,) (X,) f8       grid-point positions in µm (reference)
 valid          (T, Z, Y, X) bool       measured points
 quality        (T, Z, Y, X) f4         correlation peak height
+sd             (T, 3, Z, Y, X) f4      predicted standard deviation of (uz, uy, ux), µm
+                                       (format /4; NaN where invalid or not carried)
 =============  ======================  ==============================================
 
 Attributes (zarr: the root group's attributes; npz: the JSON string ``attrs_json``) hold the
@@ -30,20 +32,23 @@ package version), ``n_times``, ``stack_index`` (k -> k + 1), ``done`` (finished 
 ``converged`` and ``iterations`` per time point (None until done), ``time_info`` (each
 field's own ``info``, made JSON-safe: non-finite floats become null), ``checksums`` (per
 finished time point, the sha256 of the little-endian bytes of its ``u``, ``valid`` and
-``quality``, every NaN hashed as the one quiet NaN; under ``"grid"``, those of
+``quality``, and of its ``sd`` where the field carried one, every NaN hashed as the one
+quiet NaN; under ``"grid"``, those of
 ``grid_z/y/x``), ``geometry`` (per time point, the field's ``voxel_size`` (dz, dy, dx)
 µm and ``volume_shape`` (nz, ny, nx) voxels, or None where the field carried none) and
 ``resolved_settings`` (per time point, the field's `dvcpipe.dvc.ResolvedSettings` but its
 voxel size, which is the geometry's: window and spacing in voxels and every other setting;
 None where the field carried none). Reading gives each field back its ``voxel_size``,
-``volume_shape`` and ``settings``.
+``volume_shape``, ``settings`` and ``sd`` (None where the time point has no ``sd``
+checksum: the field carried none, or the store is older).
 
-Older stores still read. Format ``dvcpipe.displacements/1`` has no checksums and no
-geometry; ``/1`` and ``/2`` keep the settings only in each field's ``info["settings"]``
-(``window`` and ``spacing`` in voxels, ``voxel_size`` and the other settings, as
-`dvcpipe.dvc.correlate` recorded them): the typed settings are built from that record (the
-spacing from the grid where it is missing), and the record keeps only what they do not
-hold. Stores written before the grid was checksummed are read without checking it.
+Older stores still read. Formats before ``dvcpipe.displacements/4`` have no ``sd``
+(their fields read with ``sd`` None; a resumed one stays without it); ``/1`` has no
+checksums and no geometry; ``/1`` and ``/2`` keep the settings only in each field's
+``info["settings"]`` (``window`` and ``spacing`` in voxels, ``voxel_size`` and the other
+settings, as `dvcpipe.dvc.correlate` recorded them): the typed settings are built from that
+record (the spacing from the grid where it is missing), and the record keeps only what they
+do not hold. Stores written before the grid was checksummed are read without checking it.
 
 Safety
 ------
@@ -105,13 +110,16 @@ __all__ = [
     "write_displacements",
 ]
 
-_FORMAT = "dvcpipe.displacements/3"
+_FORMAT = "dvcpipe.displacements/4"
 # /1: no checksums, no geometry; /1 and /2: the settings only in ``info["settings"]``.
 _OLD_FORMATS = ("dvcpipe.displacements/1", "dvcpipe.displacements/2")
+# Before /4: no ``sd`` array.
+_READABLE = (_FORMAT, "dvcpipe.displacements/3", *_OLD_FORMATS)
 _RESERVED = ("dvcpipe", "n_times", "stack_index", "done", "converged", "iterations",
              "time_info", "checksums", "geometry", "resolved_settings")
 _REQUIRED = _RESERVED[:7]  # what every format version has
 _DATA = (("u", "<f4"), ("valid", "|b1"), ("quality", "<f4"))
+_SD = "sd"  # optional per time point: stored as <f4, checksummed where a field carried it
 _GRID = ("grid_z", "grid_y", "grid_x")
 
 
@@ -462,8 +470,27 @@ def _sha256(array: np.ndarray, dtype: str) -> str:
 
 
 def _digests(arrays: Mapping[str, np.ndarray]) -> dict[str, str]:
-    """The checksum of each data array of one time point."""
-    return {name: _sha256(arrays[name], dtype) for name, dtype in _DATA}
+    """The checksum of each data array of one time point (``sd`` where it is given)."""
+    sums = {name: _sha256(arrays[name], dtype) for name, dtype in _DATA}
+    if arrays.get(_SD) is not None:
+        sums[_SD] = _sha256(arrays[_SD], "<f4")
+    return sums
+
+
+def _holds_sd(meta: dict[str, Any]) -> bool:
+    """Whether the store has an ``sd`` array (format /4 on)."""
+    return meta["dvcpipe"].get("format") == _FORMAT
+
+
+def _has_sd(meta: dict[str, Any], k: int) -> bool:
+    """Whether time point `k` was written with an ``sd``."""
+    return _SD in ((meta.get("checksums") or {}).get(str(k)) or {})
+
+
+def _stored_sd(field: DisplacementField, meta: dict[str, Any]) -> np.ndarray | None:
+    """What of the field's ``sd`` the store keeps: None in a store without the array."""
+    sd = getattr(field, "sd", None)
+    return sd if sd is not None and _holds_sd(meta) else None
 
 
 def _grid_digests(grid) -> dict[str, str]:
@@ -513,7 +540,8 @@ def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[s
     meta["iterations"][k] = iterations if isinstance(iterations, int) else None
     meta["time_info"][str(k)] = info
     meta["checksums"][str(k)] = _digests(
-        {"u": field.u, "valid": field.valid, "quality": field.quality})
+        {"u": field.u, "valid": field.valid, "quality": field.quality,
+         _SD: _stored_sd(field, meta)})
     meta["geometry"][k] = _geometry(field)
     # A store of an older format resumed: its earlier time points have no entry.
     meta.setdefault("resolved_settings", [None] * meta["n_times"])[k] = _settings_record(field)
@@ -522,7 +550,7 @@ def _with_time(meta: dict[str, Any], k: int, field: DisplacementField) -> dict[s
 
 def _check_meta(meta: Any, path: Path) -> dict[str, Any]:
     ok = (isinstance(meta, dict) and isinstance(meta.get("dvcpipe"), dict)
-          and meta["dvcpipe"].get("format") in (_FORMAT, *_OLD_FORMATS)
+          and meta["dvcpipe"].get("format") in _READABLE
           and all(k in meta for k in _REQUIRED))
     if not ok:
         raise InputError(f"{path}: not a dvcpipe displacement store "
@@ -570,6 +598,8 @@ def _make_field(grid, data: dict[str, np.ndarray], info: dict[str, Any],
              if name in ("voxel_size", "volume_shape") and value is not None}
     if settings is not None:
         extra["settings"] = settings
+    if data.get(_SD) is not None:
+        extra[_SD] = data[_SD]
     declared = {f.name for f in dataclasses.fields(DisplacementField)}
     field = DisplacementField(grid=grid, u=data["u"], quality=data["quality"],
                               valid=data["valid"], info=info,
@@ -627,7 +657,7 @@ def _verify(path: Path, k: int, data: dict[str, np.ndarray], meta: dict[str, Any
     if expected is None:  # a store from before checksums: nothing to compare with
         return
     got = _digests(data)
-    bad = [name for name, _ in _DATA if got[name] != expected.get(name)]
+    bad = [name for name in got if got[name] != expected.get(name)]
     if bad:
         raise _damaged(path, k, f"{', '.join(bad)} differ{'s' if len(bad) == 1 else ''} from "
                        "the checksum recorded when it was written: a chunk file is missing "
@@ -651,8 +681,11 @@ def _read_fields(path: Path, fmt: str, ks: list[int], meta: dict[str, Any],
     fields = []
     for k in ks:
         data = {}
-        for name, _ in _DATA:
+        names = [name for name, _ in _DATA] + ([_SD] if _has_sd(meta, k) else [])
+        for name in names:
             if fmt == "npz":
+                if name not in arrays:
+                    raise _damaged(path, k, f"array {name} missing from the file")
                 data[name] = arrays[name][k]
                 continue
             try:
@@ -718,7 +751,10 @@ def _zarr_create(path: Path, n_times: int, grid, meta: dict[str, Any]) -> None:
         arr = group.create_array(name, shape=g.shape, dtype="float64", fill_value=np.nan,
                                  attributes={"unit": "µm"})
         arr[...] = g
+    group.create_array(_SD, shape=(n_times, 3, *shape), chunks=(1, 3, *shape),
+                       dtype="float32", fill_value=np.nan)
     group["u"].attrs.update({"unit": "µm", "components": ["uz", "uy", "ux"]})
+    group[_SD].attrs.update({"unit": "µm", "components": ["sd_uz", "sd_uy", "sd_ux"]})
 
 
 def _zarr_write_time(path: Path, k: int, field: DisplacementField,
@@ -730,6 +766,9 @@ def _zarr_write_time(path: Path, k: int, field: DisplacementField,
     group["u"][k] = field.u
     group["quality"][k] = field.quality
     group["valid"][k] = field.valid
+    if _SD in group:
+        sd = getattr(field, "sd", None)
+        group[_SD][k] = np.nan if sd is None else sd
     if meta is not None:
         # zarr's local store replaces the attributes file atomically.
         group.attrs.put(meta)
@@ -743,17 +782,21 @@ def _npz_empty(n_times: int, grid) -> dict[str, np.ndarray]:
         "u": np.full((n_times, 3, *shape), np.nan, dtype=np.float32),
         "quality": np.full((n_times, *shape), np.nan, dtype=np.float32),
         "valid": np.zeros((n_times, *shape), dtype=bool),
+        _SD: np.full((n_times, 3, *shape), np.nan, dtype=np.float32),
         **{name: np.asarray(g, dtype=np.float64) for name, g in zip(_GRID, grid, strict=True)},
     }
 
 
 def _npz_put(arrays: dict[str, np.ndarray], k: int,
              field: DisplacementField) -> dict[str, np.ndarray]:
-    out = {name: a.copy() if name in ("u", "quality", "valid") else a
+    out = {name: a.copy() if name in ("u", "quality", "valid", _SD) else a
            for name, a in arrays.items()}
     out["u"][k] = field.u
     out["quality"][k] = field.quality
     out["valid"][k] = field.valid
+    if _SD in out:
+        sd = getattr(field, "sd", None)
+        out[_SD][k] = np.nan if sd is None else sd
     return out
 
 
@@ -768,6 +811,8 @@ def _load_npz_arrays(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as npz:
             missing = [name for name in names if name not in npz.files]
             arrays = {name: npz[name] for name in names if name not in missing}
+            if _holds_sd(meta) and _SD in npz.files:
+                arrays[_SD] = npz[_SD]
     except Exception as exc:  # a member whose bytes fail their zip CRC, or a cut-off file
         first = sorted(meta["done"])[0] if meta["done"] else 0
         raise _damaged(path, first, f"cannot read its arrays: {type(exc).__name__}: "
@@ -777,7 +822,8 @@ def _load_npz_arrays(path: Path, meta: dict[str, Any]) -> dict[str, np.ndarray]:
         raise _damaged(path, first, f"array(s) {', '.join(missing)} missing from the file")
     shape = (meta["n_times"], *(len(arrays[g]) for g in _GRID))
     if arrays["u"].shape != (shape[0], 3, *shape[1:]) or arrays["valid"].shape != shape \
-            or arrays["quality"].shape != shape:
+            or arrays["quality"].shape != shape or arrays.get(_SD, arrays["u"]).shape != \
+            arrays["u"].shape:
         raise _damaged(path, sorted(meta["done"])[0] if meta["done"] else 0,
                        "array shapes do not match the grid and n_times")
     return arrays

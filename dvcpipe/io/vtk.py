@@ -10,7 +10,9 @@ vtk_outputs(directory, n_fields, name="displacement") -> list[Path]
 
 Each ``.vti`` holds the grid's origin and spacing in µm and, as point data, ``displacement``
 (a 3-vector in VTK's (x, y, z) component order, µm), ``magnitude`` (|u|, µm), ``valid``
-(UInt8 0/1) and ``quality``. NaN marks invalid points; ParaView shows them as NaN colour.
+(UInt8 0/1), ``quality`` and, for a field that carries its predicted standard deviation
+(`DisplacementField.sd`), ``sd_um`` (a 3-vector in (x, y, z) order, µm). NaN marks invalid
+points; ParaView shows them as NaN colour.
 Data are written inline, either as base64 of the raw little-endian bytes, preceded by the
 separately base64-encoded UInt64 byte count (``header_type="UInt64"``), as VTK itself writes
 them, or as ASCII numbers.
@@ -116,13 +118,15 @@ def _vti_document(field: DisplacementField, encoding: str) -> ET.Element:
     points = ET.SubElement(piece, "PointData", Vectors="displacement", Scalars="magnitude")
     # VTK orders points x fastest, then y, then z: C order of a (z, y, x) array; vector
     # components go in (x, y, z) order.
-    vec = np.stack([field.u[2], field.u[1], field.u[0]], axis=-1).reshape(-1, 3)
     arrays = [
-        ("displacement", vec.astype("<f4"), 3),
+        ("displacement", _xyz(field.u), 3),
         ("magnitude", field.magnitude.reshape(-1).astype("<f4"), 1),
         ("valid", field.valid.reshape(-1).astype("u1"), 1),
         ("quality", field.quality.reshape(-1).astype("<f4"), 1),
     ]
+    sd = getattr(field, "sd", None)
+    if sd is not None:
+        arrays.append(("sd_um", _xyz(sd), 3))
     for name, data, ncomp in arrays:
         el = ET.SubElement(points, "DataArray", type=_VTK_TYPES[data.dtype], Name=name,
                            NumberOfComponents=str(ncomp),
@@ -130,6 +134,12 @@ def _vti_document(field: DisplacementField, encoding: str) -> ET.Element:
         el.text = _encode(data, encoding)
     ET.SubElement(piece, "CellData")
     return root
+
+
+def _xyz(components: np.ndarray) -> np.ndarray:
+    """(3, nz, ny, nx) components (z, y, x) as VTK's (points, 3) in (x, y, z) order, <f4."""
+    c = np.asarray(components)
+    return np.stack([c[2], c[1], c[0]], axis=-1).reshape(-1, 3).astype("<f4")
 
 
 def _encode(data: np.ndarray, encoding: str) -> str:
