@@ -10,7 +10,11 @@ Each published row (SPEC section 3) is scored against its own published number. 
 whose ``runs.csv`` is missing from RESULTS_DIR is read from the documented ensemble summaries
 (``benchmarks/results/network_scorecard/documented_summaries.csv``: mean, SE, SD and seed
 counts transcribed from the "As committed" tables of docs/reproduction.md); such rows say so
-(source "documented"). A row whose inputs are in neither says "not run".
+(source "documented"). A row whose inputs are in neither says "not run". Below percolation
+(C = 2.5, 3, 3.5) the free circle is scored on |u| and on its radial component; without
+fig3_circle's runs those rows read fig3_circle's committed seeds 0-1 with the seeds 2-9 of
+``pipelines/percolation_below.toml`` (RESULTS_DIR/percolation_below, else the committed
+``benchmarks/results/network_circle/percolation/below``).
 
 Writes ``benchmarks/results/scorecard.csv``.
 
@@ -51,6 +55,11 @@ ROOT = Path(__file__).resolve().parents[1]
 OUT = Path(__file__).resolve().parent / "results" / "scorecard.csv"
 DOCUMENTED = (Path(__file__).resolve().parent / "results" / "network_scorecard"
               / "documented_summaries.csv")
+# Below percolation without the fig3_circle runs: its seeds 0-1 (committed) and the seeds
+# 2-9 of pipelines/percolation_below.toml (the same parameters), docs/reproduction.md.
+CIRCLE_RESULTS = Path(__file__).resolve().parent / "results" / "network_circle"
+FIG3_SEEDS = CIRCLE_RESULTS / "fig3_a2_bilinear_runs.csv"
+BELOW = "percolation_below"
 
 # The interval half-width above which a comparison that overlaps is not decided.
 PRECISION = 0.1
@@ -61,6 +70,8 @@ FEW_SEEDS = 10
 CIRCLE_C = (8.0, 7.0, 6.0, 5.0, 3.5, 3.0, 2.5)
 FIXED_C = (8.0, 6.0, 5.0, 4.0, 3.5, 3.0, 2.5)
 ELLIPSE_C = (8.0, 6.0, 5.0, 4.0, 3.5, 3.0, 2.5)
+# Below rigidity percolation: scored on |u| and on its radial component.
+BELOW_C = (3.5, 3.0, 2.5)
 
 
 @dataclass(frozen=True)
@@ -178,8 +189,30 @@ class Results:
         """All runs of a member (converged or not), or None when not run."""
         if stem not in self._cache:
             path = self.root / stem / "runs.csv"
-            self._cache[stem] = pd.read_csv(path) if path.exists() else None
+            table = pd.read_csv(path) if path.exists() else None
+            if stem == BELOW:
+                table = self._below(table)
+            self._cache[stem] = table
         return self._cache[stem]
+
+    def _below(self, table: pd.DataFrame | None) -> pd.DataFrame | None:
+        """The bilinear free circle at C = 2.5-3.5, one run per (C, ρ, seed): fig3_circle's
+        runs (from RESULTS, else its committed seeds 0-1) completed by percolation_below's
+        (from RESULTS, else committed), which repeat fig3_circle's parameters."""
+        if table is None:
+            committed = CIRCLE_RESULTS / "percolation" / "below" / "runs.csv"
+            table = pd.read_csv(committed) if committed.exists() else None
+        fig3 = self.runs("fig3_circle")
+        if fig3 is None and FIG3_SEEDS.exists():
+            fig3 = pd.read_csv(FIG3_SEEDS)
+        parts = [t.assign(law=t["law"] if "law" in t else "bilinear")
+                 for t in (fig3, table) if t is not None]
+        if not parts:
+            return None
+        both = pd.concat(parts, ignore_index=True)
+        both = both[(both["law"] == "bilinear")
+                    & np.isin(both["connectivity"].astype(float), BELOW_C)]
+        return both.drop_duplicates(["connectivity", "rho", "seed"], keep="first")
 
     def source(self, stem: str) -> str:
         if self.runs(stem) is not None:
@@ -291,21 +324,37 @@ def circle_rows(res: Results) -> list[Row]:
     rows.append(_row("free circle, ρ = 0.1: n ≈ 0.5 (resolved)", "≈ 0.5 (± 0.05)",
                      "circle, C = 5, a/h = 4", s, verdict(s, 0.5, 0.05), _interval(s),
                      "fig_resolution"))
+    # Below percolation the runs of percolation_below complete fig3_circle's committed
+    # seeds where fig3_circle's own runs are absent.
+    below = BELOW if res.runs(stem) is None and res.runs(BELOW) is not None else stem
+    observables = {"n_finite": "n_finite", "n_power": "n_power (|u|, A r^-n over 2a–10a)",
+                   "n_radial": "n_radial (radial component, A r^-n over 2a–10a)"}
     for c in CIRCLE_C:
-        s = res.difference(stem, "n_finite", dict(law="bilinear", rho=1.0, connectivity=c),
-                           dict(law="bilinear", rho=0.1, connectivity=c))
-        rows.append(_row("free circle: microbuckling lowers n by at least 0.4",
-                         "Δn ≥ 0.4", f"circle, C = {c:g}; n_finite(ρ = 1) − n_finite(ρ = 0.1)"
-                         + (", paired by seed" if s.source == "runs" else ", unpaired"), s,
-                         bound(s, 0.4, above=True), _interval(s), stem))
+        for column in ("n_finite", "n_power", "n_radial") if c in BELOW_C else ("n_finite",):
+            src = below if c in BELOW_C else stem
+            s = res.difference(src, column, dict(law="bilinear", rho=1.0, connectivity=c),
+                               dict(law="bilinear", rho=0.1, connectivity=c))
+            name = observables[column].split(" (")[0]
+            what = observables[column][len(name):]
+            rows.append(_row("free circle: microbuckling lowers n by at least 0.4"
+                             + (f"{what}" if column != "n_finite" else ""), "Δn ≥ 0.4",
+                             f"circle, C = {c:g}; {name}(ρ = 1) − {name}(ρ = 0.1)"
+                             + (", paired by seed" if s.source == "runs" else ", unpaired"),
+                             s, bound(s, 0.4, above=True), _interval(s), src))
     for c in CIRCLE_C:
-        s = res.stat(stem, "n_finite", law="bilinear", rho=1.0, connectivity=c)
         e = err[1.0] if c <= 5.0 else 0.0
-        rows.append(_row("free circle, ρ = 1: n = 0.89 ± 0.04 (A r^-n + B r^n)",
-                         "0.89 ± 0.04", f"circle, C = {c:g}, A r^-n + B r^n over 2a–40a", s,
-                         verdict(s, 0.89, 0.04, e), _interval(s)
-                         + (f"; must hold within ± {e:.2f} (a/h = 2 → 4 at C = 5)"
-                            if e else ""), stem))
+        for column in ("n_finite", "n_radial") if c in BELOW_C else ("n_finite",):
+            src = below if c in BELOW_C else stem
+            s = res.stat(src, column, law="bilinear", rho=1.0, connectivity=c)
+            form = ("A r^-n + B r^n over 2a–40a" if column == "n_finite"
+                    else "radial component, A r^-n over 2a–10a")
+            rows.append(_row("free circle, ρ = 1: n = 0.89 ± 0.04 ("
+                             + ("A r^-n + B r^n" if column == "n_finite"
+                                else "radial component") + ")",
+                             "0.89 ± 0.04", f"circle, C = {c:g}, {form}", s,
+                             verdict(s, 0.89, 0.04, e), _interval(s)
+                             + (f"; must hold within ± {e:.2f} (a/h = 2 → 4 at C = 5)"
+                                if e else ""), src))
     s = res.stat("fig_resolution", "n_finite", rho=1.0, resolution=4.0)
     rows.append(_row("free circle, ρ = 1: n = 0.89 ± 0.04 (resolved)", "0.89 ± 0.04",
                      "circle, C = 5, a/h = 4, A r^-n + B r^n", s, verdict(s, 0.89, 0.04),

@@ -21,16 +21,49 @@ def test_bilinear_branches():
     assert np.asarray(law.stress(0.2)).shape == ()
 
 
-@pytest.mark.parametrize("law", [Bilinear(0.3), WormLikeChain(0.1, eps_c=0.8), WormLikeChain(1.0)])
+@pytest.mark.parametrize("law", [Bilinear(0.3), Bilinear(0.1, eps_b=0.02),
+                                 WormLikeChain(0.1, eps_c=0.8), WormLikeChain(1.0)])
 def test_tangent_matches_finite_differences(law):
     rng = np.random.default_rng(1)
     eps_c = getattr(law, "eps_c", 1.0)
     eps = rng.uniform(-0.6, 0.7 * eps_c, 200)
-    eps = eps[np.abs(eps) > 1e-3]  # keep the kink out of the difference stencil
+    kink = -getattr(law, "eps_b", 0.0)
+    eps = eps[np.abs(eps - kink) > 1e-3]  # keep the kink out of the difference stencil
     fd = central_difference(law.stress, eps)
     # Central differences with h = 1e-6 on smooth branches: truncation ~h²·σ̂''' and
     # round-off ~1e-16/h, both far below 1e-7 relative.
     np.testing.assert_allclose(law.tangent(eps), fd, rtol=1e-7, atol=1e-9)
+
+
+def test_bilinear_buckling_strain():
+    rho, eps_b = 0.1, 0.02
+    law = Bilinear(rho, eps_b=eps_b)
+    eps = np.array([-0.5, -0.03, -0.02, -0.01, 0.0, 0.3])
+    # Linear (slope 1) down to -ε_b, then slope ρ from the buckling point (-ε_b, -ε_b):
+    # σ̂(-0.5) = -0.02 + 0.1·(-0.48) = -0.068, σ̂(-0.03) = -0.02 + 0.1·(-0.01) = -0.021.
+    np.testing.assert_allclose(law.stress(eps), [-0.068, -0.021, -0.02, -0.01, 0.0, 0.3],
+                               rtol=1e-14, atol=0.0)
+    np.testing.assert_array_equal(law.tangent(eps), [0.1, 0.1, 1.0, 1.0, 1.0, 1.0])
+    # Continuous at the buckling strain.
+    assert abs(float(law.stress(-eps_b * (1 + 1e-12))) + eps_b) < 1e-13
+
+
+def test_bilinear_zero_buckling_strain_is_the_default_bit_for_bit():
+    rng = np.random.default_rng(3)
+    eps = np.concatenate([rng.normal(0.0, 0.1, 1000), [0.0, -0.0, -1e-300, 1e-300]])
+    for rho in (0.1, 0.37, 1.0):
+        law = Bilinear(rho)
+        assert law.eps_b == 0.0 and law == Bilinear(rho, eps_b=0.0)
+        # The published law, σ̂ = ε (ε ≥ 0) and ρ ε (ε < 0), to the last bit.
+        expected = np.where(eps >= 0.0, eps, rho * eps)
+        assert law.stress(eps).tobytes() == expected.tobytes()
+        assert law.tangent(eps).tobytes() == np.where(eps >= 0.0, 1.0, rho).tobytes()
+
+
+@pytest.mark.parametrize("eps_b", [-1e-3, float("inf"), float("nan"), "x"])
+def test_bad_buckling_strain_is_input_error(eps_b):
+    with pytest.raises(InputError, match="eps_b"):
+        Bilinear(0.1, eps_b=eps_b)
 
 
 def test_wlc_is_marko_siggia_with_unit_initial_tangent():

@@ -6,8 +6,9 @@ immutable objects with two vectorised methods, ``stress(eps)`` and ``tangent(eps
 (= dσ̂/dε); any object with those two methods (see `Law`) can be handed to
 `dvcpipe.network.solve`.
 
-Public surface: `Law` (the protocol), `Bilinear`, `WormLikeChain`, `LAWS` (name → class) and
-`make_law(name, rho, options)` (a law from a scene's ``law`` name).
+Public surface: `Law` (the protocol), `Bilinear` (with an optional buckling strain),
+`WormLikeChain`, `LAWS` (name → class) and `make_law(name, rho, options)` (a law from a
+scene's ``law`` name).
 
 Both laws normalise the tensile tangent at zero strain to 1, and use ρ ∈ (0, 1] as the ratio of
 the compressive to the tensile stiffness: ρ = 1 is a fibre that does not buckle, ρ = 0.1 the
@@ -57,20 +58,29 @@ def _check_rho(rho: float) -> float:
 
 @dataclass(frozen=True)
 class Bilinear:
-    """Linear in tension, ρ times softer in compression.
+    """Linear in tension, ρ times softer in compression beyond a buckling strain.
 
-    σ̂(ε) = ε for ε ≥ 0 and σ̂(ε) = ρ ε for ε < 0; dσ̂/dε = 1 for ε ≥ 0 and ρ for ε < 0.
+    With ε_b ≥ 0 the buckling strain (a compressive strain magnitude),
+
+        σ̂(ε) = ε                      for ε ≥ −ε_b,
+        σ̂(ε) = ρ ε − (1 − ρ) ε_b      for ε < −ε_b,
+
+    continuous at ε = −ε_b; dσ̂/dε = 1 for ε ≥ −ε_b and ρ below. The default ε_b = 0 is the
+    published law, σ̂ = ε in tension and ρ ε in compression (the same numbers bit for bit).
 
     Parameters
     ----------
     rho : float
         Compressive/tensile stiffness ratio, 0 < ρ ≤ 1. ρ = 1 is linear elasticity (in the log
         strain); ρ < 1 models fibre microbuckling.
+    eps_b : float, optional
+        Buckling strain ε_b ≥ 0: a fibre stays linear (slope 1) down to ε = −ε_b and softens
+        to ρ only beyond it. 0 (default) buckles at zero strain.
 
     Raises
     ------
     InputError
-        If ρ is outside (0, 1].
+        If ρ is outside (0, 1] or ε_b is not a non-negative finite number.
 
     Examples
     --------
@@ -80,19 +90,28 @@ class Bilinear:
     """
 
     rho: float
+    eps_b: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rho", _check_rho(self.rho))
+        try:
+            eps_b = float(self.eps_b)
+        except (TypeError, ValueError):
+            raise InputError(f"eps_b must be a non-negative number, got {self.eps_b!r}") from None
+        if not (np.isfinite(eps_b) and eps_b >= 0.0):
+            raise InputError(f"eps_b must be a non-negative finite strain, got {self.eps_b!r}")
+        object.__setattr__(self, "eps_b", eps_b)
 
     def stress(self, eps: ArrayLike) -> NDArray[np.float64]:
         """Normalised stress σ̂(ε) of log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
-        return np.where(e >= 0.0, e, self.rho * e)
+        # With ε_b = 0 the offset is exactly 0.0, so the default is ρ ε to the last bit.
+        return np.where(e >= -self.eps_b, e, self.rho * e - (1.0 - self.rho) * self.eps_b)
 
     def tangent(self, eps: ArrayLike) -> NDArray[np.float64]:
         """Tangent dσ̂/dε at log strains `eps` (elementwise, float64)."""
         e = np.asarray(eps, dtype=np.float64)
-        return np.where(e >= 0.0, 1.0, self.rho)
+        return np.where(e >= -self.eps_b, 1.0, self.rho)
 
 
 @dataclass(frozen=True)
