@@ -60,6 +60,9 @@ DOCUMENTED = (Path(__file__).resolve().parent / "results" / "network_scorecard"
 CIRCLE_RESULTS = Path(__file__).resolve().parent / "results" / "network_circle"
 FIG3_SEEDS = CIRCLE_RESULTS / "fig3_a2_bilinear_runs.csv"
 BELOW = "percolation_below"
+# The rho sweep at C = 3 and 5 (pipelines/robustness_rho.toml), committed in
+# network_circle/robustness/rho when a results directory lacks it.
+RHO_SWEEP = "robustness_rho"
 
 # The interval half-width above which a comparison that overlaps is not decided.
 PRECISION = 0.1
@@ -192,6 +195,9 @@ class Results:
             table = pd.read_csv(path) if path.exists() else None
             if stem == BELOW:
                 table = self._below(table)
+            elif stem == RHO_SWEEP and table is None:
+                committed = CIRCLE_RESULTS / "robustness" / "rho" / "runs.csv"
+                table = pd.read_csv(committed) if committed.exists() else None
             self._cache[stem] = table
         return self._cache[stem]
 
@@ -388,14 +394,25 @@ def wlc_row(res: Results) -> Row:
                _command(stem))
 
 
-def rho_row(res: Results) -> Row:
+def rho_rows(res: Results) -> list[Row]:
+    """ "Any ρ well below 1 behaves like ρ = 0.1": n(0.1) − n(0.01) at C = 8 (fig_rho,
+    unpaired) and, paired by seed, at C = 5 and 3 (robustness_rho), where the network is
+    non-affine."""
+    claim, pub = "any ρ well below 1 behaves like ρ = 0.1", "n(0.1) − n(0.01) ≈ 0 (± 0.05)"
     s01 = res.stat("fig_rho", "n_power", rho=0.01, connectivity=8.0)
     s1 = res.stat("fig_rho", "n_power", rho=0.1, connectivity=8.0)
     gap = Stat(s1.mean - s01.mean, float(np.hypot(s01.se, s1.se)), min(s01.n, s1.n),
                max(s01.n_run, s1.n_run), np.nan, s1.source)
-    return _row("any ρ well below 1 behaves like ρ = 0.1", "n(0.1) − n(0.01) ≈ 0 (± 0.05)",
-                "circle, C = 8, ρ = 0.1 vs 0.01", gap, verdict(gap, 0.0, 0.05),
-                _interval(gap) + "; n keeps following √ρ", "fig_rho")
+    rows = [_row(claim, pub, "circle, C = 8, ρ = 0.1 vs 0.01", gap, verdict(gap, 0.0, 0.05),
+                 _interval(gap) + "; n keeps following √ρ", "fig_rho")]
+    for c in (5.0, 3.0):
+        for column, what in (("n_power", "|u|"), ("n_radial", "radial component")):
+            d = res.difference(RHO_SWEEP, column, dict(rho=0.1, connectivity=c),
+                               dict(rho=0.01, connectivity=c))
+            rows.append(_row(claim, pub, f"circle, C = {c:g}, ρ = 0.1 vs 0.01, {what}, "
+                             "A r^-n over 2a–10a, paired by seed", d, verdict(d, 0.0, 0.05),
+                             _interval(d), RHO_SWEEP))
+    return rows
 
 
 def fixed_rows(res: Results) -> list[Row]:
@@ -566,7 +583,9 @@ def _poisson(res: Results) -> tuple[dict, np.ndarray] | None:
 
     out = res.root / "fig_tension"
     table = res.runs("fig_tension")
-    if table is None:
+    # The per-run curves are kept out of the repository (benchmarks/results/**/runs/):
+    # without them (a committed summary) the rows say they are missing.
+    if table is None or not (out / "runs").is_dir():
         return None
     curves: dict[tuple, list] = {}
     strains = None
@@ -585,7 +604,8 @@ def tension_rows(res: Results) -> list[Row]:
     stem = "fig_tension"
     if got is None:
         return [Row("uniaxial tension: ν > 1 (negative compressibility in 2D)", "ν > 1",
-                    "tension", "–", "0", "not run", "", "missing", _command(stem))]
+                    "tension", "–", "0", "not run", "needs the per-run curves "
+                    f"({stem}/runs/)", "missing", _command(stem))]
     curves, strains = got
     rows = []
 
@@ -637,7 +657,7 @@ def shear_row(res: Results) -> list[Row]:
     return rows
 
 
-BUILDERS = (circle_rows, resolution_row, wlc_row, rho_row, fixed_rows, boundary_row,
+BUILDERS = (circle_rows, resolution_row, wlc_row, rho_rows, fixed_rows, boundary_row,
             ellipse_rows, sphere_rows, two_cell_rows, tension_rows, shear_row)
 
 
@@ -654,8 +674,11 @@ def markdown(rows: list[Row]) -> str:
     lines = ["| claim | published | scene and settings | model: mean ± SE (seed SD) | seeds "
              "(converged of run) | verdict | test | source |",
              "|---|---|---|---|---|---|---|---|"]
-    lines += [f"| {r.claim} | {r.published} | {r.scene} | {r.model} | {r.seeds} | "
-              f"{r.verdict} | {r.test} | {r.source} |" for r in rows]
+    for r in rows:
+        # A bar inside a cell (|u|) would end it.
+        cells = [str(v).replace("|", "\\|") for v in (r.claim, r.published, r.scene, r.model,
+                                                     r.seeds, r.verdict, r.test, r.source)]
+        lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
