@@ -51,14 +51,19 @@ def _one_field(label, z, y, x):
     return -amp * (2.0 / r) ** n * d / r
 
 
-def _store(tmp_path):
+def _store(tmp_path, drift=(0.0, 0.0, 0.0), noise_sd=0.0):
+    """The fields of TIMES; time point t also moved by t * `drift` (µm) and noisy."""
     grid = [np.arange(0.0, n, SPACING) for n in SHAPE]
     z, y, x = np.meshgrid(*grid, indexing="ij")
     base = _base_field(z, y, x)
     near = np.zeros(z.shape, dtype=bool)
     for centre, _, _ in CELLS.values():
         near |= (z - centre[0]) ** 2 + (y - centre[1]) ** 2 + (x - centre[2]) ** 2 < 2.0 ** 2
-    fields = [DisplacementField(grid=grid, u=0.1 * t * base, quality=np.full(z.shape, 0.9),
+    rng = np.random.default_rng(0)
+    shift = np.asarray(drift, dtype=float)[:, None, None, None]
+    fields = [DisplacementField(grid=grid, u=0.1 * t * base + t * shift
+                                + rng.normal(0.0, noise_sd, base.shape),
+                                quality=np.full(z.shape, 0.9),
                                 valid=~near, info={"converged": True}) for t in TIMES]
     return write_displacements(tmp_path / "run.zarr", fields,
                                attrs={"voxel_size": [1.0, 1.0, 1.0],
@@ -78,8 +83,8 @@ def _expected_profile(label: str) -> np.ndarray:
     return np.mean(TIMES) * 0.1 * np.mean(mags, axis=0)
 
 
-def _run(tmp_path, *extra):
-    store = _store(tmp_path)
+def _run(tmp_path, *extra, **field):
+    store = _store(tmp_path, **field)
     table = tmp_path / "cells.csv"
     pd.DataFrame({"label": list(CELLS),
                   "z": [c[0][0] for c in CELLS.values()],
@@ -119,6 +124,20 @@ def test_neighbours_subtracted_leave_each_cells_own_field(tmp_path):
     assert set(cells) == set(CELLS)
     assert max(c["n_sd"] for c in cells.values()) <= 1e-3
     assert fits["ok"].all()
+
+
+def test_the_neighbours_sd_does_not_depend_on_the_drift(tmp_path):
+    # The same noisy fields, once without and once with a stage drift of several µm per
+    # time point: the drift is fitted and removed, the replicates of the joint fit replace
+    # it by their own, so the neighbours' part of n's interval is the same (a replicate
+    # made on the drift-free fields once put the whole drift back, and shrank it tenfold).
+    sds = []
+    for name, drift in (("still", (0.0, 0.0, 0.0)), ("drifting", (2.0, -3.0, 4.0))):
+        out = _run(tmp_path / name, noise_sd=0.003, drift=drift)
+        cells = json.loads((out / "summary.json").read_text())["neighbours"]["cells"]
+        sds.append(np.array([cells[label]["n_sd"] for label in CELLS]))
+    assert np.all(sds[0] > 0)
+    np.testing.assert_allclose(sds[1], sds[0], rtol=0.05)
 
 
 def test_three_cells_in_one_call(fitted):

@@ -156,7 +156,11 @@ def _fit(pts, u, centres, start=None):
     from scipy.optimize import minimize  # slow to import; only the fit needs it
 
     k = len(centres)
-    geo = _Geometry.of(pts, u, centres)
+    # The residual sum is the data's sum of squares less the fitted part: a drift of
+    # several µm would leave it to rounding, and the simplex would wander. The mean is a
+    # uniform translation, which the model's drift takes back exactly.
+    mean = np.mean(u, axis=0)
+    geo = _Geometry.of(pts, u - mean, centres)
     step = float(_POWERS[1] - _POWERS[0])
     if start is None:
         scan = [_solve(geo, np.full(k, p))[1] for p in _POWERS]
@@ -170,9 +174,13 @@ def _fit(pts, u, centres, start=None):
     res = minimize(lambda p: _solve(geo, np.clip(p, 1e-3, None))[1], start,
                    method="Nelder-Mead",
                    options={"initial_simplex": simplex, "xatol": xatol,
-                            "fatol": ftol * max(ss, 1e-300), "maxiter": 200 * k})
+                            # Floored at the rounding of the sums: an exact field's
+                            # residual is zero, and no simplex gets below its rounding.
+                            "fatol": max(ftol * ss, 1e-12 * geo.u_ss, 1e-300),
+                            "maxiter": 200 * k})
     powers = np.clip(res.x, 1e-3, None)
     coef, _, m = _solve(geo, powers)
+    coef[:3] += mean
     return powers, coef, m, bool(res.success)
 
 

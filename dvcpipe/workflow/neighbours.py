@@ -119,8 +119,12 @@ def neighbour_uncertainty(fields: Sequence, joint: Sequence, profiles: Sequence[
     dict
         By cell label: ``n_sd``, ``share``, ``replicates`` (the fits that succeeded).
     """
+    # The replicates are of the joint fit as made: on the fields before their drift was
+    # taken out (a replicate's drift then replaces the removed one, `_redrifted`).
+    measured = ([_shifted(f, d.shift_um) for f, d in zip(fields, joint, strict=True)]
+                if drift_removed else fields)
     resampled = [resample_drift(f, model_bodies, n=replicates, seed=fit.seed + t)
-                 for t, f in enumerate(fields)]
+                 for t, f in enumerate(measured)]
     out: dict[str, dict] = {}
     for k, cp in enumerate(profiles):
         if cp.label in flags or cp.table["r_um"].nunique() < 3:
@@ -181,9 +185,13 @@ def unsubtracted(profiles: Sequence[CellProfile], fields: Sequence, joint: Seque
 
 def _redrifted(fld, removed, replicate):
     """`fld` (its fitted drift `removed` taken out) with a replicate's drift out instead."""
-    delta = (np.asarray(replicate.shift_um) - np.asarray(removed.shift_um)).astype(np.float32)
-    return dataclasses.replace(fld, u=np.asarray(fld.u, dtype=np.float32)
-                               - delta.reshape(3, 1, 1, 1))
+    return _shifted(fld, np.asarray(removed.shift_um) - np.asarray(replicate.shift_um))
+
+
+def _shifted(fld, shift_um):
+    """`fld` with the uniform `shift_um` (µm, z y x) added to every point."""
+    shift = np.asarray(shift_um, dtype=np.float32).reshape(3, 1, 1, 1)
+    return dataclasses.replace(fld, u=np.asarray(fld.u, dtype=np.float32) + shift)
 
 
 def neighbour_share(cp: CellProfile, model_bodies: Sequence[CellBody], keep: int,
