@@ -9,7 +9,7 @@ about 1 %). Windows of 12, 16 and 24 voxels per axis on a spacing of half a wind
 of every realisation: the standard deviation of error / sd (about its mean), the median
 predicted sd and the RMS error, both in voxels of that axis.
 
-The factor (`dvcpipe.dvc.noise.SD_FACTOR`) is chosen on a calibration set (fibre networks
+The factor (`dvcpipe.dvc.noise.RESIDUAL_FACTOR`) is chosen on a calibration set (fibre networks
 0 and 1, noise seeds 100-102) as the midpoint of the smallest and largest ratio of the
 measured error to the bound, which makes the largest deviation from 1 as small as it can
 be; it is checked on a separate set (networks 10 and 11, noise seeds 200-202). The factor
@@ -34,7 +34,7 @@ import pandas as pd
 from dvcpipe import synthetic as sy
 from dvcpipe.atomic import atomic_path
 from dvcpipe.dvc import correlate
-from dvcpipe.dvc.noise import SD_FACTOR
+from dvcpipe.dvc.noise import RESIDUAL_FACTOR
 
 SHAPE = (48, 96, 96)
 VOXEL = np.array([1.0, 0.5, 0.5])
@@ -122,14 +122,14 @@ def main() -> int:
     table = pd.concat(frames, ignore_index=True)
     cal = table[table["set"] == "calibration"]
     # The ratio of the error to the bound alone (factor 1) on the calibration set.
-    raw = cal["sd_of_ratio"].to_numpy() * SD_FACTOR
+    raw = cal["sd_of_ratio"].to_numpy() * RESIDUAL_FACTOR
     chosen = float((raw.min() + raw.max()) / 2.0)
     # The factor that puts the most calibration cells within 10 %, for comparison.
     trial = np.linspace(raw.min(), raw.max(), 2001)
     count = [int(np.sum(np.abs(raw / f - 1.0) <= 0.1)) for f in trial]
     most = float(np.median(trial[np.asarray(count) == max(count)]))
     table["chosen_factor"] = chosen
-    table["shipped_factor"] = SD_FACTOR
+    table["shipped_factor"] = RESIDUAL_FACTOR
     args.out.mkdir(parents=True, exist_ok=True)
     with atomic_path(args.out / "results.csv") as tmp:
         table.to_csv(tmp, index=False, float_format="%.5g")
@@ -140,7 +140,7 @@ def main() -> int:
         dev = np.abs(df["sd_of_ratio"] - 1.0)
         print(f"{name}: SD of error/sd in [{df['sd_of_ratio'].min():.3f}, "
               f"{df['sd_of_ratio'].max():.3f}], {int(np.sum(dev <= 0.1))} of {len(df)} "
-              f"within 10 % of 1 (shipped factor {SD_FACTOR})")
+              f"within 10 % of 1 (shipped factor {RESIDUAL_FACTOR})")
     print(f"factor with the most calibration cells within 10 %: {most:.3f} ({max(count)} of "
           f"{len(raw)})")
     print(f"factor chosen on the calibration set: {chosen:.3f}; sd time / total "

@@ -319,10 +319,11 @@ def test_predicted_sd_per_point(fibres, reference):
 
 
 def test_predicted_sd_follows_the_noise(fibres):
-    # Same texture, Gaussian noise of sd 8 and 16 (fibre peaks about 50): the bound, and so
-    # the predicted SD, doubles. The noise must dominate the texture's own second
-    # differences, which `estimate_noise` reads as noise (about 2 here; 1.84 times, not 2,
-    # is what that and the noise's share of the squared gradients leave).
+    # Same texture, Gaussian noise of sd 8 and 16 (fibre peaks about 50): the residual of
+    # every subset doubles, and so does the predicted SD, in expectation (the noise's share
+    # of the squared gradients is taken out). The worse registration at sd 16 also enters
+    # the residual: on three noise draws the ratio was 2.0-2.4 (and the measured errors'
+    # 1.6-3.0, from 256 overlapping subsets).
     shift = (0.3, -0.6, 0.45)
     clean_ref = 50.0 * sy.render(fibres, SHAPE, VS, psf_sigma_um=PSF, photons=None)
     clean_dfm = 50.0 * sy.render(fibres, SHAPE, VS, psf_sigma_um=PSF, photons=None,
@@ -337,4 +338,4 @@ def test_predicted_sd_follows_the_noise(fibres):
     both = ~np.isnan(sds[0][0]) & ~np.isnan(sds[1][0])
     assert both.sum() > 20
     ratio = np.median(sds[1][:, both] / sds[0][:, both], axis=1)
-    np.testing.assert_allclose(ratio, 2.0, rtol=0.1)
+    assert np.all(ratio > 1.9) and np.all(ratio < 2.6)

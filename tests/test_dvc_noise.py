@@ -5,7 +5,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from dvcpipe.dvc import cramer_rao_bound, estimate_noise
-from dvcpipe.dvc.noise import point_sd, subset_moments
+from dvcpipe.dvc.noise import residual_sd, subset_moments
 
 
 def test_noise_estimate_ignores_a_smooth_signal():
@@ -102,25 +102,56 @@ def test_noise_estimate_of_a_large_volume_uses_a_sample():
     assert estimate_noise(vol, max_samples=2 ** 30) == pytest.approx(2.0, rel=0.01)
 
 
-def test_point_sd_of_a_ramp_is_analytic_and_skips_the_mask():
-    g, sigma = 3.0, 0.5
-    vol = np.broadcast_to(g * np.arange(20, dtype=np.float64), (12, 12, 20)).copy()
+def test_residual_sd_of_a_ramp_is_analytic_and_skips_what_is_left_out():
+    # Warped pair a = ramp + e/2, b = ramp - e/2: the mean image is the ramp (central
+    # difference g along x, none along z and y), the residual e alternates +-d (subset
+    # mean 0). With blocks of one voxel the sandwich is sqrt(n g^2 d^2) / (n g^2 - n d^2/8).
+    g, d = 3.0, 0.4
+    shape = (12, 12, 20)
+    ramp = np.broadcast_to(g * np.arange(shape[2], dtype=np.float64), shape)
+    e = d * np.where(np.indices(shape).sum(axis=0) % 2 == 0, 1.0, -1.0)
+    a, b = ramp + e / 2, ramp - e / 2
     starts = np.array([[2, 2, 4]])
     window = (8, 8, 8)
     n = 8 ** 3
-    sd = point_sd(vol, sigma, starts, window, factor=1.0)
-    # Central differences of the ramp are g along x, 0 along z and y (no information).
-    expect = np.sqrt(2 * sigma ** 2 / (n * g ** 2 - n * sigma ** 2 / 2))
+    sd = residual_sd(a, b, starts, window, factor=1.0, block=1)
+    expect = np.sqrt(n * g ** 2 * d ** 2) / (n * g ** 2 - n * d ** 2 / 8)
     np.testing.assert_allclose(sd[0, 2], expect, rtol=1e-12)
     assert np.all(np.isinf(sd[0, :2]))
-    # Two noise values: their variances add; the factor scales.
-    np.testing.assert_allclose(point_sd(vol, (sigma, 2 * sigma), starts, window,
-                                        factor=1.5)[0, 2],
-                               1.5 * expect * np.sqrt(5 / 2), rtol=1e-12)
-    # Half of the subset masked: half the voxels, sqrt(2) times the SD.
-    mask = np.zeros(vol.shape, dtype=bool)
-    mask[:6] = True
-    np.testing.assert_allclose(point_sd(vol, sigma, starts, window, mask=mask,
-                                        factor=1.0)[0, 2], expect * np.sqrt(2), rtol=1e-12)
-    assert point_sd(vol, sigma, starts, window).dtype == np.float64
-    np.testing.assert_array_equal(point_sd(vol, 0.0, starts, window)[0, 2], 0.0)
+    assert sd.dtype == np.float64
+    np.testing.assert_allclose(residual_sd(a, b, starts, window, factor=1.5, block=1)[0, 2],
+                               1.5 * expect, rtol=1e-12)
+    # Planes z < 7 left out (NaN, as the engine's warps leave masked voxels): of the
+    # subset's planes 2-9, plane 7 loses its z neighbour, so planes 8 and 9 remain.
+    cut = a.copy()
+    cut[:7] = np.nan
+    m = 2 * 8 * 8
+    np.testing.assert_allclose(residual_sd(cut, b, starts, window, factor=1.0, block=1)[0, 2],
+                               np.sqrt(m * g ** 2 * d ** 2) / (m * g ** 2 - m * d ** 2 / 8),
+                               rtol=1e-12)
+    # Blocks of 2 voxels: each block of the alternating residual sums to zero.
+    assert residual_sd(a, b, starts, window, factor=1.0, block=2)[0, 2] < 1e-12 * expect
+    # Identical volumes: no residual, no error.
+    assert residual_sd(ramp, ramp, starts, window)[0, 2] == 0.0
+
+
+def test_residual_sd_of_white_noise_matches_the_bound():
+    # A textured pair with white noise of known sd in both: the residual estimate with
+    # blocks (the default) equals, in the median over subsets, the classical
+    # sqrt(2 sigma^2 / sum g^2) of the noise-free texture (a second method), within the
+    # 10 % that 64 blocks per subset and the noise's share of the gradients leave.
+    rng = np.random.default_rng(3)
+    shape = (40, 40, 40)
+    texture = 200.0 * gaussian_filter(rng.normal(size=shape), 1.5)
+    sigma = 0.5
+    a = texture + rng.normal(scale=sigma, size=shape)
+    b = texture + rng.normal(scale=sigma, size=shape)
+    starts = np.array([[z, y, x] for z in (4, 16, 28) for y in (4, 16, 28)
+                       for x in (4, 16, 28)])
+    window = (12, 12, 12)
+    got = residual_sd(a, b, starts, window, factor=1.0)
+    grad = np.stack(np.gradient(texture), axis=-1)
+    expect = np.array([[np.sqrt(2 * sigma ** 2 / np.sum(
+        grad[z:z + 12, y:y + 12, x:x + 12, ax] ** 2)) for ax in range(3)]
+        for z, y, x in starts])
+    np.testing.assert_allclose(np.median(got / expect), 1.0, rtol=0.1)

@@ -34,8 +34,9 @@ interpolate_field, interpolate_field_reference, NAN_POLICIES
     skipped or propagated (numba kernel and numpy twin); see `dvcpipe.dvc.interp`.
 estimate_noise(volume), cramer_rao_bound(volume, noise_sd, starts, window)
     The image noise and the noise floor of subset correlation.
-point_sd(reference, noise_sd, starts, window, *, mask, factor) -> (nb, 3) voxels
-    The predicted standard deviation of each subset's displacement (`DisplacementField.sd`).
+residual_sd(warped_ref, warped_def, starts, window, *, factor, block) -> (nb, 3) voxels
+    The predicted standard deviation of each subset's displacement from its residual
+    (`DisplacementField.sd`).
 preregister(reference, deformed) -> Preregistration
     The dominant translation of two volumes (phase correlation) and whether it stands out
     of the noise; `correlate` starts from it. See `dvcpipe.dvc.register`.
@@ -44,7 +45,7 @@ preregister(reference, deformed) -> Preregistration
 from dvcpipe.dvc.engine import correlate
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.dvc.interp import NAN_POLICIES, interpolate_field, interpolate_field_reference
-from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise, point_sd
+from dvcpipe.dvc.noise import cramer_rao_bound, estimate_noise, residual_sd
 from dvcpipe.dvc.register import Preregistration, preregister
 from dvcpipe.dvc.series import correlate_series, sample_field
 from dvcpipe.dvc.settings import (
@@ -74,7 +75,7 @@ __all__ = [
     "estimate_noise",
     "interpolate_field",
     "interpolate_field_reference",
-    "point_sd",
+    "residual_sd",
     "preregister",
     "sample_field",
 ]

@@ -262,7 +262,7 @@ def _warm_up() -> float:
     _fft.zncc_peaks(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
     _fft.zncc_local(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2), workers=1)
     _noise.subset_moments(z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
-    _noise.point_sd(z3, 0.0, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
+    _noise.residual_sd(z3, z3, np.zeros((1, 3), dtype=np.int64), (2, 2, 2))
     _refine.gauss_newton(z3, z3, [np.zeros(1, dtype=np.int64)] * 3, (2, 2, 2))
     _outliers.median_test(np.zeros((3, 1, 1, 1)), np.ones((1, 1, 1), dtype=bool))
     return time.perf_counter() - t0
@@ -565,7 +565,7 @@ def correlate(
         `grid` in µm (grid_z = iz * dz, subset centres), `u` (3, nz, ny, nx) in µm (position
         in `deformed` minus position in `reference`; NaN where invalid), `quality` (ZNCC
         peak), `valid`, `sd` (3, nz, ny, nx) in µm (predicted standard deviation of each
-        component, `dvcpipe.dvc.noise.point_sd` over the final window of the reference;
+        component, `dvcpipe.dvc.noise.residual_sd` from each final subset's residual;
         NaN where invalid), `voxel_size`, `volume_shape`, `settings` (the `ResolvedSettings`:
         window and spacing in voxels, every other setting used), and `info` with
         "converged", "iterations", "history" (one dict per iteration, with the increment
@@ -638,7 +638,7 @@ def correlate(
         result = _iterate(vols, resolved, initial, vs, progress, n_threads, pre, notes)
         grid, u, valid, quality, converged, history, grids, loop_timings = result
         t_sd = time.perf_counter()
-        sd_um = _point_sd(vols, grid, valid, vs, mask_bool)
+        sd_um = _point_sd(vols, grid, u, valid, vs, resolved.interpolation)
         timings["sd_s"] = time.perf_counter() - t_sd
     for key, value in loop_timings.items():
         timings[key] += value
@@ -670,14 +670,15 @@ def correlate(
                              sd=sd_um)
 
 
-def _point_sd(vols: _Volumes, grid: Grid, valid: np.ndarray, vs: np.ndarray,
-              mask: np.ndarray | None) -> np.ndarray:
+def _point_sd(vols: _Volumes, grid: Grid, u: np.ndarray, valid: np.ndarray, vs: np.ndarray,
+              interpolation: str) -> np.ndarray:
     """Predicted SD of every grid point's displacement, (3, *grid.shape) µm, float32.
 
-    From the reference's texture over the final window (`dvcpipe.dvc.noise.point_sd`);
-    NaN where the point is invalid.
+    From each final subset's own residual, the two volumes warped by the field `u`
+    (voxels, midpoint; `dvcpipe.dvc.noise.residual_sd`); NaN where the point is invalid.
     """
-    sd = _noise.point_sd(vols.ref, vols.noise, grid.all_starts(), grid.window, mask=mask)
+    a, b, _ = _warp_pair(vols, _dense(u, grid, vols.ref.shape), grid, True, interpolation, 1)
+    sd = _noise.residual_sd(a, b, grid.all_starts(), grid.window)
     sd_um = (sd.T.reshape(3, *grid.shape) * vs[:, None, None, None]).astype(np.float32)
     sd_um[:, ~valid] = np.nan
     return sd_um

@@ -45,7 +45,7 @@ class DisplacementField:
         on (``clearance_box_um``). None for fields built elsewhere.
     sd : ndarray, float32, shape (3, nz, ny, nx), optional
         Predicted standard deviation of (uz, uy, ux) at each grid point in µm, from the
-        subset's own texture and the image noise (`dvcpipe.dvc.noise.point_sd`); NaN where
+        subset's own texture and residual (`dvcpipe.dvc.noise.residual_sd`); NaN where
         `valid` is false. None for fields built elsewhere.
     """
 

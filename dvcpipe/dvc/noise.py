@@ -9,9 +9,10 @@ subset_moments(volume, starts, window, *, variance, mask, gradients) -> per-subs
     variance, mean squared gradient per axis, mean noise variance, whether the mask touches
     it, and the mean Fisher information per voxel along each axis
 bound_from_moments(moments, window, *, noisy) -> `cramer_rao_bound` from those moments
-point_sd(reference, noise_sd, starts, window, *, mask, factor) -> (nb, 3) predicted
-    standard deviation of each subset's measured displacement, in voxels
-SD_FACTOR : the measured ratio of `correlate`'s random error to that bound
+residual_sd(warped_ref, warped_def, starts, window, *, factor, block) -> (nb, 3)
+    predicted standard deviation of each subset's measured displacement, in voxels, from
+    the subset's own residual after correlation
+RESIDUAL_FACTOR : the measured ratio of `correlate`'s random error to that estimate
 """
 
 from __future__ import annotations
@@ -21,18 +22,17 @@ from collections.abc import Sequence
 import numpy as np
 from numba import njit, prange
 
-__all__ = ["SD_FACTOR", "bound_from_moments", "cramer_rao_bound", "estimate_noise", "point_sd",
-           "subset_moments"]
+__all__ = ["RESIDUAL_BLOCK", "RESIDUAL_FACTOR", "bound_from_moments", "cramer_rao_bound",
+           "estimate_noise", "residual_sd", "subset_moments"]
 
 #: Random error of `correlate` (FFT increments, per axis and grid point, over repeated
-#: noise) over the per-subset Cramér–Rao bound that `point_sd` computes from the reference
-#: and the global noise estimate. It is not one number: on the synthetic fibre volumes of
-#: ``benchmarks/dvc_uncertainty.py`` it runs from about 1.6 (50 photons) to 3.2 (1000
-#: photons, 24-voxel windows), because Poisson noise is larger on the fibres than in the
-#: background `estimate_noise` reads and a part of the error does not scale with the
-#: noise; 2.4 is the midpoint, which keeps the prediction within about 35 % there
-#: (docs/dvc.md, section "Per-point uncertainty").
-SD_FACTOR = 2.4
+#: noise) over the residual estimate of `residual_sd`, measured on the synthetic fibre
+#: volumes of ``benchmarks/dvc_uncertainty.py`` (docs/dvc.md, "Per-point uncertainty").
+RESIDUAL_FACTOR = 1.0
+#: Edge (voxels) of the blocks whose summed residual terms `residual_sd` squares: a
+#: residual that is smooth over a few voxels (interpolation error, the images' own blur)
+#: counts as the correlated error it is.
+RESIDUAL_BLOCK = 3
 
 
 def estimate_noise(volume: np.ndarray, max_samples: int = 2 ** 18) -> float:
@@ -332,88 +332,113 @@ def bound_from_moments(moments: np.ndarray, window: Sequence[int], *,
 
 
 @njit(cache=True, parallel=True)
-def _gradient_sums(v, mask, starts, window):  # pragma: no cover - compiled
-    # Per subset: the sum over its voxels outside the mask of the squared central
-    # differences along z, y and x (`numpy.gradient`'s, one-sided at the volume's faces),
-    # and the number of those voxels.
+def _residual_sums(a, b, starts, window, block):  # pragma: no cover - compiled
+    # Per subset, over its voxels where both warped volumes and their axis neighbours are
+    # finite: per axis the sum of g^2 and the sum over blocks of `block`^3 voxels of
+    # (sum of g e)^2 (g the central difference of the mean image (a + b) / 2, e = a - b less
+    # its subset mean), then the sum of e^2 and the count.
     nb = starts.shape[0]
-    nz, ny, nx = v.shape
-    use_mask = mask.size > 1
-    out = np.zeros((nb, 4))
+    nz, ny, nx = a.shape
+    out = np.zeros((nb, 8))
     for k in prange(nb):
         z0, y0, x0 = max(starts[k, 0], 0), max(starts[k, 1], 0), max(starts[k, 2], 0)
         z1 = min(starts[k, 0] + window[0], nz)
         y1 = min(starts[k, 1] + window[1], ny)
         x1 = min(starts[k, 2] + window[2], nx)
-        gz = 0.0
-        gy = 0.0
-        gx = 0.0
-        n = 0
+        # The subset's mean difference (an intensity offset between the stacks) first.
+        s = 0.0
+        c = 0
         for z in range(z0, z1):
             for y in range(y0, y1):
                 for x in range(x0, x1):
-                    if use_mask and mask[z, y, x]:
+                    d = np.float64(a[z, y, x]) - np.float64(b[z, y, x])
+                    if np.isfinite(d):
+                        s += d
+                        c += 1
+        if c == 0:
+            continue
+        offset = s / c
+        bz = (z1 - z0 + block - 1) // block
+        by = (y1 - y0 + block - 1) // block
+        bx = (x1 - x0 + block - 1) // block
+        ge = np.zeros((bz, by, bx, 3))
+        for z in range(z0, z1):
+            for y in range(y0, y1):
+                for x in range(x0, x1):
+                    e = np.float64(a[z, y, x]) - np.float64(b[z, y, x]) - offset
+                    if not np.isfinite(e):
                         continue
-                    n += 1
-                    gz += _central(v, z, y, x, 0) ** 2
-                    gy += _central(v, z, y, x, 1) ** 2
-                    gx += _central(v, z, y, x, 2) ** 2
-        out[k, 0] = gz
-        out[k, 1] = gy
-        out[k, 2] = gx
-        out[k, 3] = n
+                    if z == 0 or z == nz - 1 or y == 0 or y == ny - 1 or x == 0 or x == nx - 1:
+                        continue
+                    gz = 0.25 * (np.float64(a[z + 1, y, x]) + np.float64(b[z + 1, y, x])
+                                 - np.float64(a[z - 1, y, x]) - np.float64(b[z - 1, y, x]))
+                    gy = 0.25 * (np.float64(a[z, y + 1, x]) + np.float64(b[z, y + 1, x])
+                                 - np.float64(a[z, y - 1, x]) - np.float64(b[z, y - 1, x]))
+                    gx = 0.25 * (np.float64(a[z, y, x + 1]) + np.float64(b[z, y, x + 1])
+                                 - np.float64(a[z, y, x - 1]) - np.float64(b[z, y, x - 1]))
+                    if not (np.isfinite(gz) and np.isfinite(gy) and np.isfinite(gx)):
+                        continue
+                    iz, iy, ix = (z - z0) // block, (y - y0) // block, (x - x0) // block
+                    ge[iz, iy, ix, 0] += gz * e
+                    ge[iz, iy, ix, 1] += gy * e
+                    ge[iz, iy, ix, 2] += gx * e
+                    out[k, 0] += gz * gz
+                    out[k, 1] += gy * gy
+                    out[k, 2] += gx * gx
+                    out[k, 6] += e * e
+                    out[k, 7] += 1.0
+        for axis in range(3):
+            out[k, 3 + axis] = np.sum(ge[:, :, :, axis] ** 2)
     return out
 
 
-def point_sd(reference: np.ndarray, noise_sd: float | Sequence[float], starts: np.ndarray,
-             window: Sequence[int], *, mask: np.ndarray | None = None,
-             factor: float = SD_FACTOR) -> np.ndarray:
-    """Predicted standard deviation of each subset's displacement, per axis, in voxels.
+def residual_sd(warped_ref: np.ndarray, warped_def: np.ndarray, starts: np.ndarray,
+                window: Sequence[int], *, factor: float = RESIDUAL_FACTOR,
+                block: int = RESIDUAL_BLOCK) -> np.ndarray:
+    """Predicted standard deviation of each subset's displacement, from its own residual.
 
-    `factor` times the Cramér–Rao bound of the subset's translation for uniform noise in
-    both volumes, from the reference's own texture over the subset's voxels outside the
-    mask::
+    The two volumes warped by the measured field (each halfway) differ by their noise and by
+    whatever the subset's translation leaves (interpolation error, strain across the
+    window). To first order a subset's displacement error is ``-sum(g e) / sum(g^2)`` along
+    each axis (g the central difference of the mean image, e the difference of the two
+    less its subset mean), so its variance is estimated by the sandwich::
 
-        sd = factor * sqrt((sigma_ref^2 + sigma_def^2) / (sum_i g_i^2 - n sigma_ref^2 / 2))
+        sd = factor * sqrt(sum_B (sum_{i in B} g_i e_i)^2) / (sum_i g_i^2 - sum_i e_i^2 / 8)
 
-    with g_i the central difference of the reference at voxel i along the axis and n the
-    voxels summed; n sigma_ref^2 / 2 is the noise's own share of the squared differences
-    (`cramer_rao_bound` with ``noisy=True``, for two volumes of equal noise).
+    over blocks B of `block`³ voxels (block 1: the heteroscedastic sandwich of white
+    noise; larger blocks count residuals correlated over a few voxels), where
+    ``sum e^2 / 8`` is the noise's own share of the squared differences (the mean image
+    carries a quarter of e's variance, its central difference half of that). Noise whose
+    level follows the intensity (Poisson) is weighted where it lies, and the warps' own
+    error is in e; a single noise level for the volume, read from the background, saw
+    neither. Voxels on the volume's faces, and those without finite neighbours, are left
+    out.
 
     Parameters
     ----------
-    reference : ndarray, shape (nz, ny, nx)
-        The reference volume, carrying its noise.
-    noise_sd : float or (sigma_ref, sigma_def)
-        Noise standard deviation of the volumes (`estimate_noise`), same units as
-        `reference`; one value for both.
+    warped_ref, warped_def : ndarray, shape (nz, ny, nx)
+        The reference and the deformed volume warped halfway by the field (NaN where left
+        out, e.g. masked or not read).
     starts : ndarray, int, shape (nb, 3)
-        First voxel (z, y, x) of each subset; the part outside the volume is left out.
+        First voxel (z, y, x) of each subset.
     window : (wz, wy, wx)
         Subset shape, voxels.
-    mask : ndarray of bool, shape (nz, ny, nx), optional
-        Voxels left out (True), e.g. the cell.
     factor : float
-        The correlation's random error over the bound (`SD_FACTOR`, measured for
-        `dvcpipe.dvc.correlate`'s FFT increments).
+        The correlation's random error over this estimate (`RESIDUAL_FACTOR`).
+    block : int
+        Block edge, voxels (`RESIDUAL_BLOCK`).
 
     Returns
     -------
     ndarray, float64, shape (nb, 3)
-        Standard deviation per subset and axis (z, y, x), voxels; inf where the subset has
-        no gradient above the noise (or no voxel outside the mask), 0 for noise-free
-        volumes.
+        Voxels, per subset and axis (z, y, x); inf where the subset has no gradient above
+        the noise or no voxel to sum.
     """
-    sig = np.broadcast_to(np.asarray(noise_sd, dtype=np.float64), (2,))
-    v = np.ascontiguousarray(reference)
-    if v.dtype not in (np.float32, np.float64):
-        v = v.astype(np.float64)
-    m = (np.zeros((1, 1, 1), dtype=bool) if mask is None
-         else np.ascontiguousarray(mask, dtype=bool))
-    sums = _gradient_sums(v, m, np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
-                          np.asarray(window, dtype=np.int64))
-    signal = sums[:, :3] - 0.5 * sig[0] ** 2 * sums[:, 3:]
-    var = float(sig[0] ** 2 + sig[1] ** 2)
+    sums = _residual_sums(np.ascontiguousarray(warped_ref), np.ascontiguousarray(warped_def),
+                          np.ascontiguousarray(starts, dtype=np.int64).reshape(-1, 3),
+                          np.asarray(window, dtype=np.int64), int(block))
+    signal = sums[:, :3] - sums[:, 6:7] / 8.0
     with np.errstate(divide="ignore", invalid="ignore"):
-        sd = np.where(signal > 0, np.sqrt(var / np.where(signal > 0, signal, 1.0)), np.inf)
+        sd = np.where(signal > 0, np.sqrt(sums[:, 3:6]) / np.where(signal > 0, signal, 1.0),
+                      np.inf)
     return float(factor) * sd
