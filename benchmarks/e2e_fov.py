@@ -20,8 +20,9 @@ covers the truth, refusals and fits that are wrong but marked ok.
     python benchmarks/e2e_fov.py [--seeds 3] [--jobs 2] [--voxels iso aniso]
                                  [--layouts pair60 ...] [--drifts 0 1.5 3]
 
-Writes ``benchmarks/results/e2e_fov/runs.csv`` (one row per cell and run; a rerun keeps the
-finished runs), ``summary.csv`` (per layout and voxel size) and prints both.
+Writes ``benchmarks/results/e2e_fov/runs.csv`` (one row per cell and run, with its n before
+the transfer calibration, ``n_uncalibrated``, and the neighbours' SD and share; a rerun keeps
+the finished runs), ``summary.csv`` (per layout and voxel size) and prints both.
 """
 
 from __future__ import annotations
@@ -133,6 +134,9 @@ def run_case(case: dict) -> list[dict]:
                      "error": log.getvalue()[-300:]}
                     for k, n in enumerate(truth["powers"])]
         fits = pd.read_csv(work / "fits" / "fits.csv", dtype={"cell": str, "reason": str})
+        summary = json.loads((work / "fits" / "summary.json").read_text())
+    # n before the transfer calibration: which step moved a fit away from the truth.
+    powers = summary.get("transfer", {}).get("powers") or [{}]
     centres = np.asarray(truth["centres"])
     found = fits[["z_um", "y_um", "x_um"]].to_numpy(dtype=float)
     rows, matched = [], set()
@@ -153,6 +157,9 @@ def run_case(case: dict) -> list[dict]:
                      "n_ci_low": f["n_ci_low"], "n_ci_high": f["n_ci_high"],
                      "covered": covered, "ok": bool(f["ok"]), "verdict": verdict,
                      "centre_error_um": float(d[j]),
+                     "n_uncalibrated": powers[0].get(str(f["cell"]), np.nan),
+                     "n_neighbour_sd": f.get("n_neighbour_sd", np.nan),
+                     "neighbour_share": f.get("neighbour_share", np.nan),
                      "reason": "" if pd.isna(f["reason"]) else f["reason"]})
     for row in rows:
         row["extra_fits"] = len(fits) - len(matched)
