@@ -379,6 +379,34 @@ def test_decay_cli_estimates_the_noise(tmp_path, capsys):
     assert summary["noise"]["sd_um"] == pytest.approx(sd / np.sqrt(6), rel=0.35)
 
 
+def test_decay_cli_takes_the_noise_from_the_predicted_sd(tmp_path, capsys):
+    # Fields whose predicted SD is 0.004 µm per point away from the cell and 0.1 µm within
+    # two cell radii (r < 4 µm): the noise is 0.004 µm; without an SD it is refused.
+    from dvcpipe.io.results import write_displacements
+
+    fields = []
+    for t in (1, 2, 3):
+        f = _analytic(0.1 * t)
+        z, y, x = np.meshgrid(*f.grid, indexing="ij")
+        r = np.sqrt((z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2)
+        sd = np.where(r < 4.0, 0.1, 0.004) * np.ones((3, 1, 1, 1))
+        f.sd = np.where(f.valid, sd, np.nan).astype(np.float32)
+        fields.append(f)
+    attrs = {"voxel_size": [1.0, 1.0, 1.0], "stack_shape": [4, *SHAPE]}
+    store = write_displacements(tmp_path / "run.zarr", fields, attrs=attrs)
+    out = tmp_path / "fit"
+    args = ["decay", str(store), "--centre", "6", "10", "10", "--radius", "2",
+            "--noise-from", "predicted", *DECAY_FAST]
+    assert main([*args, "--out", str(out)]) == 0
+    noise = json.loads((out / "summary.json").read_text())["noise"]
+    assert noise["method"] == "predicted"
+    assert noise["point_sd_um"] == pytest.approx(0.004, rel=1e-6)
+    bare = write_displacements(tmp_path / "bare.zarr", [_analytic(0.1 * t) for t in (1, 2, 3)],
+                               attrs=attrs)
+    assert main(["decay", str(bare), *args[2:], "--out", str(tmp_path / "no")]) == 2
+    assert "no predicted SD" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("extra, message", [
     ([], "place the cell with one of --centre, --cell-mask, --cells or --cell-channel"),
     (["--centre", "6", "10", "40"], "outside the volume"),

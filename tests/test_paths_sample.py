@@ -23,7 +23,13 @@ from dvcpipe.paths import (
     room_for_paths,
     sample_paths,
 )
-from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
+from dvcpipe.paths.noise import (
+    field_noise,
+    predicted_noise,
+    profile_noise,
+    roughness_noise,
+    signal_reach,
+)
 from dvcpipe.paths.spec import PathSpec
 
 H = 4.0                      # grid spacing, µm
@@ -404,6 +410,25 @@ def test_roughness_noise_leaves_out_the_cell():
     sd = 0.02
     fields = [contracting_field(noise=sd, seed=s) for s in (1, 2, 3)]
     assert roughness_noise(fields, [CENTRE], [30.0]) == pytest.approx(sd, rel=0.05)
+
+
+def test_predicted_noise_is_the_median_sd_away_from_the_cells():
+    # Predicted SDs of 0.01 µm everywhere but 0.5 µm inside 30 µm of the cell, and an
+    # invalid point with a huge SD: the near field and the invalid point are left out.
+    fields = []
+    for k, sd in enumerate((0.01, 0.02, 0.03)):
+        f = contracting_field()
+        z, y, x = np.meshgrid(*f.grid, indexing="ij")
+        r = np.sqrt((z - CENTRE[0]) ** 2 + (y - CENTRE[1]) ** 2 + (x - CENTRE[2]) ** 2)
+        values = np.where(r < 30.0, 0.5, sd)
+        valid = f.valid.copy()
+        valid.flat[k] = False
+        values.flat[k] = 100.0
+        fields.append(dataclasses.replace(
+            f, valid=valid, sd=np.broadcast_to(values, (3, *values.shape)).astype(np.float32)))
+    assert predicted_noise(fields, [CENTRE], [30.0]) == pytest.approx(0.02, rel=1e-6)
+    with pytest.raises(InputError, match="no predicted SD"):
+        predicted_noise([contracting_field()], [CENTRE], [30.0])
 
 
 def test_signal_reach():

@@ -101,8 +101,10 @@ def _add_correlate_input(p: argparse.ArgumentParser) -> None:
     g.add_argument("--times", type=int, nargs="+", metavar="T",
                    help="time points to average (1 = first stack after the reference); "
                    "default: all")
-    g.add_argument("--noise-from", choices=("roughness", "given"), default="roughness",
-                   help="noise of the fields: from their roughness (default), or --noise-sd")
+    g.add_argument("--noise-from", choices=("roughness", "predicted", "given"),
+                   default="roughness",
+                   help="noise of the fields: from their roughness (default), from the "
+                   "correlation's predicted SD per point, or --noise-sd")
     g.add_argument("--snr", type=float, default=5.0, metavar="K",
                    help="end each profile before |u| falls below K noise SDs (default 5)")
     g.add_argument("--drift", choices=("fit", "none"), default=None,

@@ -30,7 +30,7 @@ room_for_paths
 window_shape
     The instrument model of window averaging and grid interpolation along the paths (the
     ``shapes`` hook of `dvcpipe.fit.fit_cells`; `dvcpipe.paths.instrument`).
-field_noise, roughness_noise, profile_noise, signal_reach
+field_noise, roughness_noise, predicted_noise, profile_noise, signal_reach
     The noise of a field, of several away from the cells, of an averaged table; how far a
     profile stays above it (`dvcpipe.paths.noise`).
 """
@@ -53,7 +53,13 @@ from dvcpipe.paths.clearance import (
 from dvcpipe.paths.directions import choose_directions
 from dvcpipe.paths.geometry import fibonacci_directions
 from dvcpipe.paths.instrument import window_shape
-from dvcpipe.paths.noise import field_noise, profile_noise, roughness_noise, signal_reach
+from dvcpipe.paths.noise import (
+    field_noise,
+    predicted_noise,
+    profile_noise,
+    roughness_noise,
+    signal_reach,
+)
 from dvcpipe.paths.sample import (
     TABLE_COLUMNS,
     RadialPaths,
@@ -89,6 +95,7 @@ __all__ = [
     "profile_noise",
     "radial_profile",
     "room_for_paths",
+    "predicted_noise",
     "roughness_noise",
     "sample_paths",
     "signal_reach",

@@ -7,6 +7,8 @@ field_noise(field, *, method="roughness" | "repeat", exclude=None) -> float
     from a field between two scans of the unchanged gel.
 roughness_noise(fields, centres_um, radii_um) -> float
     `field_noise` by roughness over several time points, away from every cell.
+predicted_noise(fields, centres_um, radii_um) -> float
+    The fields' own predicted SD per point (`DisplacementField.sd`), away from every cell.
 profile_noise(point_sd, table) -> float
     SD of the averaged u(r) values of a profile table.
 signal_reach(table, point_sd, *, snr=5.0) -> float
@@ -24,7 +26,8 @@ import pandas as pd
 from dvcpipe.dvc.field import DisplacementField
 from dvcpipe.errors import InputError
 
-__all__ = ["field_noise", "profile_noise", "roughness_noise", "signal_reach"]
+__all__ = ["field_noise", "predicted_noise", "profile_noise", "roughness_noise",
+           "signal_reach"]
 
 
 def field_noise(
@@ -116,13 +119,56 @@ def roughness_noise(fields, centres_um, radii_um) -> float:
         Around each centre, grid points closer than this are left out: the near field bends
         too sharply for its second differences to be noise alone.
     """
+    return float(np.median([field_noise(f, exclude=_near_cells(f, centres_um, radii_um))
+                            for f in fields]))
+
+
+def _near_cells(f, centres_um, radii_um) -> np.ndarray:
+    """Grid points of `f` closer to any centre than its radius, shape ``f.shape``."""
+    z, y, x = np.meshgrid(*f.grid, indexing="ij")
+    near = np.zeros(f.shape, dtype=bool)
+    for c, rad in zip(centres_um, radii_um, strict=True):
+        near |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 < rad ** 2
+    return near
+
+
+def predicted_noise(fields, centres_um, radii_um) -> float:
+    """Median over `fields` of their predicted SD per component and point, µm.
+
+    The correlation's own estimate (`DisplacementField.sd`, from each subset's residual;
+    docs/dvc.md, "Per-point uncertainty"): the median over the valid grid points outside
+    the cells' near fields and over the three components, then over the fields. Unlike
+    `roughness_noise` it does not read a bending field as noise, and overlapping subsets do
+    not hide their shared error from it.
+
+    Parameters
+    ----------
+    fields : sequence of DisplacementField
+        Each with its ``sd``.
+    centres_um : sequence of (z, y, x)
+        Cell centres, µm.
+    radii_um : sequence of float
+        Around each centre, grid points closer than this are left out (the window there
+        reads the cell).
+
+    Raises
+    ------
+    InputError
+        A field carries no predicted SD (stored before it was kept), or none is left
+        outside the cells.
+    """
     per_time = []
     for f in fields:
-        z, y, x = np.meshgrid(*f.grid, indexing="ij")
-        near = np.zeros(f.shape, dtype=bool)
-        for c, rad in zip(centres_um, radii_um, strict=True):
-            near |= (z - c[0]) ** 2 + (y - c[1]) ** 2 + (x - c[2]) ** 2 < rad ** 2
-        per_time.append(field_noise(f, exclude=near))
+        if f.sd is None:
+            raise InputError("the fields carry no predicted SD (a store written before "
+                             "dvcpipe kept it): use the noise method 'roughness' or "
+                             "'repeat', or correlate again")
+        keep = f.valid & ~_near_cells(f, centres_um, radii_um)
+        values = np.asarray(f.sd, dtype=np.float64)[:, keep]
+        values = values[np.isfinite(values)]
+        if values.size == 0:
+            raise InputError("no valid grid point with a predicted SD outside the cells")
+        per_time.append(float(np.median(values)))
     return float(np.median(per_time))
 
 

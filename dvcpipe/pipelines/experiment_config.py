@@ -90,11 +90,12 @@ class NoiseConfig:
     """The noise of one displacement component at one grid point, µm (SD).
 
     ``"repeat"``: the spread of the correlation of the reference with ``input.repeat``;
-    ``"roughness"``: the fields' second differences away from the cells; ``"given"``:
+    ``"roughness"``: the fields' second differences away from the cells; ``"predicted"``:
+    the fields' own predicted SD per point away from the cells (`field.sd`); ``"given"``:
     ``point_sd_um``. Profiles end before |u| falls below ``snr`` times it.
     """
 
-    method: Literal["roughness", "repeat", "given"] = "roughness"
+    method: Literal["roughness", "repeat", "predicted", "given"] = "roughness"
     point_sd_um: float | None = None
     snr: float = 5.0
 

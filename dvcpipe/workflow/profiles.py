@@ -38,6 +38,7 @@ from dvcpipe.paths import (
     RadialProfile,
     field_noise,
     path_scales,
+    predicted_noise,
     radial_profile,
     roughness_noise,
     signal_reach,
@@ -221,11 +222,12 @@ def point_noise(
 
     Parameters
     ----------
-    method : {"roughness", "repeat", "given"}
+    method : {"roughness", "repeat", "predicted", "given"}
         "repeat": the spread of `repeat`, a field between the reference and a second scan
         of the unchanged gel (the best estimate); "roughness": the fields' second
         differences away from the cells (an underestimate where subsets overlap);
-        "given": `given`.
+        "predicted": the fields' own predicted SD per point away from the cells
+        (`dvcpipe.paths.predicted_noise`); "given": `given`.
     fields : sequence of DisplacementField
     bodies : sequence of CellBody
         Their near fields are left out of the roughness: two body radii, at least `near_um`.
@@ -247,12 +249,13 @@ def point_noise(
         if repeat is None:
             raise InputError("noise method 'repeat' needs a repeat scan of the reference")
         return {"method": method, "point_sd_um": field_noise(repeat, method="repeat")}
-    if method != "roughness":
-        raise InputError(f"noise method must be 'roughness', 'repeat' or 'given', "
-                         f"got {method!r}")
+    if method not in ("roughness", "predicted"):
+        raise InputError(f"noise method must be 'roughness', 'repeat', 'predicted' or "
+                         f"'given', got {method!r}")
     radii = [max(2.0 * (b.radius_um or 0.0), near_um) for b in bodies]
+    estimate = roughness_noise if method == "roughness" else predicted_noise
     return {"method": method,
-            "point_sd_um": roughness_noise(fields, [b.centre_um for b in bodies], radii)}
+            "point_sd_um": estimate(fields, [b.centre_um for b in bodies], radii)}
 
 
 def profiles_table(profiles: Sequence[CellProfile]) -> pd.DataFrame:
