@@ -71,6 +71,14 @@ def estimate_noise(volume: np.ndarray, max_samples: int = 2 ** 18) -> float:
 
 
 @njit(cache=True, inline="always")
+def _subset_box(start, window, nz, ny, nx):
+    # The voxel ranges [z0, z1), [y0, y1), [x0, x1) of a subset, clipped to the volume.
+    return (max(start[0], 0), min(start[0] + window[0], nz),
+            max(start[1], 0), min(start[1] + window[1], ny),
+            max(start[2], 0), min(start[2] + window[2], nx))
+
+
+@njit(cache=True, inline="always")
 def _central(v, z, y, x, axis):
     # np.gradient's differences (edge_order=1): central inside, one-sided at the edges.
     # np.float64, not float(): compiled, float() leaves a float32 a float32.
@@ -139,10 +147,7 @@ def _moments(v, var, mask, grads, starts, window):  # pragma: no cover - compile
     per_voxel = var.size > 1
     use_mask = mask.size > 1
     for k in prange(nb):
-        z0, y0, x0 = max(starts[k, 0], 0), max(starts[k, 1], 0), max(starts[k, 2], 0)
-        z1 = min(starts[k, 0] + window[0], nz)
-        y1 = min(starts[k, 1] + window[1], ny)
-        x1 = min(starts[k, 2] + window[2], nx)
+        z0, z1, y0, y1, x0, x1 = _subset_box(starts[k], window, nz, ny, nx)
         n = 0
         s1 = 0.0
         s2 = 0.0
@@ -341,10 +346,7 @@ def _residual_sums(a, b, starts, window, block):  # pragma: no cover - compiled
     nz, ny, nx = a.shape
     out = np.zeros((nb, 8))
     for k in prange(nb):
-        z0, y0, x0 = max(starts[k, 0], 0), max(starts[k, 1], 0), max(starts[k, 2], 0)
-        z1 = min(starts[k, 0] + window[0], nz)
-        y1 = min(starts[k, 1] + window[1], ny)
-        x1 = min(starts[k, 2] + window[2], nx)
+        z0, z1, y0, y1, x0, x1 = _subset_box(starts[k], window, nz, ny, nx)
         # The subset's mean difference (an intensity offset between the stacks) first.
         s = 0.0
         c = 0
